@@ -1,0 +1,18 @@
+"""lerobot-prefpi: steer a pretrained LeRobot generative policy with rankings of its own rollouts.
+
+Importing this package registers, cheaply (no torch-heavy modeling code):
+- the policy config type ``prefpi`` (``lerobot_prefpi.policy.configuration_prefpi``);
+- the env config type ``prefpi_widowx`` and the gym id ``lerobot_prefpi/WidowXCubePickPlace-v0``
+  (``lerobot_prefpi.envs``).
+
+LeRobot's CLIs import it by themselves through the ``lerobot_policy_prefpi`` discovery module.
+"""
+
+from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig  # noqa: F401
+
+try:  # the WidowX env config (registers `prefpi_widowx` and the gym id)
+    from lerobot_prefpi import envs as _envs  # noqa: F401
+except ImportError:  # pragma: no cover - envs package not present in a trimmed install
+    pass
+
+__version__ = "0.1.0"
