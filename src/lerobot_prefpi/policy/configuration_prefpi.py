@@ -1,0 +1,263 @@
+"""`PrefPIConfig`: the ``prefpi`` policy type, a backbone policy plus a preference condition.
+
+Usage from LeRobot's CLI (the plugin is discovered by itself):
+
+    lerobot-train --policy.type=prefpi --policy.backbone.type=diffusion \
+        --policy.backbone.horizon=16 --policy.guidance.scale=5 \
+        --dataset.repo_id=me/rollouts --policy.push_to_hub=false
+
+Start from an existing plain LeRobot checkpoint (its architecture and weights are reused; the
+condition embedding is new and zero-initialised, so the initial policy equals the checkpoint):
+
+    lerobot-train --policy.type=prefpi --policy.init_from=outputs/base/checkpoints/last/pretrained_model ...
+
+The condition is the prompt: a training sample belongs to the preference branch iff its ``task``
+string starts with ``condition_token`` (``"[cfg]"``); every other sample trains the unconditional
+branch. Inference applies classifier-free guidance (``guidance``) at every denoising step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import draccus
+from huggingface_hub.constants import CONFIG_NAME
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.optim import AdamWConfig, LRSchedulerConfig, OptimizerConfig
+from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
+
+from lerobot_prefpi.policy.guidance import GuidanceConfig
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_CONDITION_TOKEN = "[cfg]"
+
+
+class BackboneConfig(draccus.ChoiceRegistry):
+    """Choice registry for the policy wrapped by ``prefpi`` (``--policy.backbone.type=...``).
+
+    A registry of its own, not ``PreTrainedConfig``: typing the field as ``PreTrainedConfig``
+    makes draccus recurse forever, since ``prefpi`` is itself one of its choices. The registered
+    choices are LeRobot's own config classes, unchanged.
+    """
+
+    @classmethod
+    def default_choice_name(cls) -> str | None:
+        return "diffusion"
+
+
+def _register_backbones() -> None:
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    BackboneConfig.register_subclass("diffusion", DiffusionConfig)
+    # Flow-matching VLAs (the condition is the `[cfg]` prompt prefix).
+    try:
+        from lerobot.policies.pi0.configuration_pi0 import PI0Config
+        from lerobot.policies.pi05.configuration_pi05 import PI05Config
+        from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    except ImportError:  # pragma: no cover - lerobot built without the `pi` extra
+        return
+    BackboneConfig.register_subclass("pi0", PI0Config)
+    BackboneConfig.register_subclass("pi05", PI05Config)
+    BackboneConfig.register_subclass("smolvla", SmolVLAConfig)
+
+
+_register_backbones()
+
+
+def backbone_type(config: PreTrainedConfig) -> str:
+    """The registered backbone name of a LeRobot policy config (``"diffusion"``, ``"pi05"``...)."""
+    for name, cls in BackboneConfig.get_known_choices().items():
+        if type(config) is cls:
+            return name
+    raise ValueError(
+        f"`policy.backbone` must be one of {sorted(BackboneConfig.get_known_choices())}, "
+        f"got a {type(config).__name__}."
+    )
+
+
+def _default_backbone() -> PreTrainedConfig:
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    return DiffusionConfig()
+
+
+@PreTrainedConfig.register_subclass("prefpi")
+@dataclass
+class PrefPIConfig(PreTrainedConfig):
+    """Configuration of a PrefPI policy: a LeRobot backbone policy trained on two branches.
+
+    Attributes:
+        backbone: the wrapped LeRobot policy config (``diffusion``; ``pi0``/``pi05``/``smolvla``).
+            Every backbone option is reachable as ``--policy.backbone.<option>``. Its
+            ``input_features``/``output_features``/``device`` follow this config's.
+        init_from: path (or Hub repo id) of a plain LeRobot checkpoint of the backbone's type.
+            When set, the backbone's architecture is read from it (options you set explicitly on
+            ``--policy.backbone.*`` still apply) and its weights initialise the policy. It is
+            consumed when the policy is built: saved configs record it as ``base_policy``.
+        base_policy: provenance only: the checkpoint this policy was initialised from.
+        condition_token: prefix of the ``task`` string marking a preference-branch sample.
+        condition_embed_dim: size of the learned {uncond, cond} embedding appended to the
+            diffusion backbone's global conditioning (unused by flow backbones).
+        guidance: classifier-free guidance at inference (scale w, default 5).
+    """
+
+    # Backbone
+    backbone: BackboneConfig = field(default_factory=_default_backbone)  # type: ignore[assignment]
+    init_from: str | None = None
+    base_policy: str | None = None
+
+    # Preference condition
+    condition_token: str = DEFAULT_CONDITION_TOKEN
+    condition_embed_dim: int = 32
+
+    # Inference
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+
+    # Training presets (the paper's fine-tuning settings; used by lerobot-train's --use_policy_training_preset)
+    optimizer_lr: float = 5e-5
+    optimizer_betas: tuple[float, float] = (0.9, 0.95)
+    optimizer_weight_decay: float = 1e-10
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 20
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        known = BackboneConfig.get_known_choices()
+        if not isinstance(self.backbone, tuple(known.values())):
+            raise ValueError(
+                f"`policy.backbone.type` must be one of {sorted(known)}, got "
+                f"{type(self.backbone).__name__}."
+            )
+        if not isinstance(self.condition_token, str) or not self.condition_token.strip():
+            raise ValueError(
+                f"`policy.condition_token` must be a non-empty string such as {DEFAULT_CONDITION_TOKEN!r}, "
+                f"got {self.condition_token!r}."
+            )
+        if self.condition_token != self.condition_token.strip():
+            raise ValueError(
+                f"`policy.condition_token` must not start or end with whitespace, got {self.condition_token!r}."
+            )
+        if self.condition_embed_dim <= 0:
+            raise ValueError(f"`policy.condition_embed_dim` must be > 0, got {self.condition_embed_dim}.")
+        if not isinstance(self.guidance, GuidanceConfig):
+            raise ValueError(f"`policy.guidance` must be a GuidanceConfig, got {type(self.guidance).__name__}.")
+        if self.init_from:
+            self.backbone = _backbone_from_checkpoint(self.init_from, self.backbone)
+        self.sync_backbone()
+
+    # ---- the backbone follows this config -------------------------------------------------
+
+    def sync_backbone(self) -> None:
+        """Copy the fields LeRobot sets on the top-level config onto the backbone."""
+        bb = self.backbone
+        if self.input_features:
+            bb.input_features = dict(self.input_features)
+        if self.output_features:
+            bb.output_features = dict(self.output_features)
+        bb.device = self.device
+        bb.use_amp = self.use_amp
+        self.n_obs_steps = bb.n_obs_steps
+
+    @property
+    def backbone_type(self) -> str:
+        return backbone_type(self.backbone)
+
+    @property
+    def is_flow(self) -> bool:
+        return self.backbone_type in ("pi0", "pi05", "smolvla")
+
+    def __getattr__(self, name: str) -> Any:
+        # Options LeRobot reads from a policy config that only the backbone defines
+        # (normalization_mapping, drop_n_last_frames, chunk_size, ...). Only called when normal
+        # lookup fails; never for private/dunder names (copy/pickle/draccus probe those).
+        if name.startswith("_") or name == "backbone":
+            raise AttributeError(name)
+        try:
+            backbone = object.__getattribute__(self, "backbone")
+        except AttributeError:
+            raise AttributeError(name) from None
+        try:
+            return getattr(backbone, name)
+        except AttributeError:
+            raise AttributeError(f"{type(self).__name__} (and its backbone) has no attribute {name!r}") from None
+
+    # ---- PreTrainedConfig interface -------------------------------------------------------
+
+    @property
+    def observation_delta_indices(self) -> list | None:
+        return self.backbone.observation_delta_indices
+
+    @property
+    def action_delta_indices(self) -> list | None:
+        return self.backbone.action_delta_indices
+
+    @property
+    def reward_delta_indices(self) -> list | None:
+        return self.backbone.reward_delta_indices
+
+    def get_optimizer_preset(self) -> OptimizerConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
+        return ConstantWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        self.sync_backbone()
+        self.backbone.validate_features()
+
+    def _save_pretrained(self, save_directory: Path) -> None:
+        # `init_from` is consumed once the weights are loaded; keep it as provenance only, so
+        # reloading a PrefPI checkpoint never reaches for the base checkpoint again.
+        saved = dataclasses.replace(self, init_from=None, base_policy=self.base_policy or self.init_from)
+        with open(Path(save_directory) / CONFIG_NAME, "w") as f:
+            json.dump(draccus.encode(saved, PreTrainedConfig), f, indent=4)
+
+
+def _backbone_from_checkpoint(path: str, requested: PreTrainedConfig) -> PreTrainedConfig:
+    """The backbone config of a plain LeRobot checkpoint, with the user's explicit overrides.
+
+    Fields of ``requested`` that differ from that class's defaults were set on the command
+    line (``--policy.backbone.num_inference_steps=10``) and are applied on top.
+    """
+    loaded = PreTrainedConfig.from_pretrained(path)
+    if isinstance(loaded, PrefPIConfig):
+        raise ValueError(
+            f"`policy.init_from` must point to a plain backbone checkpoint "
+            f"({sorted(BackboneConfig.get_known_choices())}), got a prefpi checkpoint at {path}; "
+            "load it with `--policy.path` / PrefPIPolicy.from_pretrained instead."
+        )
+    loaded_type = backbone_type(loaded)  # raises a clear error for unsupported types
+    if type(requested) is not type(loaded):
+        default_cls = type(_default_backbone())
+        if type(requested) is default_cls and _explicit_fields(requested) == {}:
+            return loaded
+        raise ValueError(
+            f"`policy.backbone.type` is {backbone_type(requested)!r} but `policy.init_from` ({path}) "
+            f"holds a {loaded_type!r} checkpoint; drop --policy.backbone.type or make them match."
+        )
+    overrides = _explicit_fields(requested)
+    return dataclasses.replace(loaded, **overrides) if overrides else loaded
+
+
+_DEVICE_FIELDS = {"device", "use_amp", "input_features", "output_features", "pretrained_path"}
+
+
+def _explicit_fields(config: PreTrainedConfig) -> dict[str, Any]:
+    defaults = type(config)()
+    return {
+        f.name: getattr(config, f.name)
+        for f in dataclasses.fields(config)
+        if f.init and f.name not in _DEVICE_FIELDS and getattr(config, f.name) != getattr(defaults, f.name)
+    }

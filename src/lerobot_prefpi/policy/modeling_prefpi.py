@@ -1,0 +1,185 @@
+"""`PrefPIPolicy`: one network, two branches, classifier-free guidance at inference.
+
+Training (``forward``): each sample's branch comes from its ``task`` string — prompts starting
+with ``config.condition_token`` train the preference branch, all others the unconditional one.
+Inference (``select_action`` / ``predict_action_chunk``): every denoising step combines the two
+branches, ``pred = pred_uncond + w (pred_cond - pred_uncond)`` with ``w = config.guidance.scale``.
+
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+    policy = PrefPIPolicy.from_pretrained("outputs/steer/iter_002/pretrained_model")
+    policy.config.guidance.scale = 2.0   # takes effect at the next action chunk
+
+Start from a plain LeRobot checkpoint (same weights; the condition embedding is new):
+
+    policy = PrefPIPolicy.from_backbone_pretrained("outputs/base/checkpoints/last/pretrained_model")
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from huggingface_hub import hf_hub_download
+from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
+from safetensors.torch import load_file
+from torch import Tensor, nn
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+from lerobot_prefpi.policy.condition import CONDITION_KEY, condition_from_tasks
+from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
+
+logger = logging.getLogger(__name__)
+
+
+def make_backbone(config: PrefPIConfig, guidance: ClassifierFreeGuidance) -> PreTrainedPolicy:
+    """The guided LeRobot backbone policy for ``config.backbone``."""
+    kind = config.backbone_type
+    if kind == "diffusion":
+        from lerobot_prefpi.policy.backbones.diffusion import GuidedDiffusionPolicy
+
+        return GuidedDiffusionPolicy(
+            config.backbone, guidance=guidance, condition_embed_dim=config.condition_embed_dim
+        )
+    from lerobot_prefpi.policy.backbones.flow import make_guided_flow_policy
+
+    return make_guided_flow_policy(config, guidance)
+
+
+class PrefPIPolicy(PreTrainedPolicy):
+    """Preference-guided policy over a LeRobot backbone (``config.backbone``)."""
+
+    config_class = PrefPIConfig
+    name = "prefpi"
+
+    def __init__(self, config: PrefPIConfig, **kwargs: Any):
+        # kwargs: LeRobot's make_policy passes dataset_stats / dataset_meta (unused: the
+        # normalisation lives in the processors).
+        super().__init__(config)
+        config.validate_features()
+        _check_backbone_features(config)
+        self.guidance = ClassifierFreeGuidance(config.guidance)
+        self.backbone = make_backbone(config, self.guidance)
+        if config.init_from:
+            self.load_backbone_weights(config.init_from)
+            config.base_policy, config.init_from = config.init_from, None
+
+    # ---- LeRobot policy interface ---------------------------------------------------------
+
+    def get_optim_params(self) -> Any:
+        return self.parameters()
+
+    def reset(self) -> None:
+        self.backbone.reset()
+
+    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        """Training loss on a batch whose ``task`` strings pick each sample's branch.
+
+        Returns ``(loss, {"cond_fraction": share of preference-branch samples})``.
+        """
+        if "task" not in batch:
+            raise ValueError(
+                "PrefPIPolicy.forward needs the batch's `task` field (list[str], one prompt per sample) "
+                f"to choose each sample's branch; got keys {sorted(batch)}."
+            )
+        condition = condition_from_tasks(batch["task"], self.config.condition_token, device=_device(self))
+        loss, output = self.backbone.forward({**batch, CONDITION_KEY: condition})
+        info = dict(output or {})
+        info["cond_fraction"] = condition.float().mean().item()
+        return loss, info
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """Guided action chunk, (B, n_action_steps, action_dim)."""
+        return self.backbone.predict_action_chunk(batch, **kwargs)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """Next guided action, (B, action_dim)."""
+        return self.backbone.select_action(batch, **kwargs)
+
+    # ---- starting from a plain LeRobot checkpoint -----------------------------------------
+
+    @classmethod
+    def from_backbone_pretrained(cls, path: str | Path, **config_kwargs: Any) -> PrefPIPolicy:
+        """A PrefPI policy initialised from a plain LeRobot checkpoint (dir or Hub repo id).
+
+        The backbone config and weights are the checkpoint's; ``config_kwargs`` set the other
+        ``PrefPIConfig`` fields (``guidance=GuidanceConfig(scale=3)``, ``device="cuda"``...).
+        """
+        config = PrefPIConfig(init_from=str(path), **config_kwargs)
+        policy = cls(config)
+        policy.to(config.device)
+        return policy
+
+    def load_backbone_weights(self, path: str | Path) -> None:
+        """Load a plain LeRobot checkpoint's weights into the backbone.
+
+        Layers PrefPI widened for the condition (the diffusion UNet's FiLM inputs) take the
+        checkpoint's weights in their leading columns; the extra columns stay zero. Everything
+        else must match exactly; the condition embedding is the only new tensor.
+        """
+        state = load_file(_resolve_weights_file(path), device="cpu")
+        own = self.backbone.state_dict()
+        unexpected = sorted(set(state) - set(own))
+        missing = sorted(k for k in set(own) - set(state) if "condition_embedding" not in k)
+        if unexpected or missing:
+            raise ValueError(
+                f"`policy.init_from` ({path}) does not match the {self.config.backbone_type} backbone: "
+                f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
+                f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}."
+            )
+        merged = {}
+        for key, src in state.items():
+            dst = own[key]
+            if src.shape == dst.shape:
+                merged[key] = src
+            elif src.ndim == 2 and dst.ndim == 2 and src.shape[0] == dst.shape[0] and src.shape[1] < dst.shape[1]:
+                widened = torch.zeros_like(dst)
+                widened[:, : src.shape[1]] = src
+                merged[key] = widened
+            else:
+                raise ValueError(
+                    f"`policy.init_from` ({path}): tensor {key!r} has shape {tuple(src.shape)}, the backbone "
+                    f"expects {tuple(dst.shape)} (do the checkpoint's features match the dataset's?)."
+                )
+        self.backbone.load_state_dict(merged, strict=False)
+
+
+def _device(module: nn.Module) -> torch.device:
+    return next(module.parameters()).device
+
+
+def _resolve_weights_file(path: str | Path) -> str:
+    if os.path.isdir(path):
+        file = Path(path) / SAFETENSORS_SINGLE_FILE
+        if not file.is_file():
+            raise FileNotFoundError(f"`policy.init_from`: no {SAFETENSORS_SINGLE_FILE} in {path}.")
+        return str(file)
+    return hf_hub_download(repo_id=str(path), filename=SAFETENSORS_SINGLE_FILE)
+
+
+def _check_backbone_features(config: PrefPIConfig) -> None:
+    """A clear error when the features cannot feed the backbone (beyond LeRobot's own checks)."""
+    if config.backbone_type != "diffusion":
+        return
+    inputs = config.input_features or {}
+    if OBS_STATE not in inputs:
+        raise ValueError(
+            f"prefpi with the diffusion backbone needs the input feature {OBS_STATE!r}; the dataset/env "
+            f"provides {sorted(inputs)}."
+        )
+    if not config.image_features and OBS_ENV_STATE not in inputs:
+        raise ValueError(
+            f"prefpi with the diffusion backbone needs camera features ({OBS_IMAGES}.*) and/or "
+            f"{OBS_ENV_STATE!r} besides {OBS_STATE!r}; got {sorted(inputs)}."
+        )
+    if not config.output_features or "action" not in config.output_features:
+        raise ValueError(
+            f"prefpi needs the output feature 'action'; got {sorted(config.output_features or {})}."
+        )
