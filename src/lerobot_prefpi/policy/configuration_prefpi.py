@@ -150,6 +150,9 @@ class PrefPIConfig(PreTrainedConfig):
             raise ValueError(f"`policy.guidance` must be a GuidanceConfig, got {type(self.guidance).__name__}.")
         if self.init_from:
             self.backbone = _backbone_from_checkpoint(self.init_from, self.backbone)
+            # The checkpoint's features, unless LeRobot (dataset/env) or the user set them.
+            self.input_features = self.input_features or dict(self.backbone.input_features or {})
+            self.output_features = self.output_features or dict(self.backbone.output_features or {})
         self.sync_backbone()
 
     # ---- the backbone follows this config -------------------------------------------------

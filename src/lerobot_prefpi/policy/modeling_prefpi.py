@@ -61,8 +61,9 @@ class PrefPIPolicy(PreTrainedPolicy):
         # kwargs: LeRobot's make_policy passes dataset_stats / dataset_meta (unused: the
         # normalisation lives in the processors).
         super().__init__(config)
-        config.validate_features()
+        config.sync_backbone()
         _check_backbone_features(config)
+        config.validate_features()
         self.guidance = ClassifierFreeGuidance(config.guidance)
         self.backbone = make_backbone(config, self.guidance)
         if config.init_from:
