@@ -1,0 +1,116 @@
+"""Scripted expert and episode metrics of the WidowX task."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from widowx_helpers import make_env, run_expert
+
+from lerobot_prefpi.envs.widowx import constants as C
+from lerobot_prefpi.envs.widowx.expert import ExpertConfig
+from lerobot_prefpi.envs.widowx.metrics import METRIC_KEYS, episode_metrics
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env()
+    yield e
+    e.close()
+
+
+@pytest.mark.parametrize("height", [0.05, 0.10, 0.20])
+def test_expert_succeeds_and_height_tracks_command(env, height):
+    """>= 95% success on 20 seeds; the measured max carry height is within 1.5 cm of the command."""
+    results = [episode_metrics(run_expert(env, seed, ExpertConfig(transport_height=height))) for seed in range(20)]
+    success = np.mean([r["success"] for r in results])
+    assert success >= 0.95, f"expert succeeded on {success:.0%} of 20 seeds at h = {height} m"
+    heights = np.array([r["max_height_grasped"] for r in results if r["success"]])
+    assert np.all(np.abs(heights - height) < 0.015), f"commanded {height} m, measured {heights}"
+
+
+def test_measured_height_is_monotone_in_command(env):
+    cmd = [0.03, 0.08, 0.15, 0.25]
+    measured = [episode_metrics(run_expert(env, 11, ExpertConfig(transport_height=h)))["max_height_grasped"]
+                for h in cmd]
+    assert np.all(np.diff(measured) > 0.03), measured
+
+
+def test_lateral_offset_and_speed_steer_the_metrics(env):
+    straight = episode_metrics(run_expert(env, 5, ExpertConfig()))
+    left = episode_metrics(run_expert(env, 5, ExpertConfig(lateral_offset=0.06)))
+    right = episode_metrics(run_expert(env, 5, ExpertConfig(lateral_offset=-0.06)))
+    assert straight["success"] == left["success"] == right["success"] == 1.0
+    assert straight["lateral_displacement"] < 0.015
+    assert left["lateral_displacement_signed"] == pytest.approx(0.06, abs=0.02)
+    assert right["lateral_displacement_signed"] == pytest.approx(-0.06, abs=0.02)
+    fast = episode_metrics(run_expert(env, 5, ExpertConfig(speed=0.25)))
+    slow = episode_metrics(run_expert(env, 5, ExpertConfig(speed=0.08)))
+    assert fast["success"] == slow["success"] == 1.0
+    assert fast["completion_time"] < 0.8 * straight["completion_time"] < 0.8 * slow["completion_time"]
+
+
+def test_expert_with_noise_still_succeeds(env):
+    cfg = ExpertConfig(joint_noise=0.01, waypoint_noise=0.003)
+    ok = [episode_metrics(run_expert(env, s, cfg))["success"] for s in range(5)]
+    assert np.mean(ok) >= 0.8, ok
+
+
+def test_expert_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="transport_height"):
+        ExpertConfig(transport_height=0.5)
+    with pytest.raises(ValueError, match="speed"):
+        ExpertConfig(speed=0.0)
+    with pytest.raises(ValueError, match="grasp_steps"):
+        ExpertConfig(grasp_steps=0)
+
+
+def test_episode_info_carries_the_scorer_quantities(env):
+    infos = run_expert(env, 3, ExpertConfig(transport_height=0.12))
+    for key in ("is_success", "cube_pos", "cube_height", "grasped", "ee_pos", "time"):
+        assert key in infos[1], key
+    assert np.shape(infos[1]["cube_pos"]) == (3,) and np.shape(infos[1]["ee_pos"]) == (3,)
+    assert infos[1]["time"] == pytest.approx(1.0 / C.CONTROL_FPS)
+    assert any(i["grasped"] for i in infos)
+    assert infos[-1]["episode_metrics"] == episode_metrics(infos)
+    assert set(METRIC_KEYS) == set(infos[-1]["episode_metrics"])
+
+
+# --- episode_metrics on hand-made infos ---------------------------------------------------------
+
+
+def _info(t, pos, height, grasped, success=False, plate=(0.0, 1.0, 0.0)):
+    return {"time": t, "cube_pos": np.array(pos, float), "cube_height": height, "grasped": grasped,
+            "is_success": success, "plate_pos": np.array(plate, float)}
+
+
+def test_metrics_on_synthetic_episode():
+    # cube starts at the origin, plate at (0, 1): travel along +y, "left" of travel is -x.
+    infos = [
+        _info(0.0, (0, 0, 0.02), 0.0, False),
+        _info(0.1, (0, 0, 0.02), 0.0, True),
+        _info(0.2, (-0.1, 0.5, 0.20), 0.18, True),
+        _info(0.3, (0.05, 0.9, 0.10), 0.08, True),
+        _info(0.4, (0.05, 1.2, 0.02), 0.0, False),  # released at (0.05, 0.9), slid 0.3 m
+        _info(0.5, (0.05, 1.2, 0.02), 0.0, False, success=True),
+        _info(0.6, (0.05, 1.2, 0.02), 0.0, False, success=True),
+    ]
+    m = episode_metrics(infos)
+    assert m["success"] == 1.0
+    assert m["completion_time"] == pytest.approx(0.5)
+    assert m["episode_time"] == pytest.approx(0.6)
+    assert m["max_height_grasped"] == pytest.approx(0.18)
+    assert m["lateral_displacement"] == pytest.approx(0.1)
+    assert m["lateral_displacement_signed"] == pytest.approx(0.1)  # x = -0.1 is left of +y travel
+    assert m["throw_distance"] == pytest.approx(0.3)
+    assert m["grasp_fraction"] == pytest.approx(3 / 7)
+
+
+def test_metrics_never_grasped_and_errors():
+    infos = [_info(0.1 * k, (0.3, 0.1, 0.02), 0.0, False) for k in range(4)]
+    m = episode_metrics(infos)
+    assert m["max_height_grasped"] == 0.0 and m["throw_distance"] == 0.0 and m["success"] == 0.0
+    assert m["completion_time"] == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="at least one"):
+        episode_metrics([])
+    with pytest.raises(ValueError, match="cube_height"):
+        episode_metrics([{"time": 0.0, "cube_pos": [0, 0, 0], "grasped": False, "is_success": False}])
