@@ -26,8 +26,8 @@ as a failure (``info["failure_reason"] = "non_finite_action"``) without being ap
     ee_pos (3,) [m]       grasp site between the finger pads;  plate_pos (3,) [m]
     gripper [0, 1]        measured opening;  time [s] since reset
     action_clipped (bool), failure_reason (str, "" when none)
-    episode_metrics (dict) on the last step of an episode (termination, or the registered
-                           max_episode_steps), the scorer quantities of the whole episode.
+    episode_metrics (dict) ``metrics.episode_metrics`` of the episode so far (every step, so the
+                           last step's info, or a vector env's final_info, holds the episode's).
 
 Reward: 1.0 on a step where the task is solved, else 0.0.
 """
@@ -101,7 +101,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         instruction: the language task (the ``task`` and ``task_description`` attributes).
 
     ``reset(options=...)`` accepts ``cube_pos`` (x, y) [m], ``cube_yaw`` [rad] and ``plate_pos``
-    (x, y) [m] to place the objects instead of sampling them.
+    (x, y) [m] to place the objects instead of sampling them; other option keys are ignored.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": C.CONTROL_FPS}
@@ -197,8 +197,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         cube_xy = np.asarray(options.pop("cube_pos", cube_xy), float)[:2]
         plate_xy = np.asarray(options.pop("plate_pos", plate_xy), float)[:2]
         cube_yaw = float(options.pop("cube_yaw", cube_yaw))
-        if options:
-            raise ValueError(f"unknown reset options {sorted(options)}; expected cube_pos, cube_yaw, plate_pos")
+        # other keys (e.g. LeRobot's "lerobot_new_rollout" marker) are not ours: ignored
         d.mocap_pos[self._plate_mocap] = [plate_xy[0], plate_xy[1], C.PLATE_THICKNESS / 2]
         self.set_cube_pose([cube_xy[0], cube_xy[1], C.CUBE_SIZE / 2], yaw=cube_yaw)
 
@@ -239,10 +238,10 @@ class WidowXCubePickPlaceEnv(gym.Env):
         success = info["is_success"]
         terminated = bool(failure) or (success and self.terminate_on_success)
         self._infos.append(info)
-        max_steps = getattr(self.spec, "max_episode_steps", None) if self.spec is not None else None
-        if terminated or (max_steps is not None and self._steps >= max_steps):
-            info["episode_metrics"] = episode_metrics(self._infos)
-            self._done = terminated
+        # the metrics of the episode so far, on every step: whoever ends the episode (termination
+        # here, or a TimeLimit wrapper we cannot see) finds the final ones in the last info
+        info["episode_metrics"] = episode_metrics(self._infos)
+        self._done = terminated
         obs = self._obs() if failure != "physics_unstable" else self._zero_obs()
         return obs, float(success), terminated, False, dict(info)
 

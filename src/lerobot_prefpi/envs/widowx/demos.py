@@ -1,0 +1,212 @@
+"""Record scripted-expert demonstrations of the WidowX task as a LeRobot v3 dataset.
+
+``record_demos(DemosConfig(...))`` rolls the scripted expert out in the sim and writes every
+successful episode with ``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` /
+``finalize``. Behaviour diversity follows the paper's priors: each of transport height, speed and
+lateral offset is spread evenly over ``[center - spread/2, center + spread/2]`` across the episodes
+(in a seeded random order). A failed expert episode is discarded and retried with the next seed.
+The per-episode behaviour parameters are stored as extra columns ``prefpi/<name>`` of
+``meta/episodes/*.parquet``.
+
+Dataset features: ``observation.state`` (7) [rad, gripper 0-1], ``observation.environment_state``
+(10), ``observation.images.<camera>`` (H, W, 3) as video or PNG images, ``action`` (7) [rad,
+gripper 0-1]; fps 10; the task string is the instruction.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_prefpi.envs.widowx import constants as C
+
+logger = logging.getLogger(__name__)
+
+ENV_STATE_NAMES = ["cube_x", "cube_y", "cube_z", "cube_qw", "cube_qx", "cube_qy", "cube_qz",
+                   "plate_x", "plate_y", "plate_z"]
+EPISODE_COLUMN_PREFIX = "prefpi/"
+
+
+@dataclass
+class Spread:
+    """Values spread evenly over [center - spread/2, center + spread/2] across episodes."""
+
+    center: float
+    spread: float = 0.0
+
+    def __post_init__(self):
+        if self.spread < 0:
+            raise ValueError(f"spread must be >= 0, got {self.spread}")
+
+    def values(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` evenly spaced values (n = 1: the centre) in a random order."""
+        if n == 1 or self.spread == 0:
+            return np.full(n, float(self.center))
+        return rng.permutation(np.linspace(self.center - self.spread / 2, self.center + self.spread / 2, n))
+
+
+@dataclass
+class DemosConfig:
+    # where
+    repo_id: str = "local/widowx_cube_demos"
+    root: str | None = None  # dataset folder; default $HF_LEROBOT_HOME/<repo_id>
+    overwrite: bool = False  # delete an existing dataset folder first
+    push_to_hub: bool = False
+    private: bool = False
+
+    # what
+    num_episodes: int = 50
+    seed: int = 0  # first env seed; failed episodes move on to the next seed
+    task: str = C.TASK
+    cameras: list[str] = field(default_factory=lambda: list(C.CAMERAS))  # [] = state only
+    image_height: int = 96  # [px]
+    image_width: int = 96
+    video: bool = True  # MP4 videos (True) or PNG images (False)
+    max_steps: int = 150  # control steps per episode
+    max_failure_fraction: float = 0.5  # give up when more than this fraction of the seeds fail
+
+    # behaviour priors of the scripted expert
+    height: Spread = field(default_factory=lambda: Spread(0.10, 0.0))  # transport height [m]
+    speed: Spread = field(default_factory=lambda: Spread(0.15, 0.0))  # [m/s]
+    lateral_offset: Spread = field(default_factory=lambda: Spread(0.0, 0.0))  # [m], > 0 left of travel
+    joint_noise: float = 0.0  # [rad]
+    waypoint_noise: float = 0.0  # [m]
+
+    def __post_init__(self):
+        if self.num_episodes < 1:
+            raise ValueError(f"num_episodes must be >= 1, got {self.num_episodes}")
+        unknown = [c for c in self.cameras if c not in C.CAMERAS]
+        if unknown:
+            raise ValueError(f"cameras must be a subset of {list(C.CAMERAS)}, got {self.cameras}")
+        if not 0 < self.max_failure_fraction < 1:
+            raise ValueError(f"max_failure_fraction must be in (0, 1), got {self.max_failure_fraction}")
+        for name in ("image_height", "image_width", "max_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        lo, hi = self.height.center - self.height.spread / 2, self.height.center + self.height.spread / 2
+        if lo < 0 or hi > 0.30:
+            raise ValueError(f"height range [{lo:.3f}, {hi:.3f}] m must lie within [0, 0.30] m")
+
+
+@dataclass
+class DemosResult:
+    root: Path
+    repo_id: str
+    num_saved: int
+    num_failed: int
+    seeds: list[int]  # env seed of each saved episode, in dataset order
+    episode_params: list[dict[str, float]]  # behaviour parameters of each saved episode
+
+
+def dataset_features(cfg: DemosConfig) -> dict[str, dict]:
+    """LeRobot feature spec of the demos dataset."""
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": (C.AGENT_POS_DIM,), "names": list(C.JOINT_NAMES)},
+        "observation.environment_state": {"dtype": "float32", "shape": (C.ENV_STATE_DIM,),
+                                          "names": ENV_STATE_NAMES},
+        "action": {"dtype": "float32", "shape": (C.ACTION_DIM,), "names": list(C.JOINT_NAMES)},
+    }
+    for cam in cfg.cameras:
+        feats[f"observation.images.{cam}"] = {
+            "dtype": "video" if cfg.video else "image",
+            "shape": (cfg.image_height, cfg.image_width, 3),
+            "names": ["height", "width", "channels"],
+        }
+    return feats
+
+
+def record_demos(cfg: DemosConfig) -> DemosResult:
+    """Write ``cfg.num_episodes`` successful expert episodes; see the module docstring."""
+    import gymnasium as gym
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    import lerobot_prefpi.envs  # noqa: F401  (registers the gym id)
+    from lerobot_prefpi.envs import WIDOWX_GYM_ID
+    from lerobot_prefpi.envs.widowx.expert import ExpertConfig, ScriptedExpert
+
+    if cfg.root is not None and Path(cfg.root).exists():
+        if not cfg.overwrite:
+            raise FileExistsError(f"dataset root {cfg.root} exists; pass --overwrite=true or another --root")
+        shutil.rmtree(cfg.root)
+    rng = np.random.default_rng(cfg.seed)
+    n = cfg.num_episodes
+    plan = {
+        "transport_height": cfg.height.values(n, rng),
+        "speed": cfg.speed.values(n, rng),
+        "lateral_offset": cfg.lateral_offset.values(n, rng),
+    }
+    obs_type = "pixels_agent_pos_state" if cfg.cameras else "state"
+    env = gym.make(WIDOWX_GYM_ID, obs_type=obs_type, observation_height=cfg.image_height,
+                   observation_width=cfg.image_width, render_mode=None, max_episode_steps=cfg.max_steps,
+                   instruction=cfg.task)
+    ds = LeRobotDataset.create(repo_id=cfg.repo_id, fps=C.CONTROL_FPS, features=dataset_features(cfg),
+                               root=cfg.root, robot_type="widowx250_sim", use_videos=cfg.video,
+                               image_writer_threads=2 if cfg.cameras else 0)
+    seeds: list[int] = []
+    params: list[dict[str, float]] = []
+    failed = 0
+    seed = cfg.seed
+    try:
+        while len(seeds) < n:
+            if failed > cfg.max_failure_fraction * (len(seeds) + failed + 1) and failed >= 5:
+                raise RuntimeError(
+                    f"the scripted expert failed {failed} of {len(seeds) + failed} episodes; "
+                    "check the behaviour priors (height, speed, lateral_offset, noise)"
+                )
+            k = len(seeds)
+            p = {name: float(v[k]) for name, v in plan.items()}
+            expert = ScriptedExpert(ExpertConfig(**p, joint_noise=cfg.joint_noise,
+                                                 waypoint_noise=cfg.waypoint_noise))
+            obs, _ = env.reset(seed=seed)
+            expert.reset(env, seed=seed)
+            success = False
+            for _ in range(cfg.max_steps):
+                action = expert.act()
+                frame = {
+                    "observation.state": obs["agent_pos"],
+                    "observation.environment_state": obs["environment_state"],
+                    "action": action,
+                    "task": cfg.task,
+                }
+                for cam in cfg.cameras:
+                    frame[f"observation.images.{cam}"] = obs["pixels"][cam]
+                ds.add_frame(frame)
+                obs, _, terminated, truncated, info = env.step(action)
+                success = success or bool(info["is_success"])
+                if terminated or truncated:
+                    break
+            if success:
+                ds.save_episode()
+                seeds.append(seed)
+                params.append(p | {"seed": float(seed)})
+                logger.info("episode %d saved (seed %d, %s)", k, seed, p)
+            else:
+                ds.clear_episode_buffer()
+                failed += 1
+                logger.warning("expert failed on seed %d (%s); retrying with the next seed", seed, p)
+            seed += 1
+    finally:
+        ds.finalize()
+        env.close()
+    root = Path(ds.root)
+    _write_episode_columns(root, params)
+    if cfg.push_to_hub:
+        LeRobotDataset(cfg.repo_id, root=root).push_to_hub(private=cfg.private)
+    logger.info("saved %d episodes to %s (%d failed expert episodes discarded)", len(seeds), root, failed)
+    return DemosResult(root=root, repo_id=cfg.repo_id, num_saved=len(seeds), num_failed=failed,
+                       seeds=seeds, episode_params=params)
+
+
+def _write_episode_columns(root: Path, params: list[dict[str, float]]) -> None:
+    """Add ``prefpi/<name>`` columns (one row per episode) to ``meta/episodes/*.parquet``."""
+    import pandas as pd
+
+    for path in sorted((root / "meta" / "episodes").rglob("*.parquet")):
+        df = pd.read_parquet(path)
+        for name in params[0] if params else []:
+            df[EPISODE_COLUMN_PREFIX + name] = [params[int(i)][name] for i in df["episode_index"]]
+        df.to_parquet(path, index=False)
