@@ -1,0 +1,141 @@
+"""PrefPI diffusion policy: guided vs unguided inference, PrefPI vs plain LeRobot training step.
+
+Side by side in one run, same weights, same inputs, same thread count:
+  1. `select_action` chunk latency with guidance w=5 (one batched 2B UNet call per step) vs
+     w=1 (one branch, B) vs plain LeRobot `DiffusionPolicy` -> ratios.
+  2. one training step (forward+backward+AdamW) of PrefPI vs plain LeRobot diffusion on the
+     same batch -> ratio.
+
+    .venv/bin/python benchmarks/bench_policy.py                       # CPU, 2 cameras at 96 px
+    .venv/bin/python benchmarks/bench_policy.py --image-size 0        # state-only
+    .venv/bin/python benchmarks/bench_policy.py --device cuda --repeats 50
+
+Prints a table; record the numbers you see in docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+import lerobot_prefpi  # noqa: F401
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+from lerobot_prefpi.policy.guidance import GuidanceConfig
+from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+
+
+def features(image_size: int, cameras: int):
+    inp = {"observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+           "observation.environment_state": PolicyFeature(FeatureType.ENV, (10,))}
+    for i in range(cameras if image_size else 0):
+        inp[f"observation.images.cam{i}"] = PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size))
+    return inp, {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+
+
+def backbone(args, inp, out) -> DiffusionConfig:
+    return DiffusionConfig(
+        input_features=inp, output_features=out, device=args.device, horizon=16, n_action_steps=8,
+        n_obs_steps=2, down_dims=tuple(args.down_dims), num_inference_steps=args.inference_steps,
+        noise_scheduler_type="DDIM", pretrained_backbone_weights=None, use_group_norm=True,
+        crop_shape=None, spatial_softmax_num_keypoints=32,
+    )
+
+
+def timed(fns: dict, repeats: int, warmup: int = 2) -> dict[str, float]:
+    """Median seconds per call of each fn, measured interleaved (A B C A B C ...), so load
+    from other processes hits every variant alike."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            fn()
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            samples[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(v) for name, v in samples.items()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--image-size", type=int, default=96)
+    p.add_argument("--cameras", type=int, default=2)
+    p.add_argument("--down-dims", type=int, nargs="+", default=[64, 128, 256])
+    p.add_argument("--inference-steps", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--repeats", type=int, default=10)
+    args = p.parse_args()
+    torch.manual_seed(0)
+    inp, out = features(args.image_size, args.cameras)
+
+    plain = DiffusionPolicy(backbone(args, inp, out)).to(args.device).eval()
+    cfg = PrefPIConfig(backbone=backbone(args, inp, out), input_features=inp, output_features=out,
+                       device=args.device, guidance=GuidanceConfig(scale=5.0))
+    ours = PrefPIPolicy(cfg).to(args.device).eval()
+
+    def obs(b=1):
+        o = {k: torch.randn(b, *f.shape, device=args.device) for k, f in inp.items()}
+        return o
+
+    def chunk(policy, scale=None):
+        def run():
+            if scale is not None:
+                cfg.guidance.scale = scale
+            policy.reset()
+            policy.select_action(obs())
+        return run
+
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}, "
+          f"image {args.image_size}px x{args.cameras if args.image_size else 0}, down_dims {args.down_dims}, "
+          f"{args.inference_steps} DDIM steps")
+    t = timed({"plain": chunk(plain), "single": chunk(ours, 1.0), "guided": chunk(ours, 5.0)}, args.repeats)
+    t_plain, t_single, t_guided = t["plain"], t["single"], t["guided"]
+    print("\n== action chunk latency (select_action on a fresh queue, median) ==")
+    print(f"plain LeRobot diffusion      {t_plain * 1e3:8.1f} ms")
+    print(f"prefpi w=1 (one branch)      {t_single * 1e3:8.1f} ms   x{t_single / t_plain:.2f} vs plain")
+    print(f"prefpi w=5 (batched CFG)     {t_guided * 1e3:8.1f} ms   x{t_guided / t_single:.2f} vs unguided "
+          f"(goal <= 1.3)")
+
+    # --- training step on the same batch --------------------------------------------------
+    b = args.batch_size
+    batch = {k: torch.randn(b, 2, *f.shape, device=args.device) for k, f in inp.items()}
+    batch["action"] = torch.randn(b, 16, 7, device=args.device)
+    batch["action_is_pad"] = torch.zeros(b, 16, dtype=torch.bool, device=args.device)
+    batch["task"] = ["[cfg] pick the cube" if i % 3 else "pick the cube" for i in range(b)]
+
+    def step_fn(policy):
+        policy.train()
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-5)
+
+        def run():
+            torch.manual_seed(1)
+            loss, _ = policy.forward(dict(batch))
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+            opt.step()
+            opt.zero_grad()
+        return run
+
+    s = timed({"plain": step_fn(plain), "ours": step_fn(ours)}, args.repeats)
+    s_plain, s_ours = s["plain"], s["ours"]
+    print(f"\n== training step, batch {b} (forward+backward+AdamW, median) ==")
+    print(f"plain LeRobot diffusion      {s_plain * 1e3:8.1f} ms")
+    print(f"prefpi (two branches)        {s_ours * 1e3:8.1f} ms   x{s_ours / s_plain:.3f} vs plain (goal <= 1.05)")
+    n_plain = sum(p.numel() for p in plain.parameters())
+    n_ours = sum(p.numel() for p in ours.parameters())
+    print(f"\nparameters: plain {n_plain:,}  prefpi {n_ours:,}  (+{n_ours - n_plain:,})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""PrefPI's data sets: D_acc (every successful rollout so far), the FIFO preferred buffer D+,
+and the episode-level uncond : cond = 0.4 : 1 mix with frames uniform within an episode.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True, order=True)
+class EpisodeRef:
+    """One rollout: iteration ``k`` (``-1`` = the prior demonstrations), episode index in it."""
+
+    iteration: int
+    episode: int
+
+    def to_json(self) -> list[int]:
+        return [self.iteration, self.episode]
+
+    @classmethod
+    def from_json(cls, v: Sequence[int]) -> EpisodeRef:
+        return cls(int(v[0]), int(v[1]))
+
+
+@dataclass
+class Buffers:
+    """D_acc and the FIFO D+ (capacity ``preferred_size``), serialisable for resume."""
+
+    preferred_size: int = 40
+    accumulated: list[EpisodeRef] = field(default_factory=list)
+    preferred: deque[EpisodeRef] = field(default_factory=deque)
+
+    def __post_init__(self) -> None:
+        if self.preferred_size < 1:
+            raise ValueError(f"`buffer_size` must be >= 1, got {self.preferred_size}.")
+        self.preferred = deque(self.preferred, maxlen=self.preferred_size)
+
+    def add_iteration(self, successful: Iterable[EpisodeRef], preferred: Iterable[EpisodeRef]) -> None:
+        """D_acc ∪= Success(D_k); D+ gets the selected ones appended (oldest evicted first)."""
+        known = set(self.accumulated)
+        self.accumulated.extend(r for r in successful if r not in known)
+        for r in preferred:
+            if r in self.preferred:
+                continue
+            self.preferred.append(r)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "preferred_size": self.preferred_size,
+            "accumulated": [r.to_json() for r in self.accumulated],
+            "preferred": [r.to_json() for r in self.preferred],
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Buffers:
+        return cls(
+            preferred_size=int(data["preferred_size"]),
+            accumulated=[EpisodeRef.from_json(v) for v in data["accumulated"]],
+            preferred=deque(EpisodeRef.from_json(v) for v in data["preferred"]),
+        )
+
+
+@dataclass(frozen=True)
+class Draw:
+    """One training sample's coordinates: which episode, which frame, which branch."""
+
+    episode: EpisodeRef
+    frame: int
+    conditioned: bool
+
+
+class BranchMixSampler(torch.utils.data.Sampler):
+    """Infinite stream of :class:`Draw`: branch by episode-level ratio, then episode, then frame.
+
+    P(uncond) = ratio / (1 + ratio) (ratio 0.4 → 0.2857). Within a branch the episode is uniform
+    over that branch's episodes, the frame uniform within the episode (so long and short
+    episodes weigh the same). A branch with no episodes is skipped (the other one is used).
+
+    Args:
+        uncond: episodes of D_acc (trained with the original prompt).
+        cond: episodes of D+ (trained with the ``[cfg]`` prompt).
+        lengths: frames per episode.
+        ratio: uncond : cond episode draw ratio (0.4 in the paper).
+    """
+
+    def __init__(self, uncond: Sequence[EpisodeRef], cond: Sequence[EpisodeRef], lengths: dict[EpisodeRef, int],
+                 ratio: float = 0.4, seed: int = 0):
+        if ratio < 0:
+            raise ValueError(f"`uncond_ratio` must be >= 0, got {ratio}.")
+        if not uncond and not cond:
+            raise ValueError("BranchMixSampler needs at least one episode (D_acc and D+ are both empty).")
+        missing = [r for r in [*uncond, *cond] if lengths.get(r, 0) < 1]
+        if missing:
+            raise ValueError(f"episodes without frames: {missing[:5]}")
+        self.uncond, self.cond, self.lengths = list(uncond), list(cond), lengths
+        self.p_uncond = ratio / (1.0 + ratio) if (uncond and cond) else (1.0 if uncond else 0.0)
+        self.rng = np.random.default_rng(seed)
+
+    def __iter__(self) -> Iterator[Draw]:
+        while True:
+            cond = self.rng.random() >= self.p_uncond
+            pool = self.cond if cond else self.uncond
+            ep = pool[int(self.rng.integers(len(pool)))]
+            yield Draw(ep, int(self.rng.integers(self.lengths[ep])), cond)
+
+    def __len__(self) -> int:  # infinite; DataLoader only needs it for len(loader)
+        return 2**31 - 1

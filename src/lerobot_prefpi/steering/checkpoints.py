@@ -1,0 +1,58 @@
+"""Loading the starting policy, saving/loading iteration checkpoints (with processors)."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import make_pre_post_processors
+
+from lerobot_prefpi.steering.io import atomic_replace_dir
+
+logger = logging.getLogger(__name__)
+
+
+def load_policy(path: str | Path, *, device: str | None = None, guidance_scale: float | None = None):
+    """A ``PrefPIPolicy`` and its processors from a checkpoint dir.
+
+    ``path`` may hold a ``prefpi`` checkpoint or a plain LeRobot one of a backbone type
+    (``diffusion``, ``pi05``...): the latter is wrapped (same weights, new condition embedding).
+    The processors (normalisation stats) are the checkpoint's own.
+    """
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+    from lerobot_prefpi.policy.guidance import GuidanceConfig
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+
+    path = Path(path)
+    cfg = PreTrainedConfig.from_pretrained(path)
+    if isinstance(cfg, PrefPIConfig):
+        if device:
+            cfg.device = device
+        cfg.sync_backbone()
+        policy = PrefPIPolicy.from_pretrained(path, config=cfg)
+    else:
+        kw = {"device": device} if device else {}
+        policy = PrefPIPolicy.from_backbone_pretrained(path, **kw)
+    if guidance_scale is not None:
+        policy.config.guidance = GuidanceConfig(
+            scale=guidance_scale, start=policy.config.guidance.start, stop=policy.config.guidance.stop,
+            enabled=policy.config.guidance.enabled)
+        policy.guidance.config = policy.config.guidance
+    pre, post = make_pre_post_processors(
+        policy.config, pretrained_path=str(path),
+        preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}},
+    )
+    return policy.eval(), pre, post
+
+
+def save_checkpoint(policy, preprocessor, postprocessor, final_dir: Path) -> None:
+    """Write ``pretrained_model/`` (config, weights, processors) atomically."""
+    final_dir = Path(final_dir)
+    tmp = final_dir.with_name(f".{final_dir.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    policy.save_pretrained(tmp)
+    preprocessor.save_pretrained(tmp)
+    postprocessor.save_pretrained(tmp)
+    atomic_replace_dir(tmp, final_dir)

@@ -1,0 +1,155 @@
+"""`SteerConfig`: the steering driver's draccus config (LeRobot CLI conventions).
+
+    lerobot-prefpi-steer --policy.path=outputs/base/checkpoints/last/pretrained_model \
+        --env.type=prefpi_widowx --env.obs_type=state --preference.type=height \
+        --iterations=3 --rollouts=40 --train.steps=3000 --output_dir=outputs/steer_height
+
+Targets (exactly one): ``--env.type=...`` (any LeRobot env config, e.g. ``prefpi_widowx``),
+``--gym.id=...`` (any gymnasium id, with an observation mapping), or ``--robot.type=...`` (a
+LeRobot robot through the adapter interface).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.configs import EnvConfig
+from lerobot.robots.config import RobotConfig
+
+from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
+from lerobot_prefpi.steering.train import TrainSettings
+
+METHODS = ("prefpi",)
+
+
+@dataclass
+class GymTargetConfig:
+    """A gymnasium env as rollout target (``--gym.id=FetchPickAndPlace-v4``).
+
+    Attributes:
+        id: gymnasium id; ``package`` is imported first so it registers itself.
+        kwargs: ``gym.make`` keyword arguments.
+        obs_map: raw observation key -> LeRobot gym key (``agent_pos``, ``environment_state``,
+            ``pixels``). Goal-dict envs: ``{"observation": "agent_pos", "desired_goal": "environment_state"}``.
+            Several keys mapped to the same target are concatenated in the given order.
+        success_key: ``info`` key holding per-step success (``is_success`` for Gymnasium-Robotics).
+        task: the language task recorded in datasets.
+    """
+
+    id: str = ""
+    package: str | None = None
+    kwargs: dict = field(default_factory=dict)
+    obs_map: dict[str, str] = field(default_factory=dict)
+    success_key: str = "is_success"
+    task: str = ""
+    fps: int = 10
+
+    def __post_init__(self) -> None:
+        if not self.id:
+            raise ValueError("`gym.id` must name a gymnasium environment id, got ''.")
+        allowed = {"agent_pos", "environment_state", "pixels"}
+        bad = {k: v for k, v in self.obs_map.items() if v not in allowed and not v.startswith("pixels/")}
+        if bad:
+            raise ValueError(f"`gym.obs_map` values must be one of {sorted(allowed)} (or pixels/<cam>), got {bad}.")
+
+
+@dataclass
+class DatasetOutputConfig:
+    """Where each iteration's rollouts dataset goes.
+
+    Attributes:
+        repo_id: Hub dataset repo for the whole run; iteration k is branch ``iter_KKK``.
+            Defaults to ``local/<output_dir name>`` (a local id when nothing is pushed).
+        push_to_hub: push each iteration's dataset when it is written.
+        push_checkpoints: also push each iteration's checkpoint to ``<repo_id>-policy`` (branch ``iter_KKK``).
+        private: create the Hub repos private.
+        use_videos: store camera frames as videos (LeRobot's default) rather than images.
+    """
+
+    repo_id: str | None = None
+    push_to_hub: bool = False
+    push_checkpoints: bool = False
+    private: bool | None = None
+    use_videos: bool = True
+
+
+@dataclass
+class SteerConfig:
+    """PrefPI's Algorithm 1 for K iterations of N rollouts from a starting policy."""
+
+    # Starting policy: --policy.path=<checkpoint dir> (prefpi or a plain backbone checkpoint)
+    policy: PreTrainedConfig | None = None
+    # Target (exactly one)
+    env: EnvConfig | None = None
+    gym: GymTargetConfig | None = None
+    robot: RobotConfig | None = None
+    # Preference source
+    preference: PreferenceConfig = field(default_factory=HeightPreference)
+    method: str = "prefpi"
+
+    # Algorithm 1
+    iterations: int = 3  # K
+    rollouts: int = 40  # N per iteration
+    top_fraction: float = 0.4  # D+_k = top 40% of the successful rollouts
+    buffer_size: int = 40  # FIFO capacity of D+
+    uncond_ratio: float = 0.4  # episodes drawn uncond : cond = 0.4 : 1
+    guidance_scale: float = 5.0  # w of the policy each iteration deploys
+    train: TrainSettings = field(default_factory=TrainSettings)
+
+    # Rollouts
+    n_envs: int = 4  # episodes rolled out in lockstep (batched policy calls)
+    max_steps: int | None = None  # per-episode cap; default: the env's episode length
+    seed: int = 1000
+
+    # Outputs
+    output_dir: Path | None = None
+    dataset: DatasetOutputConfig = field(default_factory=DatasetOutputConfig)
+    resume: bool = False
+    progress: bool = True
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        policy_path = parser.get_path_arg("policy")
+        if policy_path:
+            cli_overrides = parser.get_cli_overrides("policy") or []
+            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=cli_overrides)
+            self.policy.pretrained_path = Path(policy_path)
+        if self.output_dir is None:
+            self.output_dir = Path("outputs/steer") / dt.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+        self.output_dir = Path(self.output_dir)
+        if self.dataset.repo_id is None:
+            self.dataset.repo_id = f"local/{self.output_dir.name}"
+        self.validate()
+
+    def validate(self) -> None:
+        if self.policy is None or self.policy.pretrained_path is None:
+            raise ValueError("give the starting policy with --policy.path=<checkpoint dir> (prefpi or a plain "
+                             "LeRobot diffusion/pi0/pi05/smolvla checkpoint).")
+        targets = [n for n in ("env", "gym", "robot") if getattr(self, n) is not None]
+        if len(targets) != 1:
+            raise ValueError(
+                f"give exactly one rollout target (--env.type=..., --gym.id=... or --robot.type=...), got {targets or 'none'}."
+            )
+        if self.method not in METHODS:
+            raise ValueError(f"`method` must be one of {METHODS}, got {self.method!r}.")
+        if not (0.0 < self.top_fraction <= 1.0):
+            raise ValueError(f"`top_fraction` must be in (0, 1], got {self.top_fraction}.")
+        for name in ("iterations", "rollouts", "buffer_size", "n_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+        if self.uncond_ratio < 0:
+            raise ValueError(f"`uncond_ratio` must be >= 0, got {self.uncond_ratio}.")
+        if self.guidance_scale < 0:
+            raise ValueError(f"`guidance_scale` must be >= 0, got {self.guidance_scale}.")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"`max_steps` must be >= 1, got {self.max_steps}.")
+        if self.dataset.push_to_hub and self.dataset.repo_id.startswith("local/"):
+            raise ValueError("`dataset.push_to_hub=true` needs `--dataset.repo_id=<user>/<name>`.")
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]

@@ -1,0 +1,119 @@
+"""An iteration's rollouts -> a LeRobot v3 dataset with per-episode PrefPI columns -> the Hub.
+
+Per-episode columns (in ``meta/episodes/*.parquet``; they survive LeRobot loading and
+``episode_filter``): ``prefpi/iteration``, ``prefpi/score``, ``prefpi/rank`` (0 = most
+preferred), ``prefpi/preferred`` (selected into D+), ``prefpi/success``, and every episode metric
+as ``prefpi/<metric>`` (``prefpi/max_height_grasped`` ...).
+
+Hub layout: one repo for the whole run, **one branch per iteration** (``iter_000``,
+``iter_001``...). Read an iteration back with
+``LeRobotDataset(repo_id, revision="iter_001")``.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lerobot_prefpi.steering.io import atomic_replace_dir
+from lerobot_prefpi.steering.rollout import EpisodeRecord
+
+logger = logging.getLogger(__name__)
+
+COLUMN_PREFIX = "prefpi/"
+
+
+def branch_name(iteration: int) -> str:
+    return f"iter_{iteration:03d}"
+
+
+def dataset_features(record: EpisodeRecord, use_videos: bool = True) -> dict[str, dict]:
+    """LeRobot feature spec from one recorded episode's frames."""
+    feats: dict[str, dict] = {}
+    for key, arr in record.frames.items():
+        if key.startswith("observation.image"):
+            h, w, c = arr.shape[1:]
+            feats[key] = {"dtype": "video" if use_videos else "image", "shape": (h, w, c),
+                          "names": ["height", "width", "channels"]}
+        else:
+            feats[key] = {"dtype": "float32", "shape": tuple(arr.shape[1:]), "names": None}
+    return feats
+
+
+def write_episode_columns(root: Path, rows: dict[int, dict[str, Any]]) -> None:
+    """Add ``prefpi/<name>`` columns, one value per episode, to ``meta/episodes/*.parquet``."""
+    import pandas as pd
+
+    names = sorted({k for row in rows.values() for k in row})
+    for path in sorted((Path(root) / "meta" / "episodes").rglob("*.parquet")):
+        df = pd.read_parquet(path)
+        for name in names:
+            df[COLUMN_PREFIX + name] = [rows[int(i)].get(name) for i in df["episode_index"]]
+        df.to_parquet(path, index=False)
+
+
+def episode_rows(records: Sequence[EpisodeRecord], iteration: int, ranking, preferred: Sequence[int],
+                 success: dict[int, bool]) -> dict[int, dict[str, Any]]:
+    ranks = ranking.rank_of()
+    chosen = set(preferred)
+    rows = {}
+    for rec in records:
+        row: dict[str, Any] = {
+            "iteration": iteration,
+            "score": float(ranking.scores.get(rec.episode, np.nan)),
+            "rank": int(ranks[rec.episode]),
+            "preferred": rec.episode in chosen,
+            "success": bool(success[rec.episode]),
+            "seed": rec.seed,
+        }
+        row.update({k: float(v) for k, v in rec.metrics.items() if k not in row})
+        rows[rec.episode] = row
+    return rows
+
+
+def write_iteration_dataset(
+    records: Sequence[EpisodeRecord],
+    root: Path,
+    *,
+    repo_id: str,
+    task: str,
+    fps: int,
+    rows: dict[int, dict[str, Any]],
+    robot_type: str | None = None,
+    use_videos: bool = True,
+):
+    """Write ``records`` (episode i -> dataset episode i) as a LeRobot dataset at ``root``.
+
+    Written to a sibling temp dir and moved into place, so ``root`` is complete or absent.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    tmp = root.with_name(f".{root.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    feats = dataset_features(records[0], use_videos)
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=feats, root=tmp, robot_type=robot_type,
+                               use_videos=use_videos)
+    for rec in sorted(records, key=lambda r: r.episode):
+        for t in range(rec.length):
+            ds.add_frame({**{k: rec.frames[k][t] for k in feats}, "task": task})
+        ds.save_episode()
+    ds.finalize()
+    write_episode_columns(tmp, rows)
+    atomic_replace_dir(tmp, root)
+    return LeRobotDataset(repo_id, root=root)
+
+
+def push_iteration(root: Path, repo_id: str, iteration: int, private: bool | None = None) -> str:
+    """Push an iteration's dataset to ``repo_id`` on branch ``iter_KKK``; returns the branch."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    branch = branch_name(iteration)
+    LeRobotDataset(repo_id, root=root).push_to_hub(branch=branch, private=private,
+                                                   tags=["lerobot-prefpi", "prefpi-rollouts"])
+    return branch

@@ -1,0 +1,119 @@
+"""Per-iteration metrics, the end-of-run summary table, and plots (PNG)."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lerobot_prefpi.steering.io import atomic_write_json, read_json
+
+logger = logging.getLogger(__name__)
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return {"mean": math.nan, "std": math.nan, "max": math.nan, "min": math.nan}
+    return {"mean": float(a.mean()), "std": float(a.std()), "max": float(a.max()), "min": float(a.min())}
+
+
+def iteration_metrics(k, records, success, ranking, preferred, buffers, train) -> dict[str, Any]:
+    """``metrics.json``: metric mean/std/max over rollouts, success rate, buffers, training loss."""
+    names = sorted({m for r in records for m in r.metrics})
+    return {
+        "iteration": k,
+        "rollouts": len(records),
+        "success_rate": float(np.mean([success[r.episode] for r in records])) if records else math.nan,
+        "metrics": {m: _stats([r.metrics[m] for r in records if m in r.metrics]) for m in names},
+        "metrics_successful": {m: _stats([r.metrics[m] for r in records if m in r.metrics and success[r.episode]])
+                               for m in names},
+        "preferred": list(preferred),
+        "buffers": {"accumulated": len(buffers.accumulated), "preferred": len(buffers.preferred)},
+        "train": None if train is None else {"steps": train.steps, "final_loss": train.final_loss,
+                                             "cond_fraction": train.cond_fraction},
+        "ranking_source": ranking.source,
+    }
+
+
+def log_iteration(m: dict[str, Any]) -> None:
+    loss = m["train"]["final_loss"] if m.get("train") else math.nan
+    logger.info("iteration %d: success %.0f%%, D_acc %d, D+ %d, loss %.4f", m["iteration"],
+                100 * m["success_rate"], m["buffers"]["accumulated"], m["buffers"]["preferred"], loss)
+
+
+def summary_table(history: list[dict[str, Any]], metric: str | None) -> str:
+    metric = metric or "success"
+    lines = [f"{'iter':>4} {'success':>8} {metric + ' mean':>24} {'std':>8} {'max':>8} {'D_acc':>6} {'D+':>4} {'loss':>8}"]
+    for m in history:
+        s = m["metrics"].get(metric, _stats([]))
+        loss = m["train"]["final_loss"] if m.get("train") else math.nan
+        lines.append(f"{m['iteration']:>4} {100 * m['success_rate']:>7.0f}% {s['mean']:>24.4f} {s['std']:>8.4f} "
+                     f"{s['max']:>8.4f} {m['buffers']['accumulated']:>6} {m['buffers']['preferred']:>4} {loss:>8.4f}")
+    return "\n".join(lines)
+
+
+def summarize(out: Path, history: list[dict[str, Any]], metric: str | None = None) -> None:
+    """Print the table; write ``summary.json``, ``learning_curve.png`` and ``trajectories.png``."""
+    out = Path(out)
+    table = summary_table(history, metric)
+    print("\n" + table + "\n", flush=True)
+    atomic_write_json(out / "summary.json", {"metric": metric, "history": history})
+    try:
+        plot_learning_curve(history, metric or "success", out / "learning_curve.png")
+        plot_trajectories(out, len(history), out / "trajectories.png")
+    except ImportError:  # pragma: no cover - matplotlib is a dependency; keep the run alive anyway
+        logger.warning("matplotlib missing: no plots written")
+    logger.info("summary written to %s", out)
+
+
+def plot_learning_curve(history, metric: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ks = [m["iteration"] for m in history]
+    mean = np.array([m["metrics"].get(metric, _stats([]))["mean"] for m in history])
+    std = np.array([m["metrics"].get(metric, _stats([]))["std"] for m in history])
+    succ = [100 * m["success_rate"] for m in history]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
+    a.errorbar(ks, mean, yerr=std, marker="o", capsize=3)
+    a.set(xlabel="iteration (rollouts of pi_k)", ylabel=metric, title=f"{metric} per iteration")
+    b.plot(ks, succ, marker="o", color="tab:green")
+    b.set(xlabel="iteration", ylabel="success rate [%]", ylim=(0, 105), title="success rate")
+    for ax in (a, b):
+        ax.set_xticks(ks)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_trajectories(out: Path, n_iterations: int, path: Path) -> None:
+    """Cube paths (side view: distance travelled vs height) of the first and last iteration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = sorted({0, n_iterations - 1})
+    fig, axes = plt.subplots(1, len(shown), figsize=(5 * len(shown), 3.5), squeeze=False)
+    for ax, k in zip(axes[0], shown, strict=True):
+        rdir = out / f"iter_{k:03d}" / "rollouts"
+        for p in sorted(rdir.glob("ep_*.json")):
+            meta = read_json(p)
+            pos = np.asarray(meta["trajectory"].get("cube_pos", []), dtype=float)
+            if pos.ndim != 2 or len(pos) < 2:
+                continue
+            dist = np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)
+            ax.plot(dist, pos[:, 2], color="tab:blue" if meta["success"] else "tab:red", alpha=0.5, lw=1)
+        ax.set(title=f"iteration {k}: cube paths (blue = success)", xlabel="horizontal distance from start [m]",
+               ylabel="cube z [m]")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,211 @@
+"""Roll out N episodes of a policy on rollout targets, recording frames and per-episode metrics.
+
+Episodes run ``len(targets)`` at a time in lockstep (one batched policy call per control step).
+Each finished episode is written atomically to ``rollouts/ep_XXXX.npz`` + ``.json`` as soon as
+its batch ends, so a killed run resumes without losing or duplicating episodes: episodes
+already on disk are skipped, and episode ``i`` always uses seed ``seed + i``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from lerobot.envs.utils import preprocess_observation
+
+from lerobot_prefpi.steering.io import atomic_write_json, atomic_write_npz
+
+logger = logging.getLogger(__name__)
+
+TRAJECTORY_INFO_KEYS = ("cube_pos", "ee_pos", "cube_height", "grasped", "time")
+
+
+@dataclass
+class EpisodeRecord:
+    """One finished rollout.
+
+    frames: LeRobot feature name -> (T, ...) array: ``observation.state`` (T, S) float32,
+        ``observation.environment_state`` (T, E), ``observation.images.<cam>`` (T, H, W, 3)
+        uint8, ``action`` (T, A) float32. Frame t holds the observation at t and the action
+        taken from it.
+    """
+
+    episode: int
+    seed: int
+    frames: dict[str, np.ndarray]
+    success: bool | None  # None: the target has no detector (a person marks it)
+    metrics: dict[str, float]
+    trajectory: dict[str, list]  # per-step info quantities for plots (cube_pos, ee_pos, ...)
+    failure_reason: str = ""
+
+    @property
+    def length(self) -> int:
+        return int(next(iter(self.frames.values())).shape[0])
+
+
+def flatten_observation(obs: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Raw gym-convention obs of one env -> LeRobot feature names (images stay HWC uint8)."""
+    out: dict[str, np.ndarray] = {}
+    pixels = obs.get("pixels")
+    if isinstance(pixels, dict):
+        for cam, img in pixels.items():
+            out[f"observation.images.{cam}"] = np.asarray(img)
+    elif pixels is not None:
+        out["observation.image"] = np.asarray(pixels)
+    if "agent_pos" in obs:
+        out["observation.state"] = np.asarray(obs["agent_pos"], dtype=np.float32)
+    if "environment_state" in obs:
+        out["observation.environment_state"] = np.asarray(obs["environment_state"], dtype=np.float32)
+    return out
+
+
+def stack_observations(observations: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Stack B raw gym observations (nested ``pixels`` dict kept) along a new batch axis."""
+    first = observations[0]
+    out: dict[str, Any] = {}
+    for key, value in first.items():
+        if isinstance(value, dict):
+            out[key] = {k: np.stack([o[key][k] for o in observations]) for k in value}
+        else:
+            out[key] = np.stack([np.asarray(o[key]) for o in observations])
+    return out
+
+
+class PolicyRunner:
+    """Batched raw observations -> actions through LeRobot's processors and a policy.
+
+    Args:
+        policy: a LeRobot policy (``select_action`` with internal action queues).
+        preprocessor / postprocessor: the policy's LeRobot processor pipelines.
+        task: the language prompt given to the policy (the *original* task; guidance builds
+            the conditioned prompt itself).
+    """
+
+    def __init__(self, policy, preprocessor, postprocessor, task: str):
+        self.policy, self.pre, self.post, self.task = policy, preprocessor, postprocessor, task
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    @torch.no_grad()
+    def __call__(self, raw_batch: dict[str, Any]) -> np.ndarray:
+        obs = preprocess_observation(raw_batch)
+        batch_size = next(iter(obs.values())).shape[0]
+        obs["task"] = [self.task] * batch_size
+        action = self.post(self.policy.select_action(self.pre(obs)))
+        return action.detach().to("cpu").numpy().astype(np.float32)  # (B, A)
+
+
+def _episode_paths(rollout_dir: Path, episode: int) -> tuple[Path, Path]:
+    return rollout_dir / f"ep_{episode:04d}.npz", rollout_dir / f"ep_{episode:04d}.json"
+
+
+def load_episode(rollout_dir: Path, episode: int) -> EpisodeRecord:
+    npz_path, json_path = _episode_paths(rollout_dir, episode)
+    meta = json.loads(json_path.read_text())
+    with np.load(npz_path) as data:
+        frames = {k: data[k] for k in data.files}
+    return EpisodeRecord(episode=episode, seed=meta["seed"], frames=frames, success=meta["success"],
+                         metrics=meta["metrics"], trajectory=meta["trajectory"],
+                         failure_reason=meta.get("failure_reason", ""))
+
+
+def finished_episodes(rollout_dir: Path) -> list[int]:
+    """Episodes completely on disk (the .json is written last, after the .npz)."""
+    if not rollout_dir.is_dir():
+        return []
+    done = []
+    for p in sorted(rollout_dir.glob("ep_*.json")):
+        ep = int(p.stem.split("_")[1])
+        if _episode_paths(rollout_dir, ep)[0].is_file():
+            done.append(ep)
+    return done
+
+
+def _save_episode(rollout_dir: Path, rec: EpisodeRecord) -> None:
+    npz_path, json_path = _episode_paths(rollout_dir, rec.episode)
+    atomic_write_npz(npz_path, rec.frames)
+    atomic_write_json(json_path, {
+        "episode": rec.episode, "seed": rec.seed, "success": rec.success, "metrics": rec.metrics,
+        "trajectory": rec.trajectory, "length": rec.length, "failure_reason": rec.failure_reason,
+    })
+
+
+def _trajectory(infos: Sequence[dict[str, Any]]) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for key in TRAJECTORY_INFO_KEYS:
+        if all(key in i for i in infos):
+            out[key] = [np.asarray(i[key]).tolist() for i in infos]
+    return out
+
+
+def rollout_episodes(
+    targets: Sequence[Any],
+    act: Callable[[dict[str, Any]], np.ndarray],
+    n_episodes: int,
+    rollout_dir: Path,
+    *,
+    seed: int,
+    max_steps: int,
+    reset_act: Callable[[], None] | None = None,
+    progress: bool = True,
+    desc: str = "rollouts",
+) -> list[EpisodeRecord]:
+    """Roll out episodes ``0..n_episodes-1`` (skipping those already on disk); returns all of them.
+
+    Args:
+        targets: B rollout targets (``reset(seed) -> (obs, info)``, ``step(a) -> (obs, r, term, trunc, info)``,
+            ``episode_metrics(infos)``, ``episode_success(infos)``).
+        act: batched raw observation -> actions (B, A) (e.g. a :class:`PolicyRunner`).
+        reset_act: called before each batch (clears the policy's action queues).
+        max_steps: cap on control steps per episode (the target may end earlier).
+    """
+    rollout_dir.mkdir(parents=True, exist_ok=True)
+    todo = [e for e in range(n_episodes) if e not in set(finished_episodes(rollout_dir))]
+    bar = tqdm(total=n_episodes, initial=n_episodes - len(todo), desc=desc, disable=not progress, unit="ep")
+    b = len(targets)
+    for start in range(0, len(todo), b):
+        chunk = todo[start : start + b]
+        active_targets = targets[: len(chunk)]
+        if reset_act is not None:
+            reset_act()
+        obs, infos = [], []
+        for target, ep in zip(active_targets, chunk, strict=True):
+            o, info = target.reset(seed=seed + ep)
+            obs.append(o)
+            infos.append([info])
+        frames: list[list[dict[str, np.ndarray]]] = [[] for _ in chunk]
+        done = [False] * len(chunk)
+        failure = [""] * len(chunk)
+        for _ in range(max_steps):
+            actions = act(stack_observations(obs))
+            for j, target in enumerate(active_targets):
+                if done[j]:
+                    continue
+                frames[j].append({**flatten_observation(obs[j]), "action": actions[j]})
+                o, _, terminated, truncated, info = target.step(actions[j])
+                obs[j] = o
+                infos[j].append(info)
+                failure[j] = str(info.get("failure_reason", "") or failure[j])
+                done[j] = bool(terminated or truncated)
+            if all(done):
+                break
+        for j, (target, ep) in enumerate(zip(active_targets, chunk, strict=True)):
+            stacked = {k: np.stack([f[k] for f in frames[j]]) for k in frames[j][0]}
+            rec = EpisodeRecord(
+                episode=ep, seed=seed + ep, frames=stacked, success=target.episode_success(infos[j]),
+                metrics=target.episode_metrics(infos[j]), trajectory=_trajectory(infos[j]),
+                failure_reason=failure[j],
+            )
+            _save_episode(rollout_dir, rec)
+            bar.update(1)
+    bar.close()
+    return [load_episode(rollout_dir, e) for e in range(n_episodes)]

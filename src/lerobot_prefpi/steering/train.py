@@ -1,0 +1,141 @@
+"""Warm-started PrefPI fine-tune on the two branches, with LeRobot's optimizer/scheduler configs
+and ``accelerate`` (``accelerate launch lerobot-prefpi-steer ...`` runs it data-parallel).
+
+Each training sample is a :class:`~lerobot_prefpi.steering.buffers.Draw`: an episode of D_acc
+(unconditional, original prompt) or of D+ (``[cfg]`` prompt), drawn 0.4 : 1 at the episode
+level, and a frame uniform within it; the item is LeRobot's own dataset item for that frame
+(observation history, action chunk, padding masks) with its ``task`` set to the branch's prompt.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from tqdm import tqdm
+
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
+
+from lerobot_prefpi.policy.condition import add_condition, strip_condition
+from lerobot_prefpi.steering.buffers import BranchMixSampler, Draw, EpisodeRef
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainSettings:
+    """Fine-tune settings per iteration (defaults: the paper's)."""
+
+    steps: int = 3000
+    batch_size: int = 12
+    lr: float = 5e-5
+    betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
+    weight_decay: float = 1e-10
+    warmup_steps: int = 20
+    grad_clip_norm: float = 1.0
+    num_workers: int = 0
+    seed: int = 0
+    log_freq: int = 50
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`train.{name}` must be >= 1, got {getattr(self, name)}.")
+        if self.lr <= 0:
+            raise ValueError(f"`train.lr` must be > 0, got {self.lr}.")
+        if self.warmup_steps < 0 or self.num_workers < 0:
+            raise ValueError("`train.warmup_steps` and `train.num_workers` must be >= 0.")
+
+
+class BranchedEpisodes(torch.utils.data.Dataset):
+    """Maps a :class:`Draw` to a LeRobot dataset item with the branch's prompt as ``task``.
+
+    Args:
+        datasets: iteration -> that iteration's ``LeRobotDataset`` (loaded with the policy's
+            ``delta_timestamps``).
+        token: the condition token (``"[cfg]"``).
+    """
+
+    def __init__(self, datasets: dict[int, object], token: str):
+        self.datasets, self.token = datasets, token
+        self._starts = {
+            it: [int(v) for v in ds.meta.episodes["dataset_from_index"]] for it, ds in datasets.items()
+        }
+
+    def episode_length(self, ref: EpisodeRef) -> int:
+        eps = self.datasets[ref.iteration].meta.episodes
+        return int(eps["length"][ref.episode])
+
+    def __getitem__(self, draw: Draw) -> dict:
+        ds = self.datasets[draw.episode.iteration]
+        item = ds[self._starts[draw.episode.iteration][draw.episode.episode] + draw.frame]
+        task = strip_condition(item["task"], self.token)
+        item["task"] = add_condition(task, self.token) if draw.conditioned else task
+        return item
+
+    def __len__(self) -> int:
+        return sum(len(ds) for ds in self.datasets.values())
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    losses: list[float] = field(default_factory=list)
+    cond_fraction: float = math.nan
+
+    @property
+    def final_loss(self) -> float:
+        tail = self.losses[-max(1, len(self.losses) // 10):]
+        return float(sum(tail) / len(tail)) if tail else math.nan
+
+
+def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[EpisodeRef],
+             cond: Sequence[EpisodeRef], settings: TrainSettings, *, uncond_ratio: float,
+             progress: bool = True, desc: str = "train") -> TrainResult:
+    """Fine-tune ``policy`` in place on the two branches; returns the loss curve."""
+    from accelerate import Accelerator
+
+    device = str(policy.config.device or "cpu")
+    accelerator = Accelerator(cpu=device == "cpu", step_scheduler_with_optimizer=False)
+    lengths = {ref: episodes.episode_length(ref) for ref in {*uncond, *cond}}
+    sampler = BranchMixSampler(uncond, cond, lengths, ratio=uncond_ratio,
+                               seed=settings.seed + accelerator.process_index)
+    loader = torch.utils.data.DataLoader(
+        episodes, batch_size=settings.batch_size, sampler=sampler, num_workers=settings.num_workers,
+        pin_memory=device.startswith("cuda"), persistent_workers=False,
+    )
+    optimizer = AdamWConfig(lr=settings.lr, betas=settings.betas, eps=settings.eps,
+                            weight_decay=settings.weight_decay,
+                            grad_clip_norm=settings.grad_clip_norm).build(policy.get_optim_params())
+    scheduler = ConstantWithWarmupSchedulerConfig(num_warmup_steps=settings.warmup_steps).build(
+        optimizer, num_training_steps=settings.steps)
+    model, optimizer, scheduler = accelerator.prepare(policy, optimizer, scheduler)
+    torch.manual_seed(settings.seed)
+    model.train()
+    result = TrainResult(steps=settings.steps)
+    cond_seen = 0.0
+    batches = iter(loader)
+    bar = tqdm(range(settings.steps), desc=desc, disable=not (progress and accelerator.is_main_process))
+    for step in bar:
+        batch = preprocessor(next(batches))
+        with accelerator.autocast():
+            loss, info = model(batch)
+        accelerator.backward(loss)
+        if settings.grad_clip_norm > 0:
+            accelerator.clip_grad_norm_(model.parameters(), settings.grad_clip_norm)
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad()
+        result.losses.append(float(loss.item()))
+        cond_seen += info.get("cond_fraction", 0.0)
+        if step % settings.log_freq == 0 or step == settings.steps - 1:
+            bar.set_postfix(loss=f"{result.final_loss:.4f}", lr=f"{scheduler.get_last_lr()[0]:.1e}")
+    result.cond_fraction = cond_seen / settings.steps
+    accelerator.unwrap_model(model).eval()
+    accelerator.wait_for_everyone()
+    return result
