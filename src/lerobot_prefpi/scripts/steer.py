@@ -1,0 +1,59 @@
+"""`lerobot-prefpi-steer`: steer a pretrained policy with rankings of its own rollouts (PrefPI).
+
+Examples:
+
+    # WidowX sim, scripted preference for higher transport, 3 iterations of 40 rollouts
+    lerobot-prefpi-steer --policy.path=outputs/base/checkpoints/last/pretrained_model \
+        --env.type=prefpi_widowx --env.obs_type=state \
+        --preference.type=height --iterations=3 --rollouts=40 --output_dir=outputs/steer_height
+
+    # faster completion preferred, fewer training steps, guidance w = 3
+    lerobot-prefpi-steer --policy.path=... --env.type=prefpi_widowx --env.obs_type=state \
+        --preference.type=time --train.steps=1000 --guidance_scale=3 --output_dir=outputs/steer_time
+
+    # rankings produced elsewhere (one JSON per iteration), datasets pushed to the Hub
+    lerobot-prefpi-steer --policy.path=... --env.type=prefpi_widowx \
+        --preference.type=file --preference.path='rankings/iter_{iteration:03d}.json' --preference.wait_s=3600 \
+        --dataset.repo_id=me/widowx_prefpi --dataset.push_to_hub=true --output_dir=outputs/steer_file
+
+    # any gymnasium env, e.g. Gymnasium-Robotics Fetch (goal-dict observations)
+    lerobot-prefpi-steer --policy.path=... --gym.id=FetchPickAndPlace-v4 --gym.package=gymnasium_robotics \
+        --gym.obs_map='{"observation": "agent_pos", "desired_goal": "environment_state"}' \
+        --preference.type=metric --preference.metric=return --output_dir=outputs/steer_fetch
+
+    # continue a killed run where it stopped (never re-asks for a ranking)
+    lerobot-prefpi-steer ... --output_dir=outputs/steer_height --resume=true
+"""
+
+from __future__ import annotations
+
+import logging
+
+from lerobot.configs import parser
+from lerobot.utils.import_utils import register_third_party_plugins
+
+import lerobot_prefpi  # noqa: F401  (registers prefpi, prefpi_widowx)
+from lerobot_prefpi.steering.config import SteerConfig
+
+
+@parser.wrap()
+def steer(cfg: SteerConfig):
+    from lerobot_prefpi.steering.loop import SteeringRun
+    from lerobot_prefpi.steering.targets import make_targets
+
+    targets = make_targets(cfg)
+    try:
+        return SteeringRun(cfg, targets, cfg.preference.build()).run()
+    finally:
+        for t in targets:
+            t.close()
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    register_third_party_plugins()
+    steer()
+
+
+if __name__ == "__main__":
+    main()
