@@ -12,7 +12,8 @@ from lerobot_prefpi.envs.widowx import constants as C
 @RobotConfig.register_subclass("prefpi_widowx_sim")
 @dataclass
 class WidowXSimRobotConfig(RobotConfig):
-    cameras: list[str] = field(default_factory=lambda: list(C.CAMERAS))  # [] = joints only
+    # rendered sim cameras ("cameras" would clash with RobotConfig's dict of real camera configs)
+    camera_names: list[str] = field(default_factory=lambda: list(C.CAMERAS))  # [] = joints only
     image_height: int = 96  # [px]
     image_width: int = 96
     max_steps: int = 150  # control steps per episode (RobotTarget truncates there)
@@ -20,9 +21,9 @@ class WidowXSimRobotConfig(RobotConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        unknown = [c for c in self.cameras if c not in C.CAMERAS]
+        unknown = [c for c in self.camera_names if c not in C.CAMERAS]
         if unknown:
-            raise ValueError(f"cameras must be a subset of {list(C.CAMERAS)}, got {self.cameras}")
+            raise ValueError(f"camera_names must be a subset of {list(C.CAMERAS)}, got {self.camera_names}")
         for name in ("image_height", "image_width", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -112,7 +112,12 @@ class WidowX250(Robot):
     def connect(self, calibrate: bool = True) -> None:
         if self.is_connected:
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
-        self.bus.connect()  # pings all 9 servos and checks their model numbers
+        try:
+            self.bus.connect()  # pings all 9 servos and checks their model numbers
+        except Exception:
+            if self.bus.port_handler.is_open:  # a failed handshake leaves the port open
+                self.bus.port_handler.closePort()
+            raise
         if self.bus.get_baudrate() != self.config.baudrate:
             self.bus.set_baudrate(self.config.baudrate)
         if not self.is_calibrated and calibrate:

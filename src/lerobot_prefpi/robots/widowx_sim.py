@@ -38,7 +38,7 @@ class WidowXSimRobot(Robot):
     @cached_property
     def observation_features(self) -> dict[str, type | tuple]:
         feats: dict[str, type | tuple] = {f"{j}.pos": float for j in C.JOINT_NAMES}
-        feats.update({cam: (self.config.image_height, self.config.image_width, 3) for cam in self.config.cameras})
+        feats.update({cam: (self.config.image_height, self.config.image_width, 3) for cam in self.config.camera_names})
         return feats
 
     @cached_property
@@ -55,7 +55,7 @@ class WidowXSimRobot(Robot):
         from lerobot_prefpi.envs.widowx.env import WidowXCubePickPlaceEnv
 
         self.env = WidowXCubePickPlaceEnv(
-            obs_type="pixels_agent_pos" if self.config.cameras else "state",
+            obs_type="pixels_agent_pos" if self.config.camera_names else "state",
             observation_height=self.config.image_height, observation_width=self.config.image_width,
             render_mode=None, terminate_on_success=False,
         )
@@ -82,7 +82,7 @@ class WidowXSimRobot(Robot):
             raise DeviceNotConnectedError(f"{self} is not connected. Run `.connect()` first.")
         q = self._obs["agent_pos"]
         obs: dict[str, Any] = {f"{j}.pos": float(q[i]) for i, j in enumerate(C.JOINT_NAMES)}
-        for cam in self.config.cameras:
+        for cam in self.config.camera_names:
             obs[cam] = self._obs["pixels"][cam]
         return obs
 
