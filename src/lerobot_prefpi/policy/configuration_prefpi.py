@@ -32,7 +32,9 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.optim import AdamWConfig, LRSchedulerConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
+from lerobot_prefpi.policy import condition_prompt as _condition_prompt  # noqa: F401  (registers its processor step)
 from lerobot_prefpi.policy.guidance import GuidanceConfig
+from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
 
 logger = logging.getLogger(__name__)
 
@@ -106,6 +108,11 @@ class PrefPIConfig(PreTrainedConfig):
         condition_embed_dim: size of the learned {uncond, cond} embedding appended to the
             diffusion backbone's global conditioning (unused by flow backbones).
         guidance: classifier-free guidance at inference (scale w, default 5).
+        tokenizer_name: flow backbones: tokenizer (Hub id or local dir) replacing the backbone's
+            (pi0/pi0.5: LeRobot's hard-coded ``google/paligemma-3b-pt-224``; SmolVLA:
+            ``backbone.vlm_model_name``). Set it to a local copy to run offline.
+        vlm_size: pi0/pi0.5 only: build LeRobot's PaliGemma + expert with these sizes instead of
+            gemma_2b / gemma_300m / SigLIP-so400m (debug and CPU tests; see ``vlm_size.py``).
     """
 
     # Backbone
@@ -119,6 +126,10 @@ class PrefPIConfig(PreTrainedConfig):
 
     # Inference
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+
+    # Flow backbones (pi0 / pi05 / smolvla)
+    tokenizer_name: str | None = None
+    vlm_size: VLMSizeConfig | None = None
 
     # Training presets (the paper's fine-tuning settings; used by lerobot-train's --use_policy_training_preset)
     optimizer_lr: float = 5e-5
@@ -153,6 +164,16 @@ class PrefPIConfig(PreTrainedConfig):
             # The checkpoint's features, unless LeRobot (dataset/env) or the user set them.
             self.input_features = self.input_features or dict(self.backbone.input_features or {})
             self.output_features = self.output_features or dict(self.backbone.output_features or {})
+        if (self.tokenizer_name is not None or self.vlm_size is not None) and not self.is_flow:
+            raise ValueError(
+                f"`policy.tokenizer_name` / `policy.vlm_size` apply to the flow backbones (pi0, pi05, smolvla); "
+                f"the backbone is {self.backbone_type!r}."
+            )
+        if self.vlm_size is not None and self.backbone_type == "smolvla":
+            raise ValueError(
+                "`policy.vlm_size` applies to pi0/pi05; for a small SmolVLA point `policy.backbone.vlm_model_name` "
+                "at a local SmolVLM config directory (see lerobot_prefpi.policy.backbones.tiny_vla)."
+            )
         self.sync_backbone()
 
     # ---- the backbone follows this config -------------------------------------------------

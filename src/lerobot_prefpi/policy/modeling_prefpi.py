@@ -126,6 +126,9 @@ class PrefPIPolicy(PreTrainedPolicy):
         else must match exactly; the condition embedding is the only new tensor.
         """
         state = load_file(_resolve_weights_file(path), device="cpu")
+        adapt = getattr(self.backbone, "adapt_plain_state_dict", None)
+        if adapt is not None:  # flow backbones: the key fixes LeRobot's own from_pretrained applies
+            state = adapt(state)
         own = self.backbone.state_dict()
         unexpected = sorted(set(state) - set(own))
         missing = sorted(k for k in set(own) - set(state) if "condition_embedding" not in k)
