@@ -98,3 +98,27 @@ def run_cli(args: list[str], *, cwd: Path | None = None, timeout: int = 600, env
     if proc.returncode != 0:
         raise AssertionError(f"{cmd} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
     return proc
+
+
+def widowx_base_policy(root: Path, *, n_demo_episodes: int = 2, seed: int = 0) -> Path:
+    """A tiny random-weight LeRobot diffusion checkpoint (with processors) for the WidowX sim,
+    state observations; normalisation stats from a few scripted demos. Returns the checkpoint dir."""
+    import lerobot_prefpi  # noqa: F401
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot_prefpi.envs.widowx.demos import DemosConfig, record_demos
+
+    demos = record_demos(DemosConfig(repo_id="local/widowx_tiny", root=str(root / "demos"), cameras=[],
+                                     num_episodes=n_demo_episodes, seed=seed, max_steps=150))
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("local/widowx_tiny", root=demos.root)
+    inp, out = features_of(ds)
+    cfg = tiny_diffusion_backbone(input_features=inp, output_features=out)
+    policy = DiffusionPolicy(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    ckpt = root / "base"
+    policy.save_pretrained(ckpt)
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    return ckpt

@@ -25,7 +25,6 @@ Examples:
     lerobot-prefpi-steer ... --output_dir=outputs/steer_height --resume=true
 """
 
-from __future__ import annotations
 
 import logging
 

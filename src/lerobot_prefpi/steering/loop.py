@@ -39,6 +39,7 @@ from lerobot_prefpi.steering.preferences import (
     validate_ranking,
 )
 from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
+from lerobot_prefpi.steering.targets import max_episode_steps
 from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, finetune
 
 logger = logging.getLogger(__name__)
@@ -126,7 +127,7 @@ class SteeringRun:
         cfg = self.cfg
         _check_features(policy, self.targets[0])
         runner = PolicyRunner(policy, pre, post, task)
-        max_steps = cfg.max_steps or int(getattr(self.targets[0], "max_episode_steps", 0) or 150)
+        max_steps = cfg.max_steps or max_episode_steps(self.targets[0])
         records = rollout_episodes(self.targets, runner, cfg.rollouts, self.iter_dir(k) / "rollouts",
                                    seed=cfg.seed + 100_000 * k, max_steps=max_steps, reset_act=runner.reset,
                                    progress=cfg.progress, desc=f"iter {k} rollouts")

@@ -1,0 +1,50 @@
+"""Rollout targets for a :class:`SteerConfig`: ``n_envs`` sims, or one robot."""
+
+from __future__ import annotations
+
+from lerobot_prefpi.robots.target import GymTarget, ObsMapping, make_target
+from lerobot_prefpi.steering.config import SteerConfig
+
+
+def obs_mapping_from(obs_map: dict[str, str]) -> ObsMapping | None:
+    """``{"observation": "agent_pos", "desired_goal": "environment_state", "img": "pixels/front"}``."""
+    if not obs_map:
+        return None
+    agent, env_state, pixels = [], [], {}
+    for raw, dst in obs_map.items():
+        if dst == "agent_pos":
+            agent.append(raw)
+        elif dst == "environment_state":
+            env_state.append(raw)
+        else:
+            pixels[dst.split("/", 1)[1] if "/" in dst else raw] = raw
+    return ObsMapping(agent_pos=agent or None, environment_state=env_state or None, pixels=pixels or None)
+
+
+def make_targets(cfg: SteerConfig) -> list:
+    """``cfg.n_envs`` env targets (``--env.type`` / ``--gym.id``), or one robot target."""
+    if cfg.robot is not None:
+        if cfg.n_envs != 1:
+            raise ValueError(f"`n_envs` must be 1 with a robot target (one robot), got {cfg.n_envs}.")
+        return [make_target(robot=cfg.robot)]
+    if cfg.env is not None:
+        return [make_target(cfg.env) for _ in range(cfg.n_envs)]
+    g = cfg.gym
+    if g.package:
+        import importlib
+
+        importlib.import_module(g.package)
+    return [GymTarget(g.id, task=g.task or None, fps=g.fps, obs_mapping=obs_mapping_from(g.obs_map),
+                      gym_kwargs=g.kwargs) for _ in range(cfg.n_envs)]
+
+
+def max_episode_steps(target, default: int = 150) -> int:
+    """The target's own episode cap (gym spec / robot max_steps), else ``default``."""
+    for get in (lambda: target.env.spec.max_episode_steps, lambda: target.max_steps):
+        try:
+            value = get()
+        except AttributeError:
+            continue
+        if value:
+            return int(value)
+    return default

@@ -1,0 +1,201 @@
+"""The steering driver end to end on the WidowX sim (tiny policy, few rollouts, few steps),
+resume after an injected crash in each phase, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from helpers import run_cli, widowx_base_policy
+
+import lerobot_prefpi  # noqa: F401
+from lerobot_prefpi.steering import loop as loop_mod
+from lerobot_prefpi.steering.config import SteerConfig
+from lerobot_prefpi.steering.loop import SteeringRun
+from lerobot_prefpi.steering.preferences import FileSource
+from lerobot_prefpi.steering.targets import make_targets
+
+N, K, STEPS = 4, 2, 2
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    return widowx_base_policy(tmp_path_factory.mktemp("widowx"))
+
+
+def rankings_dir(tmp: Path) -> Path:
+    """Rankings 'made elsewhere': best-first order and a person's success marks (the tiny random
+    policy never succeeds on its own, so the marks give the buffers something to hold)."""
+    d = tmp / "rankings"
+    d.mkdir(exist_ok=True)
+    for k in range(K):
+        (d / f"iter_{k:03d}.json").write_text(json.dumps({
+            "order": [3, 1, 0, 2], "success_overrides": {"3": True, "1": True, "0": True}}))
+    return d
+
+
+class CountingSource(FileSource):
+    def __init__(self, path):
+        super().__init__(path)
+        self.calls = 0
+
+    def rank(self, *a, **kw):
+        self.calls += 1
+        return super().rank(*a, **kw)
+
+
+def make_cfg(base: Path, out: Path, resume=False, **kw) -> SteerConfig:
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.configs import EnvConfig
+
+    policy = PreTrainedConfig.from_pretrained(base)
+    policy.pretrained_path = base
+    env = EnvConfig.get_choice_class("prefpi_widowx")(obs_type="state", episode_length=20)
+    cfg = SteerConfig(policy=policy, env=env, iterations=K, rollouts=N, n_envs=2, output_dir=out, resume=resume,
+                      progress=False, **kw)
+    cfg.train.steps, cfg.train.batch_size = STEPS, 4
+    return cfg
+
+
+def run(cfg, source):
+    targets = make_targets(cfg)
+    try:
+        return SteeringRun(cfg, targets, source).run()
+    finally:
+        for t in targets:
+            t.close()
+
+
+def check_artefacts(out: Path, k_total=K):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    for k in range(k_total):
+        d = out / f"iter_{k:03d}"
+        ds = LeRobotDataset("local/x", root=d / "dataset")
+        assert ds.num_episodes == N
+        eps = ds.meta.episodes
+        assert sorted(eps["prefpi/rank"]) == list(range(N))
+        assert list(eps["prefpi/iteration"]) == [k] * N
+        # top 40% of the 3 successful = ceil(1.2) = 2: episodes 3 and 1 (ranking order)
+        assert [int(e) for e, p in zip(eps["episode_index"], eps["prefpi/preferred"], strict=True) if p] == [1, 3]
+        assert "prefpi/max_height_grasped" in eps.column_names and "prefpi/success" in eps.column_names
+        assert (d / "pretrained_model" / "model.safetensors").is_file()
+        assert (d / "pretrained_model" / "policy_preprocessor.json").is_file()
+        m = json.loads((d / "metrics.json").read_text())
+        assert m["buffers"] == {"accumulated": 3 * (k + 1), "preferred": 2 * (k + 1)}
+        assert m["train"]["steps"] == STEPS
+        cfg = json.loads((d / "pretrained_model" / "config.json").read_text())
+        assert cfg["type"] == "prefpi" and cfg["guidance"]["scale"] == 5.0
+    assert (out / "learning_curve.png").stat().st_size > 1000
+    assert (out / "trajectories.png").stat().st_size > 1000
+    assert json.loads((out / "state.json").read_text())["phase"] == "done"
+
+
+def test_end_to_end_artefacts(base, tmp_path):
+    src = CountingSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+    history = run(make_cfg(base, out), src)
+    assert len(history) == K and src.calls == K
+    check_artefacts(out)
+    # The trained checkpoint is a prefpi policy LeRobot loads.
+    from lerobot_prefpi.steering.checkpoints import load_policy
+
+    policy, pre, post = load_policy(out / "iter_001" / "pretrained_model")
+    assert policy.config.backbone_type == "diffusion"
+    # A second run into the same dir without --resume is refused, nothing touched.
+    with pytest.raises(FileExistsError, match="resume"):
+        run(make_cfg(base, out), src)
+
+
+class Crash(RuntimeError):
+    pass
+
+
+def _crash_once(monkeypatch, module, name, after_calls=0):
+    real = getattr(module, name)
+    state = {"n": 0}
+
+    def wrapper(*a, **kw):
+        state["n"] += 1
+        if state["n"] > after_calls and not state.get("crashed"):
+            state["crashed"] = True
+            raise Crash(f"injected crash in {name}")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(module, name, wrapper)
+
+
+@pytest.mark.parametrize("phase", ["rollout", "rank", "select", "dataset", "train", "push"])
+def test_resume_after_crash_in_each_phase(base, tmp_path, monkeypatch, phase):
+    src = CountingSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+    cfg = make_cfg(base, out)
+    with monkeypatch.context() as m:
+        if phase == "rollout":  # mid-rollouts of iteration 1: after the first batch of 2 episodes
+            import lerobot_prefpi.steering.rollout as ro
+            _crash_once(m, ro, "_save_episode", after_calls=N + 2)
+        elif phase == "rank":  # after the ranking is written, before selection
+            _crash_once(m, SteeringRun, "_select", after_calls=1)
+        elif phase == "select":
+            _crash_once(m, loop_mod, "episode_rows", after_calls=1)
+        elif phase == "dataset":  # while writing iteration 1's dataset
+            import lerobot_prefpi.steering.datasets as dsm
+            _crash_once(m, dsm, "write_episode_columns", after_calls=1)
+        elif phase == "train":
+            _crash_once(m, loop_mod, "finetune", after_calls=1)
+        elif phase == "push":  # a push that dies: dataset push after training of iteration 1
+            _crash_once(m, loop_mod, "report", after_calls=0) if False else _crash_once(
+                m, loop_mod.report, "iteration_metrics", after_calls=1)
+        with pytest.raises(Crash):
+            run(cfg, src)
+    calls_before = src.calls
+    run(make_cfg(base, out, resume=True), src)
+    check_artefacts(out)
+    # Never asked twice for the same iteration's ranking.
+    assert src.calls == K, (phase, calls_before, src.calls)
+    rollouts = sorted(p.name for p in (out / "iter_001" / "rollouts").glob("ep_*.npz"))
+    assert rollouts == [f"ep_{i:04d}.npz" for i in range(N)]
+
+
+def test_bad_ranking_is_rejected_and_nothing_lost(base, tmp_path):
+    d = tmp_path / "rankings"
+    d.mkdir()
+    (d / "iter_000.json").write_text(json.dumps({"order": [0, 1, 1, 2]}))
+    out = tmp_path / "run"
+    src = CountingSource(str(d / "iter_{iteration:03d}.json"))
+    with pytest.raises(ValueError, match=r"duplicates \[1\].*missing ids \[3\]"):
+        run(make_cfg(base, out), src)
+    assert len(list((out / "iter_000" / "rollouts").glob("ep_*.json"))) == N  # rollouts kept
+    (d / "iter_000.json").write_text(json.dumps({"order": [0, 1, 2, 3], "success_overrides": {"0": True}}))
+    (d / "iter_001.json").write_text(json.dumps({"order": [3, 2, 1, 0]}))
+    run(make_cfg(base, out, resume=True), src)
+    m = json.loads((out / "iter_001" / "metrics.json").read_text())
+    assert m["buffers"] == {"accumulated": 1, "preferred": 1}  # zero successes in iter 1: buffers kept
+
+
+def test_bad_configs(base, tmp_path):
+    with pytest.raises(ValueError, match=r"top_fraction.*\(0, 1\].*1.5"):
+        make_cfg(base, tmp_path / "a", top_fraction=1.5)
+    with pytest.raises(ValueError, match="exactly one rollout target"):
+        SteerConfig(policy=make_cfg(base, tmp_path / "b").policy, output_dir=tmp_path / "b")
+    # A policy whose features do not match the target: state-only policy, pixels-only env.
+    from lerobot.envs.configs import EnvConfig
+
+    cfg = make_cfg(base, tmp_path / "c")
+    cfg.env = EnvConfig.get_choice_class("prefpi_widowx")(obs_type="pixels", episode_length=5)
+    with pytest.raises(ValueError, match="observation.state"):
+        run(cfg, FileSource("unused"))
+
+
+def test_cli_smoke(base, tmp_path):
+    """The console script with LeRobot-style flags (a 1-iteration run)."""
+    rk = rankings_dir(tmp_path)
+    out = tmp_path / "cli"
+    proc = run_cli(["lerobot-prefpi-steer", f"--policy.path={base}", "--env.type=prefpi_widowx",
+                    "--env.obs_type=state", "--env.episode_length=10", "--preference.type=file",
+                    f"--preference.path={rk}/iter_{{iteration:03d}}.json", "--iterations=1", "--rollouts=4",
+                    "--n_envs=2", "--train.steps=2", "--train.batch_size=4", f"--output_dir={out}",
+                    "--progress=false"])
+    assert "success" in proc.stdout and (out / "iter_000" / "metrics.json").is_file()
