@@ -42,12 +42,11 @@ from gymnasium import spaces
 
 from lerobot_prefpi.envs.widowx import constants as C
 from lerobot_prefpi.envs.widowx.metrics import episode_metrics
-from lerobot_prefpi.envs.widowx.rendering import CameraRenderer  # sets MUJOCO_GL before mujoco
+import mujoco
+
 from lerobot_prefpi.envs.widowx import scene as S
-
-import mujoco  # noqa: E402  (after rendering: MUJOCO_GL must be set first)
-
-from lerobot_prefpi.envs.widowx.ik import DLSIK, top_down_rotation  # noqa: E402
+from lerobot_prefpi.envs.widowx.ik import DLSIK, top_down_rotation
+from lerobot_prefpi.envs.widowx.rendering import CameraRenderer
 
 CONTROL_MODES = ("joint", "ee_delta")
 # ee_delta target bounds [m]: keep the grasp site over the table and inside the arm's reach.
@@ -249,8 +248,8 @@ class WidowXCubePickPlaceEnv(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         if self._vis_renderer is None:
-            self._vis_renderer = CameraRenderer(self.model, self.vis_height, self.vis_width)
-        return self._vis_renderer.render(self.data, "agentview")
+            self._vis_renderer = CameraRenderer(self.model, self.vis_height, self.vis_width, ("agentview",))
+        return self._vis_renderer.render(self.data)["agentview"]
 
     def close(self):
         for r in (self._renderer, self._vis_renderer):
@@ -355,8 +354,8 @@ class WidowXCubePickPlaceEnv(gym.Env):
         obs: dict[str, Any] = {}
         if "pixels" in self.observation_space.spaces:
             if self._renderer is None:
-                self._renderer = CameraRenderer(self.model, self.obs_height, self.obs_width)
-            obs["pixels"] = {cam: self._renderer.render(self.data, cam) for cam in C.CAMERAS}
+                self._renderer = CameraRenderer(self.model, self.obs_height, self.obs_width, C.CAMERAS)
+            obs["pixels"] = self._renderer.render(self.data)
         if "agent_pos" in self.observation_space.spaces:
             obs["agent_pos"] = self._agent_pos()
         if "environment_state" in self.observation_space.spaces:

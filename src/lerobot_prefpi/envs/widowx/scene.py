@@ -61,14 +61,15 @@ def _look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> list[float]:
 
 
 def build_spec(max_render_size: int = 256) -> mujoco.MjSpec:
-    """The whole scene as a spec (not compiled). ``max_render_size`` [px] sizes the offscreen buffer."""
+    """The whole scene as a spec (not compiled). ``max_render_size`` [px] sizes the offscreen
+    buffer (all cameras are rendered side by side into it, see rendering.py)."""
     spec = load_robot_spec()
     spec.option.timestep = C.PHYSICS_TIMESTEP
 
     # Rendering for CPUs: no shadow map, no multisampling, plain lighting.
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0
-    spec.visual.global_.offwidth = max(640, max_render_size)
+    spec.visual.global_.offwidth = max(640, len(C.CAMERAS) * max_render_size)  # cameras side by side
     spec.visual.global_.offheight = max(480, max_render_size)
     spec.visual.headlight.ambient = [0.4, 0.4, 0.4]
     spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
