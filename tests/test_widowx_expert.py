@@ -20,12 +20,22 @@ def env():
 
 @pytest.mark.parametrize("height", [0.05, 0.10, 0.20])
 def test_expert_succeeds_and_height_tracks_command(env, height):
-    """>= 95% success on 20 seeds; the measured max carry height is within 1.5 cm of the command."""
+    """>= 95% success on 20 seeds; the measured max carry height is within 1 cm of the command."""
     results = [episode_metrics(run_expert(env, seed, ExpertConfig(transport_height=height))) for seed in range(20)]
     success = np.mean([r["success"] for r in results])
     assert success >= 0.95, f"expert succeeded on {success:.0%} of 20 seeds at h = {height} m"
     heights = np.array([r["max_height_grasped"] for r in results if r["success"]])
-    assert np.all(np.abs(heights - height) < 0.015), f"commanded {height} m, measured {heights}"
+    assert np.all(np.abs(heights - height) < 0.01), f"commanded {height} m, measured {heights}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("height", [0.02, 0.15, 0.30])
+def test_expert_full_height_range_with_noise(env, height):
+    cfg = ExpertConfig(transport_height=height, joint_noise=0.005, waypoint_noise=0.002)
+    results = [episode_metrics(run_expert(env, 100 + s, cfg)) for s in range(20)]
+    assert np.mean([r["success"] for r in results]) >= 0.95
+    heights = np.array([r["max_height_grasped"] for r in results if r["success"]])
+    assert np.all(np.abs(heights - height) < 0.015), heights
 
 
 def test_measured_height_is_monotone_in_command(env):

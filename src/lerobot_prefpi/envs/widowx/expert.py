@@ -27,6 +27,10 @@ import numpy as np
 
 from lerobot_prefpi.envs.widowx import constants as C
 
+# [m] the cube settles this much below the grasp site once lifted (soft contacts and friction
+# under the ~2.8 N grip; measured over 100 episodes, 0.002 spread): the carry target compensates.
+GRASP_SAG = 0.004
+
 
 @dataclass
 class ExpertConfig:
@@ -103,7 +107,7 @@ class ScriptedExpert:
 
         grasp = np.array([*cube[:2], half]) + np.r_[rng.normal(0, cfg.waypoint_noise, 2), 0.0]
         above = grasp + [0.0, 0.0, half + cfg.approach_height]
-        carry_z = cfg.transport_height + half
+        carry_z = cfg.transport_height + half + GRASP_SAG
         lift = np.array([*grasp[:2], carry_z])
         place_xy = plate[:2] + rng.normal(0, cfg.waypoint_noise, 2)
         place = np.array([*place_xy, C.PLATE_THICKNESS + cfg.place_clearance + half])
