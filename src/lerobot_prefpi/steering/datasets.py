@@ -114,6 +114,9 @@ def push_iteration(root: Path, repo_id: str, iteration: int, private: bool | Non
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     branch = branch_name(iteration)
-    LeRobotDataset(repo_id, root=root).push_to_hub(branch=branch, private=private,
-                                                   tags=["lerobot-prefpi", "prefpi-rollouts"])
+    ds = LeRobotDataset(repo_id, root=root)
+    # A loaded dataset pins revision "v3.0" (the codebase tag), which a fresh repo lacks; push_to_hub
+    # would branch from it. Branch from the repo's current head instead (the previous push).
+    ds.revision = None
+    ds.push_to_hub(branch=branch, private=private, tags=["lerobot-prefpi", "prefpi-rollouts"])
     return branch
