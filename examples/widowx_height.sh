@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# The bundled default main job, end to end on a CPU (no Hub; datasets stay local):
+#   1. scripted-expert demonstrations on the WidowX 250 sim (transport heights spread around 10 cm)
+#   2. a small base diffusion policy trained on them with LeRobot's own `lerobot-train`
+#   3. PrefPI iterations steering the transport height upward with the scripted height scorer
+#   4. summary table + plots (outputs/widowx_height/steer/{learning_curve,trajectories}.png)
+# Re-running skips the stages that already finished; a killed steering run resumes.
+# Sizes can be overridden from the environment, e.g. BASE_STEPS=4000 ITERATIONS=5 bash examples/widowx_height.sh
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+OUT="${OUT:-outputs/widowx_height}"
+DEMOS="${DEMOS:-40}"
+BASE_STEPS="${BASE_STEPS:-2500}"
+ITERATIONS="${ITERATIONS:-3}"
+ROLLOUTS="${ROLLOUTS:-30}"
+FT_STEPS="${FT_STEPS:-300}"
+export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
+[ -d "$MENAGERIE_ROOT/trossen_wx250s" ] || unset MENAGERIE_ROOT   # then mujoco_menagerie downloads it once
+export MUJOCO_GL="${MUJOCO_GL:-egl}" WANDB_MODE=disabled HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
+BIN=.venv/bin
+step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
+
+step "1/3 scripted demonstrations: $DEMOS episodes, state observations, heights 6-14 cm -> $OUT/demos"
+if [ ! -f "$OUT/demos/meta/info.json" ]; then
+  $BIN/lerobot-prefpi-demos --repo_id=local/widowx_height_demos --root="$OUT/demos" --overwrite=true \
+    --num_episodes="$DEMOS" --cameras='[]' --height.center=0.10 --height.spread=0.08
+else echo "already there"; fi
+
+step "2/3 base diffusion policy with lerobot-train: $BASE_STEPS steps -> $OUT/base"
+BASE="$OUT/base/checkpoints/last/pretrained_model"
+if [ ! -f "$BASE/model.safetensors" ]; then
+  rm -rf "$OUT/base"
+  $BIN/lerobot-train --policy.type=diffusion --policy.device=cpu --policy.push_to_hub=false \
+    --dataset.repo_id=local/widowx_height_demos --dataset.root="$OUT/demos" \
+    --policy.horizon=16 --policy.n_action_steps=8 --policy.n_obs_steps=2 '--policy.down_dims=[64,128,256]' \
+    --policy.noise_scheduler_type=DDIM --policy.num_inference_steps=10 \
+    --batch_size=64 --steps="$BASE_STEPS" --save_freq="$BASE_STEPS" --log_freq=250 --num_workers=1 \
+    --output_dir="$OUT/base"
+else echo "already there"; fi
+
+step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport -> $OUT/steer"
+RESUME=false; [ -f "$OUT/steer/state.json" ] && RESUME=true
+$BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
+  --preference.type=height --iterations="$ITERATIONS" --rollouts="$ROLLOUTS" --n_envs=6 \
+  --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=1e-4 --guidance_scale=5 \
+  --output_dir="$OUT/steer" --resume=$RESUME
+
+echo; echo "plots: $OUT/steer/learning_curve.png $OUT/steer/trajectories.png; per-iteration data: $OUT/steer/iter_*/"
