@@ -183,7 +183,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         options = dict(options or {})
         m, d, rng = self.model, self.data, self.np_random
         mujoco.mj_resetData(m, d)
-        q = np.array(C.HOME_QPOS) + rng.normal(0.0, self.init_joint_noise, 6) * (self.init_joint_noise > 0)
+        q = np.array(C.HOME_QPOS) + rng.normal(0.0, self.init_joint_noise, 6)
         d.qpos[self._arm_qadr] = q
         d.qpos[self._finger_qadr[0]], d.qpos[self._finger_qadr[1]] = C.FINGER_OPEN, -C.FINGER_OPEN
         d.ctrl[self._arm_act] = q
