@@ -216,6 +216,10 @@ class GymTarget:
     def episode_success(self, infos: list[Info]) -> bool | None:
         return self._success_fn(infos)
 
+    def render(self) -> np.ndarray | None:
+        """The env's ``render()`` frame (HxWx3 uint8 for ``render_mode="rgb_array"``), for people."""
+        return self.env.render()
+
     def close(self) -> None:
         self.env.close()
 

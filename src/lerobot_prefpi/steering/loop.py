@@ -130,7 +130,8 @@ class SteeringRun:
         max_steps = cfg.max_steps or max_episode_steps(self.targets[0])
         records = rollout_episodes(self.targets, runner, cfg.rollouts, self.iter_dir(k) / "rollouts",
                                    seed=cfg.seed + 100_000 * k, max_steps=max_steps, reset_act=runner.reset,
-                                   progress=cfg.progress, desc=f"iter {k} rollouts")
+                                   progress=cfg.progress, desc=f"iter {k} rollouts",
+                                   render=bool(getattr(self.preference, "wants_video", False)))
         if not self._done(k, "rollout"):
             self._mark(k, "rollout")
         return records

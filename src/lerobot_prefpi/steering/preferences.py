@@ -112,7 +112,12 @@ def select_top_successful(ranking: Ranking, success: dict[int, bool], fraction: 
 
 
 class PreferenceSource(Protocol):
-    """Orders an iteration's rollouts. May block (a person ranking them)."""
+    """Orders an iteration's rollouts. May block (a person ranking them).
+
+    A source for people may set ``wants_video = True``: the driver then also records each
+    step's ``target.render()`` frame (``rollouts/ep_XXXX.render.npz``) so there is something to
+    watch even when the policy sees no cameras. ``RolloutSummary.videos`` lists what exists.
+    """
 
     name: str
 

@@ -108,6 +108,12 @@ def _episode_paths(rollout_dir: Path, episode: int) -> tuple[Path, Path]:
     return rollout_dir / f"ep_{episode:04d}.npz", rollout_dir / f"ep_{episode:04d}.json"
 
 
+def render_path(rollout_dir: Path, episode: int) -> Path:
+    """``ep_XXXX.render.npz``: frames of ``target.render()`` (key ``frames``, (T, H, W, 3) uint8),
+    recorded for people to watch when the observations have no cameras."""
+    return rollout_dir / f"ep_{episode:04d}.render.npz"
+
+
 def load_episode(rollout_dir: Path, episode: int) -> EpisodeRecord:
     npz_path, json_path = _episode_paths(rollout_dir, episode)
     meta = json.loads(json_path.read_text())
@@ -158,6 +164,7 @@ def rollout_episodes(
     reset_act: Callable[[], None] | None = None,
     progress: bool = True,
     desc: str = "rollouts",
+    render: bool = False,
 ) -> list[EpisodeRecord]:
     """Roll out episodes ``0..n_episodes-1`` (skipping those already on disk); returns all of them.
 
@@ -167,6 +174,7 @@ def rollout_episodes(
         act: batched raw observation -> actions (B, A) (e.g. a :class:`PolicyRunner`).
         reset_act: called before each batch (clears the policy's action queues).
         max_steps: cap on control steps per episode (the target may end earlier).
+        render: also record ``target.render()`` each step to :func:`render_path` (for people).
     """
     rollout_dir.mkdir(parents=True, exist_ok=True)
     todo = [e for e in range(n_episodes) if e not in set(finished_episodes(rollout_dir))]
@@ -183,6 +191,7 @@ def rollout_episodes(
             obs.append(o)
             infos.append([info])
         frames: list[list[dict[str, np.ndarray]]] = [[] for _ in chunk]
+        rendered: list[list[np.ndarray]] = [[] for _ in chunk]
         done = [False] * len(chunk)
         failure = [""] * len(chunk)
         for _ in range(max_steps):
@@ -191,6 +200,8 @@ def rollout_episodes(
                 if done[j]:
                     continue
                 frames[j].append({**flatten_observation(obs[j]), "action": actions[j]})
+                if render:
+                    rendered[j].append(np.asarray(target.render()))
                 o, _, terminated, truncated, info = target.step(actions[j])
                 obs[j] = o
                 infos[j].append(info)
@@ -205,7 +216,9 @@ def rollout_episodes(
                 metrics=target.episode_metrics(infos[j]), trajectory=_trajectory(infos[j]),
                 failure_reason=failure[j],
             )
-            _save_episode(rollout_dir, rec)
+            if render and rendered[j]:
+                atomic_write_npz(render_path(rollout_dir, ep), {"frames": np.stack(rendered[j])})
+            _save_episode(rollout_dir, rec)  # the .json last: it marks the episode complete
             bar.update(1)
     bar.close()
     return [load_episode(rollout_dir, e) for e in range(n_episodes)]
