@@ -377,6 +377,21 @@ def test_paper_lora_preset_on_tiny_pi05(assets):
         assert any(part in n and p.grad is not None and p.grad.abs().sum() > 0 for n, p in params.items()), part
 
 
+def test_lerobots_peft_flag_gets_the_paper_preset(assets):
+    """`lerobot-train --peft.method_type=LORA` calls wrap_with_peft with PeftConfig's defaults."""
+    import dataclasses
+
+    from lerobot.configs.default import PeftConfig
+    from lerobot_prefpi.policy.lora import apply_paper_lora
+
+    policy = make_policy(assets, "pi05")
+    policy.config.pretrained_path = "base"  # LeRobot refuses PEFT from scratch
+    via_lerobot = policy.wrap_with_peft(peft_cli_overrides=dataclasses.asdict(PeftConfig()))
+    ours = apply_paper_lora(make_policy(assets, "pi05"), bf16=False)
+    trainable = lambda m: {n: p.shape for n, p in m.named_parameters() if p.requires_grad}  # noqa: E731
+    assert trainable(via_lerobot) == trainable(ours)
+
+
 @pytest.mark.slow
 def test_paper_lora_preset_full_size_pi05_counts():
     from lerobot_prefpi.policy.lora import full_size_report

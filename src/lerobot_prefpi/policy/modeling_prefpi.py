@@ -104,6 +104,14 @@ class PrefPIPolicy(PreTrainedPolicy):
         """Next guided action, (B, action_dim)."""
         return self.backbone.select_action(batch, **kwargs)
 
+    def _get_default_peft_targets(self) -> dict[str, Any] | None:
+        """LeRobot's ``--peft`` defaults: the paper's LoRA preset for pi0/pi0.5 (``policy/lora.py``)."""
+        if self.config.backbone_type not in ("pi0", "pi05"):
+            return None
+        from lerobot_prefpi.policy.lora import paper_lora_targets
+
+        return paper_lora_targets(self.config.backbone_type)
+
     # ---- starting from a plain LeRobot checkpoint -----------------------------------------
 
     @classmethod
