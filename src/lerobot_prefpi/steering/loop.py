@@ -18,8 +18,10 @@ most the episode batch in flight and never asks for a ranking twice.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -94,28 +96,37 @@ class SteeringRun:
     def iteration(self, k: int) -> dict[str, Any]:
         cfg, d = self.cfg, self.iter_dir(k)
         logger.info("=== iteration %d/%d: %s", k + 1, cfg.iterations, d)
-        policy, pre, post = load_policy(self._policy_path(k), device=cfg.device,
-                                        guidance_scale=None if k else cfg.guidance_scale)
+        clock = _PhaseClock()
+        with clock("load"):
+            policy, pre, post = load_policy(self._policy_path(k), device=cfg.device,
+                                            guidance_scale=None if k else cfg.guidance_scale)
         task = self.targets[0].task
 
-        records = self._rollouts(k, policy, pre, post, task)                 # D_k
+        with clock("rollout"):
+            records = self._rollouts(k, policy, pre, post, task)             # D_k
         success = self._success(records)
-        ranking = self._rank(k, records, success)                             # user / scorer
+        with clock("rank"):
+            ranking = self._rank(k, records, success)                         # user / scorer
         preferred, buffers = self._select(k, ranking, success)               # D+_k, D+, D_acc
-        if not self._done(k, "dataset"):
-            rows = episode_rows(records, k, ranking, preferred, success)
-            write_iteration_dataset(records, d / "dataset", repo_id=cfg.dataset.repo_id, task=task,
-                                    fps=int(getattr(self.targets[0], "fps", 10)), rows=rows,
-                                    use_videos=cfg.dataset.use_videos)
-            self._mark(k, "dataset")
-        train = self._train(k, policy, pre, post, buffers)                   # pi_{k+1}
-        if not self._done(k, "push"):
-            if cfg.dataset.push_to_hub:
-                push_iteration(d / "dataset", cfg.dataset.repo_id, k, private=cfg.dataset.private)
-                if cfg.dataset.push_checkpoints:
-                    _push_checkpoint(d / "pretrained_model", f"{cfg.dataset.repo_id}-policy", k, cfg.dataset.private)
-            self._mark(k, "push")
+        with clock("dataset"):
+            if not self._done(k, "dataset"):
+                rows = episode_rows(records, k, ranking, preferred, success)
+                write_iteration_dataset(records, d / "dataset", repo_id=cfg.dataset.repo_id, task=task,
+                                        fps=int(getattr(self.targets[0], "fps", 10)), rows=rows,
+                                        use_videos=cfg.dataset.use_videos)
+                self._mark(k, "dataset")
+        with clock("train"):
+            train = self._train(k, policy, pre, post, buffers)               # pi_{k+1}
+        with clock("push"):
+            if not self._done(k, "push"):
+                if cfg.dataset.push_to_hub:
+                    push_iteration(d / "dataset", cfg.dataset.repo_id, k, private=cfg.dataset.private)
+                    if cfg.dataset.push_checkpoints:
+                        _push_checkpoint(d / "pretrained_model", f"{cfg.dataset.repo_id}-policy", k,
+                                         cfg.dataset.private)
+                self._mark(k, "push")
         metrics = report.iteration_metrics(k, records, success, ranking, preferred, buffers, train)
+        metrics["timing_s"] = clock.seconds  # this process's wall time per phase (a resumed phase counts 0)
         atomic_write_json(d / "metrics.json", metrics)
         self._mark(k, "done")
         report.log_iteration(metrics)
@@ -216,6 +227,21 @@ class SteeringRun:
                 f"--resume: {self.out} was started from {st['start_policy']}, not {self.cfg.policy.pretrained_path}."
             )
         logger.info("resuming %s at iteration %d after phase %s", self.out, st["iteration"], st["phase"])
+
+
+class _PhaseClock:
+    """Wall time per phase: ``with clock("train"): ...``; ``clock.seconds`` = {phase: s}."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, phase: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[phase] = round(self.seconds.get(phase, 0.0) + time.perf_counter() - t0, 3)
 
 
 def _read_train(d: Path) -> TrainResult | None:
