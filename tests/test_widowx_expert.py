@@ -59,6 +59,14 @@ def test_lateral_offset_and_speed_steer_the_metrics(env):
     assert fast["completion_time"] < 0.8 * straight["completion_time"] < 0.8 * slow["completion_time"]
 
 
+def test_toss_release_gives_a_throw_distance(env):
+    placed = episode_metrics(run_expert(env, 7, ExpertConfig(transport_height=0.05, speed=0.3)))
+    tossed = episode_metrics(run_expert(env, 7, ExpertConfig(transport_height=0.05, speed=0.3,
+                                                             release_distance=0.04)))
+    assert placed["success"] == tossed["success"] == 1.0
+    assert placed["throw_distance"] < 0.005 < 0.015 < tossed["throw_distance"]
+
+
 def test_expert_with_noise_still_succeeds(env):
     cfg = ExpertConfig(joint_noise=0.01, waypoint_noise=0.003)
     ok = [episode_metrics(run_expert(env, s, cfg))["success"] for s in range(5)]

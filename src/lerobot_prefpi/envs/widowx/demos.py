@@ -2,8 +2,8 @@
 
 ``record_demos(DemosConfig(...))`` rolls the scripted expert out in the sim and writes every
 successful episode with ``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` /
-``finalize``. Behaviour diversity follows the paper's priors: each of transport height, speed and
-lateral offset is spread evenly over ``[center - spread/2, center + spread/2]`` across the episodes
+``finalize``. Behaviour diversity follows the paper's priors: each of transport height, speed, lateral
+offset and release distance (toss) is spread evenly over ``[center - spread/2, center + spread/2]`` across the episodes
 (in a seeded random order). A failed expert episode is discarded and retried with the next seed.
 The per-episode behaviour parameters are stored as extra columns ``prefpi/<name>`` of
 ``meta/episodes/*.parquet``.
@@ -73,6 +73,7 @@ class DemosConfig:
     height: Spread = field(default_factory=lambda: Spread(0.10, 0.0))  # transport height [m]
     speed: Spread = field(default_factory=lambda: Spread(0.15, 0.0))  # [m/s]
     lateral_offset: Spread = field(default_factory=lambda: Spread(0.0, 0.0))  # [m], > 0 left of travel
+    release_distance: Spread = field(default_factory=lambda: Spread(0.0, 0.0))  # [m], > 0 tosses the cube
     joint_noise: float = 0.0  # [rad]
     waypoint_noise: float = 0.0  # [m]
 
@@ -138,6 +139,7 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
         "transport_height": cfg.height.values(n, rng),
         "speed": cfg.speed.values(n, rng),
         "lateral_offset": cfg.lateral_offset.values(n, rng),
+        "release_distance": cfg.release_distance.values(n, rng),
     }
     obs_type = "pixels_agent_pos_state" if cfg.cameras else "state"
     env = gym.make(WIDOWX_GYM_ID, obs_type=obs_type, observation_height=cfg.image_height,

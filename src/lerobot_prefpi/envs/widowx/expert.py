@@ -44,6 +44,9 @@ class ExpertConfig:
     approach_height [m]   clearance above the cube top before descending
     grasp_steps, release_steps  control steps to hold while the gripper closes / opens
     place_clearance [m]   cube bottom above the plate top when the gripper opens
+    release_distance [m]  0: place the cube. > 0: toss it, opening the gripper while still carrying
+                          at transport height and speed, this far (along the path) before the
+                          point above the plate; the cube flies on (``throw_distance``)
     """
 
     transport_height: float = 0.10
@@ -55,6 +58,7 @@ class ExpertConfig:
     grasp_steps: int = 5
     release_steps: int = 5
     place_clearance: float = 0.01
+    release_distance: float = 0.0
 
     def __post_init__(self):
         if not 0.0 <= self.transport_height <= 0.30:
@@ -63,7 +67,8 @@ class ExpertConfig:
             raise ValueError(f"speed must be in [0.01, 1.0] m/s, got {self.speed}")
         if abs(self.lateral_offset) > 0.15:
             raise ValueError(f"|lateral_offset| must be <= 0.15 m, got {self.lateral_offset}")
-        for name in ("joint_noise", "waypoint_noise", "approach_height", "place_clearance"):
+        for name in ("joint_noise", "waypoint_noise", "approach_height", "place_clearance",
+                     "release_distance"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("grasp_steps", "release_steps"):
@@ -120,10 +125,17 @@ class ScriptedExpert:
         path += [(p, 1.0) for p in _segment(above, grasp, slow)]
         path += [(grasp, 0.0)] * cfg.grasp_steps
         path += [(p, 0.0) for p in _segment(grasp, lift, slow if carry_z < 0.06 else fast)]
-        path += [(p, 0.0) for p in self._carry(lift, over_plate, fast)]
-        path += [(p, 0.0) for p in _segment(over_plate, place, slow)]
-        path += [(place, 1.0)] * cfg.release_steps
-        path += [(p, 1.0) for p in _segment(place, retreat, slow)]
+        carry = self._carry(lift, over_plate, fast)
+        if cfg.release_distance > 0:  # toss: open on the move, then rise away from the flying cube
+            steps = np.linalg.norm(np.diff(np.vstack([lift, *carry]), axis=0), axis=1)
+            to_go = np.cumsum(steps[::-1])[::-1] - steps  # path length left after each point
+            path += [(p, 0.0 if d > cfg.release_distance else 1.0) for p, d in zip(carry, to_go, strict=True)]
+            path += [(p, 1.0) for p in _segment(over_plate, over_plate + [0.0, 0.0, 0.06], fast)]
+        else:
+            path += [(p, 0.0) for p in carry]
+            path += [(p, 0.0) for p in _segment(over_plate, place, slow)]
+            path += [(place, 1.0)] * cfg.release_steps
+            path += [(p, 1.0) for p in _segment(place, retreat, slow)]
 
         # wrist_rotate kept as at the grasp: the finger-axis yaw turns with the waist
         ik = sim.ik
