@@ -303,7 +303,9 @@ def test_training_step_is_lerobots_forward_on_the_task_prompt(assets, kind):
     torch.manual_seed(3)
     plain_loss, _ = plain.forward(batch)
     assert torch.equal(loss, plain_loss)  # the condition is in the prompt: LeRobot's loss, unchanged
-    assert info["cond_fraction"] == sum(t.startswith("[cfg]") for t in batch["task"]) / 4
+    given = batch["prefpi.task"]  # the task as given (pi0.5's prompt steps rewrite `task`)
+    assert sum(t.startswith("[cfg]") for t in given) not in (0, 4), given  # a mixed batch (seeded)
+    assert info["cond_fraction"] == sum(t.startswith("[cfg]") for t in given) / 4
     loss.backward()
     with_grad = {n for n, p in policy.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
     parts = (["vision_tower", "language_model.layers.0.self_attn.q_proj", "gemma_expert.model.layers.0.mlp",

@@ -12,6 +12,9 @@ PaliGemma tokenizer) — so the conditional tokens are exactly what training saw
 
 and leaves ``task`` as given: LeRobot's steps after it tokenize the task into the standard
 ``observation.language.tokens`` exactly as for a plain LeRobot policy (what training uses).
+Those steps rewrite ``task`` itself (pi0.5: the full prompt), so the task as given is also kept
+as ``prefpi.task`` (complementary data), from which ``PrefPIPolicy.forward`` reads each
+sample's branch.
 
 Order matters: the step goes right before the backbone's prompt steps (which overwrite ``task``
 with the full prompt) and after normalisation (pi0.5 writes the normalised, discretised state
@@ -35,6 +38,8 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from lerobot_prefpi.policy.condition import add_condition, strip_condition
 
 BRANCHES = ("uncond", "cond")
+# Complementary-data key holding `task` as given (the backbone's prompt steps rewrite `task`).
+TASK_AS_GIVEN_KEY = "prefpi.task"
 
 
 def branch_keys(branch: str) -> tuple[str, str]:
@@ -112,7 +117,8 @@ class PrefPIConditionPromptStep(ProcessorStep):
             tokens_key, mask_key = branch_keys(branch)
             observation[tokens_key] = sub[TransitionKey.OBSERVATION][OBS_LANGUAGE_TOKENS]
             observation[mask_key] = sub[TransitionKey.OBSERVATION][OBS_LANGUAGE_ATTENTION_MASK]
-        return {**transition, TransitionKey.OBSERVATION: observation}
+        return {**transition, TransitionKey.OBSERVATION: observation,
+                TransitionKey.COMPLEMENTARY_DATA: {**complementary, TASK_AS_GIVEN_KEY: tasks}}
 
     def get_config(self) -> dict[str, Any]:
         return {"condition_token": self.condition_token, "prompt_steps": [serialize_step(s) for s in self.prompt_steps]}

@@ -31,6 +31,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_prefpi.policy.condition import CONDITION_KEY, condition_from_tasks
+from lerobot_prefpi.policy.condition_prompt import TASK_AS_GIVEN_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
 
@@ -88,7 +89,10 @@ class PrefPIPolicy(PreTrainedPolicy):
                 "PrefPIPolicy.forward needs the batch's `task` field (list[str], one prompt per sample) "
                 f"to choose each sample's branch; got keys {sorted(batch)}."
             )
-        condition = condition_from_tasks(batch["task"], self.config.condition_token, device=_device(self))
+        # Flow backbones' prompt steps rewrite `task` (pi0.5: "Task: ..., State: ..."); PrefPI's
+        # prompt step keeps the task as given under TASK_AS_GIVEN_KEY.
+        tasks = batch[TASK_AS_GIVEN_KEY] if TASK_AS_GIVEN_KEY in batch else batch["task"]
+        condition = condition_from_tasks(tasks, self.config.condition_token, device=_device(self))
         loss, output = self.backbone.forward({**batch, CONDITION_KEY: condition})
         info = dict(output or {})
         info["cond_fraction"] = condition.float().mean().item()
