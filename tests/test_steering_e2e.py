@@ -199,3 +199,37 @@ def test_cli_smoke(base, tmp_path):
                     "--n_envs=2", "--train.steps=2", "--train.batch_size=4", f"--output_dir={out}",
                     "--progress=false"])
     assert "success" in proc.stdout and (out / "iter_000" / "metrics.json").is_file()
+
+
+def test_ifbc_baseline_trains_on_preferred_only(base, tmp_path):
+    src = FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "ifbc"
+    cfg = make_cfg(base, out, method="ifbc")
+    cfg.iterations = 1
+    run(cfg, src)
+    m = json.loads((out / "iter_000" / "metrics.json").read_text())
+    assert m["train"]["cond_fraction"] == 0.0  # no preference branch
+    ck = json.loads((out / "iter_000" / "pretrained_model" / "config.json").read_text())
+    assert ck["guidance"]["scale"] == 0.0  # deployed unguided
+    with pytest.raises(ValueError, match=r"method.*\('prefpi', 'ifbc'\).*'bc'"):
+        make_cfg(base, tmp_path / "x", method="bc")
+
+
+def test_guidance_sweep(base, tmp_path):
+    from lerobot.envs.configs import EnvConfig
+    from lerobot_prefpi.robots.target import make_target
+    from lerobot_prefpi.steering.sweep import guidance_sweep
+
+    env = EnvConfig.get_choice_class("prefpi_widowx")(obs_type="state", episode_length=8)
+    targets = [make_target(env) for _ in range(2)]
+    try:
+        res = guidance_sweep(base, targets, [0.0, 5.0], 2, tmp_path / "sweep", metric="max_height_grasped",
+                             progress=False)
+    finally:
+        for t in targets:
+            t.close()
+    assert [r.scale for r in res] == [0.0, 5.0]
+    assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 1000
+    assert len(list((tmp_path / "sweep" / "w_5").glob("ep_*.json"))) == 2
+    with pytest.raises(ValueError, match="scales"):
+        guidance_sweep(base, targets, [-1.0], 1, tmp_path / "bad", metric="x")

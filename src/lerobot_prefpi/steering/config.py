@@ -23,7 +23,9 @@ from lerobot.robots.config import RobotConfig
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.train import TrainSettings
 
-METHODS = ("prefpi",)
+# prefpi: the paper's method. ifbc: iterative filtered behaviour cloning (fine-tune on the preferred
+# buffer D+ only, unconditional, deployed without guidance: w = 0) - the baseline.
+METHODS = ("prefpi", "ifbc")
 
 
 @dataclass

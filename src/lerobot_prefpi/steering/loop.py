@@ -98,8 +98,8 @@ class SteeringRun:
         logger.info("=== iteration %d/%d: %s", k + 1, cfg.iterations, d)
         clock = _PhaseClock()
         with clock("load"):
-            policy, pre, post = load_policy(self._policy_path(k), device=cfg.device,
-                                            guidance_scale=None if k else cfg.guidance_scale)
+            start_scale = (0.0 if cfg.method == "ifbc" else cfg.guidance_scale) if k == 0 else None
+            policy, pre, post = load_policy(self._policy_path(k), device=cfg.device, guidance_scale=start_scale)
         task = self.targets[0].task
 
         with clock("rollout"):
@@ -202,10 +202,15 @@ class SteeringRun:
         datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=self.iter_dir(it) / "dataset", delta_timestamps=delta)
                     for it in iterations}
         episodes = BranchedEpisodes(datasets, policy.config.condition_token)
-        settings = cfg.train
-        result = finetune(policy, pre, episodes, buffers.accumulated, list(buffers.preferred), settings,
-                          uncond_ratio=cfg.uncond_ratio, progress=cfg.progress, desc=f"iter {k} train")
-        policy.config.guidance.scale = cfg.guidance_scale  # pi_{k+1} deploys guidance w
+        if cfg.method == "ifbc":  # baseline: behaviour cloning of D+ alone, no condition, no guidance
+            uncond, cond, scale = list(buffers.preferred), [], 0.0
+        else:
+            uncond, cond, scale = buffers.accumulated, list(buffers.preferred), cfg.guidance_scale
+        if not uncond and not cond:
+            uncond = buffers.accumulated
+        result = finetune(policy, pre, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
+                          progress=cfg.progress, desc=f"iter {k} train")
+        policy.config.guidance.scale = scale  # pi_{k+1} deploys guidance w (ifbc: the uncond branch)
         save_checkpoint(policy, pre, post, d / "pretrained_model")
         atomic_write_json(d / "train.json", {"steps": result.steps, "losses": result.losses,
                                              "cond_fraction": result.cond_fraction})

@@ -1,0 +1,75 @@
+"""`lerobot-prefpi-sweep`: evaluate one PrefPI checkpoint at several guidance scales.
+
+    lerobot-prefpi-sweep --policy.path=outputs/widowx_height/steer/iter_002/pretrained_model \
+        --env.type=prefpi_widowx --env.obs_type=state --scales='[0,1,2,5,8]' --rollouts=20 \
+        --metric=max_height_grasped --output_dir=outputs/sweep_height
+
+Same seeds at every w; prints a table, writes sweep.json and sweep.png.
+"""
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.import_utils import register_third_party_plugins
+
+import lerobot_prefpi  # noqa: F401
+
+
+@dataclass
+class SweepConfig:
+    policy: PreTrainedConfig | None = None  # --policy.path=<prefpi checkpoint>
+    env: EnvConfig | None = None
+    scales: list[float] = field(default_factory=lambda: [0.0, 1.0, 2.0, 5.0, 8.0])
+    rollouts: int = 20
+    n_envs: int = 4
+    metric: str = "max_height_grasped"
+    seed: int = 5000
+    max_steps: int | None = None
+    output_dir: Path = Path("outputs/sweep")
+    device: str | None = None
+    progress: bool = True
+
+    def __post_init__(self):
+        path = parser.get_path_arg("policy")
+        if path:
+            self.policy = PreTrainedConfig.from_pretrained(path)
+            self.policy.pretrained_path = Path(path)
+        if self.policy is None or self.policy.pretrained_path is None:
+            raise ValueError("give the checkpoint with --policy.path=<prefpi checkpoint dir>.")
+        if self.env is None:
+            raise ValueError("give the target with --env.type=... (e.g. prefpi_widowx).")
+        if self.rollouts < 1 or self.n_envs < 1:
+            raise ValueError(f"`rollouts` and `n_envs` must be >= 1, got {self.rollouts}, {self.n_envs}.")
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
+
+
+@parser.wrap()
+def sweep(cfg: SweepConfig):
+    from lerobot_prefpi.robots.target import make_target
+    from lerobot_prefpi.steering.sweep import guidance_sweep
+
+    targets = [make_target(cfg.env) for _ in range(cfg.n_envs)]
+    try:
+        return guidance_sweep(cfg.policy.pretrained_path, targets, cfg.scales, cfg.rollouts, cfg.output_dir,
+                              metric=cfg.metric, seed=cfg.seed, max_steps=cfg.max_steps, device=cfg.device,
+                              progress=cfg.progress)
+    finally:
+        for t in targets:
+            t.close()
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    register_third_party_plugins()
+    sweep()
+
+
+if __name__ == "__main__":
+    main()
