@@ -235,3 +235,11 @@ def test_missing_menagerie_model_error_says_how_to_fix(monkeypatch, tmp_path):
     with pytest.raises(RuntimeError, match="MENAGERIE_ROOT") as e:
         scene.load_robot_spec()
     assert "internet" in str(e.value) and "trossen_wx250s" in str(e.value)
+
+
+def test_physics_blow_up_ends_episode_as_failure(raw_env):
+    raw_env.reset(seed=0)
+    raw_env.data.qvel[:] = 1e12  # MuJoCo resets such a state by itself; we must not hide it
+    obs, reward, term, _, info = raw_env.step(np.r_[np.array(C.HOME_QPOS), 1.0].astype(np.float32))
+    assert term and reward == 0.0 and info["failure_reason"] == "physics_unstable"
+    assert raw_env.observation_space.contains(obs)

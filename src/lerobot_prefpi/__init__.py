@@ -10,9 +10,6 @@ LeRobot's CLIs import it by themselves through the ``lerobot_policy_prefpi`` dis
 
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig  # noqa: F401
 
-try:  # the WidowX env config (registers `prefpi_widowx` and the gym id)
-    from lerobot_prefpi import envs as _envs  # noqa: F401
-except ImportError:  # pragma: no cover - envs package not present in a trimmed install
-    pass
+from lerobot_prefpi import envs as _envs  # noqa: F401  (`prefpi_widowx` + the gym id; no MuJoCo import)
 
 __version__ = "0.1.0"

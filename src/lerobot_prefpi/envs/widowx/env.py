@@ -227,8 +227,10 @@ class WidowXCubePickPlaceEnv(gym.Env):
             clipped = bool(np.any(action < lo - 1e-6) or np.any(action > hi + 1e-6))
             action = np.clip(action, lo, hi)
             self._apply(action)
+            bad = self._instability_count()
             mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
-            if not np.all(np.isfinite(self.data.qpos)):
+            # MuJoCo resets the state itself when it blows up: count that as a failure
+            if self._instability_count() > bad or not np.all(np.isfinite(self.data.qpos)):
                 failure = "physics_unstable"
         self._steps += 1
         info = self._info(action_clipped=clipped, failure_reason=failure)
@@ -302,6 +304,11 @@ class WidowXCubePickPlaceEnv(gym.Env):
         q = self.ik.solve(self._ee_target, self.arm_ctrl, top_down_rotation(self._ee_yaw), max_iters=20).q
         d.ctrl[self._arm_act] = q
         d.ctrl[self._act[C.GRIPPER]] = gripper_to_finger(action[4])
+
+    def _instability_count(self) -> int:
+        w = self.data.warning
+        return int(sum(w[k].number for k in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                             mujoco.mjtWarning.mjWARN_BADQACC)))
 
     def _contacts(self) -> tuple[bool, bool]:
         """(both fingers touch the cube, any finger touches the cube)."""
