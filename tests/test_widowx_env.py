@@ -237,7 +237,8 @@ def test_missing_menagerie_model_error_says_how_to_fix(monkeypatch, tmp_path):
     assert "internet" in str(e.value) and "trossen_wx250s" in str(e.value)
 
 
-def test_physics_blow_up_ends_episode_as_failure(raw_env):
+def test_physics_blow_up_ends_episode_as_failure(raw_env, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
     raw_env.reset(seed=0)
     raw_env.data.qvel[:] = 1e12  # MuJoCo resets such a state by itself; we must not hide it
     obs, reward, term, _, info = raw_env.step(np.r_[np.array(C.HOME_QPOS), 1.0].astype(np.float32))
