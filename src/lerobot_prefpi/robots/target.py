@@ -429,11 +429,13 @@ def make_target(
         if env.gym_id not in gym.registry:
             importlib.import_module(env.package_name)
         return GymTarget(env.gym_id, fps=kwargs.pop("fps", env.fps), gym_kwargs=gym_kwargs, **kwargs)
-    if isinstance(env, str) and env == WIDOWX_GYM_ID:
-        return WidowXSimTarget(**kwargs.get("gym_kwargs", {}) or {})
-    if isinstance(env, gym.Env) and env.spec is not None and env.spec.id == WIDOWX_GYM_ID:
-        return WidowXSimTarget(env=env)
-    return GymTarget(env, **kwargs)
+    is_widowx = (isinstance(env, str) and env == WIDOWX_GYM_ID) or (
+        isinstance(env, gym.Env) and env.spec is not None and env.spec.id == WIDOWX_GYM_ID)
+    if is_widowx and set(kwargs) <= {"gym_kwargs"}:
+        if isinstance(env, gym.Env):
+            return WidowXSimTarget(env=env)
+        return WidowXSimTarget(**(kwargs.get("gym_kwargs") or {}))
+    return GymTarget(env, **kwargs)  # also the WidowX env with custom task/fps/metrics/success
 
 
 def _make_robot_target(robot: Any, **kwargs) -> RobotTarget:
