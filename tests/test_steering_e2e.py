@@ -211,7 +211,7 @@ def test_ifbc_baseline_trains_on_preferred_only(base, tmp_path):
     assert m["train"]["cond_fraction"] == 0.0  # no preference branch
     ck = json.loads((out / "iter_000" / "pretrained_model" / "config.json").read_text())
     assert ck["guidance"]["scale"] == 0.0  # deployed unguided
-    with pytest.raises(ValueError, match=r"method.*\('prefpi', 'ifbc'\).*'bc'"):
+    with pytest.raises(ValueError, match=r"method.*prefpi.*ifbc.*dpo.*bc"):
         make_cfg(base, tmp_path / "x", method="bc")
 
 
@@ -233,3 +233,27 @@ def test_guidance_sweep(base, tmp_path):
     assert len(list((tmp_path / "sweep" / "w_5").glob("ep_*.json"))) == 2
     with pytest.raises(ValueError, match="scales"):
         guidance_sweep(base, targets, [-1.0], 1, tmp_path / "bad", metric="x")
+
+
+def test_dpo_baseline(base, tmp_path):
+    import torch
+
+    from lerobot_prefpi.steering.dpo import DPOSettings, dpo_loss
+
+    s = DPOSettings()
+    # Lower error on winners than the reference and higher on losers lowers the loss; beyond the
+    # cap the loser term stops paying and the penalty grows.
+    base_loss = dpo_loss(torch.zeros(4), torch.zeros(4), s)
+    assert dpo_loss(torch.full((4,), -0.01), torch.full((4,), 0.01), s) < base_loss
+    assert dpo_loss(torch.zeros(4), torch.full((4,), 0.5), s) > dpo_loss(torch.zeros(4), torch.full((4,), 0.02), s)
+
+    src = FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "dpo"
+    cfg = make_cfg(base, out, method="dpo")
+    run(cfg, src)
+    b = json.loads((out / "iter_001" / "buffers.json").read_text())
+    assert len(b["negative"]) == 4  # 2 lowest-ranked per iteration (as many as preferred)
+    assert [0, 2] in b["negative"]  # iteration 0's worst-ranked rollout
+    m = json.loads((out / "iter_001" / "metrics.json").read_text())
+    assert m["train"]["steps"] == STEPS
+    assert json.loads((out / "iter_001" / "pretrained_model" / "config.json").read_text())["guidance"]["scale"] == 0.0

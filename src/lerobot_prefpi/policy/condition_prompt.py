@@ -111,7 +111,8 @@ class PrefPIConditionPromptStep(ProcessorStep):
         }
         for branch, branch_tasks in prompts.items():
             # The prompt steps may edit complementary data in place: give each branch its own copy.
-            sub: EnvTransition = {**transition, TransitionKey.COMPLEMENTARY_DATA: {**complementary, "task": branch_tasks}}
+            sub: EnvTransition = {**transition,
+                                  TransitionKey.COMPLEMENTARY_DATA: {**complementary, "task": branch_tasks}}
             for step in self.prompt_steps:
                 sub = step(sub)
             tokens_key, mask_key = branch_keys(branch)

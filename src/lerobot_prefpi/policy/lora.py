@@ -42,7 +42,8 @@ _PROJECTIONS = r"(self_attn\.(q|k|v|o)_proj|mlp\.(gate|up|down)_proj)"
 VLM_LAYERS = r"paligemma_with_expert\.paligemma\.model\.language_model\.layers\.\d+\."
 EXPERT_LAYERS = r"paligemma_with_expert\.gemma_expert\.model\.layers\.\d+\."
 FULLY_TRAINED = {
-    "pi05": ["vision_tower", "multi_modal_projector", "action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out"],
+    "pi05": ["vision_tower", "multi_modal_projector", "action_in_proj", "action_out_proj",
+             "time_mlp_in", "time_mlp_out"],
     "pi0": ["vision_tower", "multi_modal_projector", "action_in_proj", "action_out_proj", "state_proj",
             "action_time_mlp_in", "action_time_mlp_out"],
 }
@@ -141,7 +142,7 @@ def apply_paper_lora(policy: nn.Module, *, bf16: bool = True):
 
 
 def count_parameters(model: nn.Module) -> ParamCount:
-    """Trainable / total parameters; the frozen originals peft keeps beside ``modules_to_save`` copies are not counted."""
+    """Trainable / total parameters (peft's frozen originals beside ``modules_to_save`` copies not counted)."""
     trainable = total = 0
     for name, p in model.named_parameters():
         if ".original_module." in name:

@@ -98,6 +98,33 @@ class PrefPIPolicy(PreTrainedPolicy):
         info["cond_fraction"] = condition.float().mean().item()
         return loss, info
 
+    def denoising_error(self, batch: dict[str, Any], noise: Tensor, timesteps: Tensor) -> Tensor:
+        """Per-sample denoising MSE of the unconditional branch, (B,), for given noise and timesteps.
+
+        The quantity Diffusion-DPO compares between the policy and a frozen reference (same noise,
+        same timesteps); padded action steps are masked. Diffusion backbone only.
+        """
+        if self.config.backbone_type != "diffusion":
+            raise NotImplementedError(
+                f"denoising_error (used by --method=dpo) supports the diffusion backbone, not {self.config.backbone_type!r}."
+            )
+        model = self.backbone.diffusion
+        batch = dict(batch)
+        if self.config.image_features:
+            for key in self.config.image_features:
+                if self.config.n_obs_steps == 1 and batch[key].ndim == 4:
+                    batch[key] = batch[key].unsqueeze(1)
+            batch[OBS_IMAGES] = torch.stack([batch[key] for key in self.config.image_features], dim=-4)
+        actions = batch["action"]
+        batch[CONDITION_KEY] = torch.zeros(actions.shape[0], dtype=torch.long, device=actions.device)
+        global_cond = model._prepare_global_conditioning(batch)
+        noisy = model.noise_scheduler.add_noise(actions, noise, timesteps)
+        pred = model.unet(noisy, timesteps, global_cond=global_cond)
+        target = noise if self.config.backbone.prediction_type == "epsilon" else actions
+        err = ((pred - target) ** 2).mean(-1)  # (B, T)
+        valid = (~batch["action_is_pad"]).float() if "action_is_pad" in batch else torch.ones_like(err)
+        return (err * valid).sum(1) / valid.sum(1).clamp_min(1.0)
+
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Guided action chunk, (B, n_action_steps, action_dim)."""

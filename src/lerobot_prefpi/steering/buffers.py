@@ -30,31 +30,41 @@ class EpisodeRef:
 
 @dataclass
 class Buffers:
-    """D_acc and the FIFO D+ (capacity ``preferred_size``), serialisable for resume."""
+    """D_acc, the FIFO D+ (capacity ``preferred_size``) and, for the DPO baseline, a FIFO of the
+    lowest-ranked rollouts (capacity ``negative_size``); serialisable for resume."""
 
     preferred_size: int = 40
     accumulated: list[EpisodeRef] = field(default_factory=list)
     preferred: deque[EpisodeRef] = field(default_factory=deque)
+    negative_size: int = 50
+    negative: deque[EpisodeRef] = field(default_factory=deque)
 
     def __post_init__(self) -> None:
         if self.preferred_size < 1:
             raise ValueError(f"`buffer_size` must be >= 1, got {self.preferred_size}.")
+        if self.negative_size < 1:
+            raise ValueError(f"`negative_buffer_size` must be >= 1, got {self.negative_size}.")
         self.preferred = deque(self.preferred, maxlen=self.preferred_size)
+        self.negative = deque(self.negative, maxlen=self.negative_size)
 
-    def add_iteration(self, successful: Iterable[EpisodeRef], preferred: Iterable[EpisodeRef]) -> None:
-        """D_acc ∪= Success(D_k); D+ gets the selected ones appended (oldest evicted first)."""
+    def add_iteration(self, successful: Iterable[EpisodeRef], preferred: Iterable[EpisodeRef],
+                      negative: Iterable[EpisodeRef] = ()) -> None:
+        """D_acc ∪= Success(D_k); D+ (and the negative FIFO) get the new ones appended, oldest
+        evicted first."""
         known = set(self.accumulated)
         self.accumulated.extend(r for r in successful if r not in known)
-        for r in preferred:
-            if r in self.preferred:
-                continue
-            self.preferred.append(r)
+        for fifo, new in ((self.preferred, preferred), (self.negative, negative)):
+            for r in new:
+                if r not in fifo:
+                    fifo.append(r)
 
     def to_json(self) -> dict[str, Any]:
         return {
             "preferred_size": self.preferred_size,
             "accumulated": [r.to_json() for r in self.accumulated],
             "preferred": [r.to_json() for r in self.preferred],
+            "negative_size": self.negative_size,
+            "negative": [r.to_json() for r in self.negative],
         }
 
     @classmethod
@@ -63,6 +73,8 @@ class Buffers:
             preferred_size=int(data["preferred_size"]),
             accumulated=[EpisodeRef.from_json(v) for v in data["accumulated"]],
             preferred=deque(EpisodeRef.from_json(v) for v in data["preferred"]),
+            negative_size=int(data.get("negative_size", 50)),
+            negative=deque(EpisodeRef.from_json(v) for v in data.get("negative", [])),
         )
 
 

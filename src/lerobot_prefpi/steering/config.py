@@ -20,12 +20,14 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig
 
+from lerobot_prefpi.steering.dpo import DPOSettings
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.train import TrainSettings
 
 # prefpi: the paper's method. ifbc: iterative filtered behaviour cloning (fine-tune on the preferred
-# buffer D+ only, unconditional, deployed without guidance: w = 0) - the baseline.
-METHODS = ("prefpi", "ifbc")
+# buffer D+ only, unconditional, deployed without guidance: w = 0). dpo: iterative Diffusion-DPO
+# against the previous iteration (steering/dpo.py). The baselines share everything else.
+METHODS = ("prefpi", "ifbc", "dpo")
 
 
 @dataclass
@@ -101,6 +103,7 @@ class SteerConfig:
     uncond_ratio: float = 0.4  # episodes drawn uncond : cond = 0.4 : 1
     guidance_scale: float = 5.0  # w of the policy each iteration deploys
     train: TrainSettings = field(default_factory=TrainSettings)
+    dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only
 
     # Rollouts
     n_envs: int = 4  # episodes rolled out in lockstep (batched policy calls)

@@ -98,7 +98,7 @@ class SteeringRun:
         logger.info("=== iteration %d/%d: %s", k + 1, cfg.iterations, d)
         clock = _PhaseClock()
         with clock("load"):
-            start_scale = (0.0 if cfg.method == "ifbc" else cfg.guidance_scale) if k == 0 else None
+            start_scale = (cfg.guidance_scale if cfg.method == "prefpi" else 0.0) if k == 0 else None
             policy, pre, post = load_policy(self._policy_path(k), device=cfg.device, guidance_scale=start_scale)
         task = self.targets[0].task
 
@@ -169,14 +169,17 @@ class SteeringRun:
         if self._done(k, "select") and (d / "buffers.json").is_file():
             return read_json(d / "selection.json")["preferred"], Buffers.from_json(read_json(d / "buffers.json"))
         prev = self.iter_dir(k - 1) / "buffers.json"
-        buffers = Buffers.from_json(read_json(prev)) if k > 0 else Buffers(preferred_size=self.cfg.buffer_size)
+        buffers = Buffers.from_json(read_json(prev)) if k > 0 else Buffers(
+            preferred_size=self.cfg.buffer_size, negative_size=self.cfg.dpo.negative_buffer_size)
         ok = {**success, **ranking.success_overrides}
         preferred = select_top_successful(ranking, ok, self.cfg.top_fraction)
         if not preferred:
             logger.warning("iteration %d: no successful rollout; D+ and D_acc stay as they were "
                            "(training continues on the existing buffers, or is skipped if both are empty).", k)
+        # The lowest-ranked rollouts (as many as were preferred) feed the DPO baseline's negatives.
+        bottom = [e for e in ranking.order if e not in set(preferred)][-len(preferred):] if preferred else []
         buffers.add_iteration([EpisodeRef(k, e) for e in ranking.order if ok.get(e)],
-                              [EpisodeRef(k, e) for e in preferred])
+                              [EpisodeRef(k, e) for e in preferred], [EpisodeRef(k, e) for e in bottom])
         atomic_write_json(d / "selection.json", {"preferred": preferred,
                                                   "successful": sorted(e for e, v in ok.items() if v)})
         atomic_write_json(d / "buffers.json", buffers.to_json())
@@ -196,20 +199,25 @@ class SteeringRun:
         from lerobot.datasets.factory import resolve_delta_timestamps
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        iterations = sorted({r.iteration for r in [*buffers.accumulated, *buffers.preferred]})
+        iterations = sorted({r.iteration for r in [*buffers.accumulated, *buffers.preferred, *buffers.negative]})
         meta = LeRobotDataset(cfg.dataset.repo_id, root=self.iter_dir(iterations[0]) / "dataset").meta
         delta = resolve_delta_timestamps(policy.config, meta)
         datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=self.iter_dir(it) / "dataset", delta_timestamps=delta)
                     for it in iterations}
         episodes = BranchedEpisodes(datasets, policy.config.condition_token)
-        if cfg.method == "ifbc":  # baseline: behaviour cloning of D+ alone, no condition, no guidance
-            uncond, cond, scale = list(buffers.preferred), [], 0.0
+        if cfg.method == "dpo" and buffers.preferred and buffers.negative:
+            from lerobot_prefpi.steering.dpo import dpo_finetune
+
+            result = dpo_finetune(policy, pre, episodes, list(buffers.preferred), list(buffers.negative),
+                                  cfg.train, cfg.dpo, progress=cfg.progress, desc=f"iter {k} dpo")
+            scale = 0.0
         else:
-            uncond, cond, scale = buffers.accumulated, list(buffers.preferred), cfg.guidance_scale
-        if not uncond and not cond:
-            uncond = buffers.accumulated
-        result = finetune(policy, pre, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
-                          progress=cfg.progress, desc=f"iter {k} train")
+            if cfg.method == "prefpi":
+                uncond, cond, scale = buffers.accumulated, list(buffers.preferred), cfg.guidance_scale
+            else:  # ifbc (and dpo without pairs yet): behaviour cloning of D+, no condition, no guidance
+                uncond, cond, scale = list(buffers.preferred) or buffers.accumulated, [], 0.0
+            result = finetune(policy, pre, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
+                              progress=cfg.progress, desc=f"iter {k} train")
         policy.config.guidance.scale = scale  # pi_{k+1} deploys guidance w (ifbc: the uncond branch)
         save_checkpoint(policy, pre, post, d / "pretrained_model")
         atomic_write_json(d / "train.json", {"steps": result.steps, "losses": result.losses,

@@ -291,3 +291,6 @@ class FilePreference(PreferenceConfig):
 
     def build(self) -> PreferenceSource:
         return FileSource(self.path, self.wait_s)
+
+
+from lerobot_prefpi.ranking_ui import sources as _human_sources  # noqa: E402, F401  (registers web, terminal)

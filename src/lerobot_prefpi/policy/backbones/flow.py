@@ -270,7 +270,6 @@ class GuidedFlowPolicy:
         return state
 
 
-
 class _GuidedPaliGemmaPolicy(GuidedFlowPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs: Any) -> Tensor:
@@ -403,7 +402,10 @@ def make_flow_pre_post_processors(
     config: PrefPIConfig,
     dataset_stats: dict[str, dict[str, Tensor]] | None = None,
     dataset_meta: Any | None = None,
-) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
     """The backbone's LeRobot pipelines, with :class:`PrefPIConditionPromptStep` before its prompt steps.
 
     ``dataset_meta`` is accepted for LeRobot's factory signature; the flow pipelines don't use it.

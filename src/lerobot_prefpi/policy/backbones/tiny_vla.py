@@ -125,7 +125,8 @@ def tiny_backbone_config(kind: str, *, smolvlm_dir: str | Path | None = None, **
         if smolvlm_dir is None:
             raise ValueError("tiny smolvla needs `smolvlm_dir` (write one with write_tiny_smolvlm).")
         cls = SmolVLAConfig
-        kw = {**common, "vlm_model_name": str(smolvlm_dir), "resize_imgs_with_padding": (TINY_IMAGE_SIZE, TINY_IMAGE_SIZE),
+        kw = {**common, "vlm_model_name": str(smolvlm_dir),
+              "resize_imgs_with_padding": (TINY_IMAGE_SIZE, TINY_IMAGE_SIZE),
               "num_steps": TINY_STEPS, "max_state_dim": 8, "max_action_dim": 8}
     else:
         raise ValueError(f"kind must be one of 'pi0', 'pi05', 'smolvla', got {kind!r}.")
@@ -153,7 +154,8 @@ def tiny_prefpi_config(kind: str, *, tokenizer_dir: str | Path | None = None, sm
     return PrefPIConfig(backbone=backbone, **config_kwargs)
 
 
-def tiny_cli_args(kind: str, *, tokenizer_dir: str | Path | None = None, smolvlm_dir: str | Path | None = None) -> list[str]:
+def tiny_cli_args(kind: str, *, tokenizer_dir: str | Path | None = None,
+                  smolvlm_dir: str | Path | None = None) -> list[str]:
     """The ``lerobot-train`` flags selecting the same tiny backbone as :func:`tiny_prefpi_config`."""
     args = [f"--policy.backbone.type={kind}", f"--policy.backbone.chunk_size={TINY_CHUNK}",
             f"--policy.backbone.n_action_steps={TINY_CHUNK}", f"--policy.backbone.tokenizer_max_length={TINY_TOKENS}",

@@ -1,0 +1,117 @@
+"""The iterative Diffusion-DPO baseline (``--method=dpo``), as the PrefPI paper's appendix
+stabilises it.
+
+Provenance: Diffusion-DPO (Wallace et al., 2023) compares per-sample denoising errors of the
+policy and a frozen reference on the same noise and timestep:
+
+    Δ_w = e_θ(x_w) - e_ref(x_w),   Δ_l = e_θ(x_l) - e_ref(x_l)
+    loss = -log σ(-β (Δ_w - min(Δ_l, κ)))  +  λ · SmoothL1(max(Δ_l - κ, 0))
+
+with x_w from the preferred FIFO buffer (40), x_l from a FIFO buffer of the lowest-ranked
+rollouts (50), randomly paired, β = 1. The cap κ = 0.02 on the unpreferred term and the SmoothL1
+penalty λ = 1 beyond it are the appendix's stabilisation (our reading: without them the loss is
+minimised by making the reference-relative error of x_l grow without bound). The reference is
+pi_k, frozen; the deployed policy is the EMA of the fine-tuned weights; grad-norm clip 1.0.
+Diffusion backbone only (``PrefPIPolicy.denoising_error``).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from tqdm import tqdm
+
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
+
+from lerobot_prefpi.steering.buffers import BranchMixSampler, EpisodeRef
+from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, TrainSettings
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class DPOSettings:
+    beta: float = 1.0
+    kappa: float = 0.02  # cap on the unpreferred term
+    penalty: float = 1.0  # λ of the SmoothL1 penalty beyond the cap
+    negative_buffer_size: int = 50
+    ema_decay: float = 0.995
+
+    def __post_init__(self) -> None:
+        if self.beta <= 0 or self.kappa < 0 or self.penalty < 0:
+            raise ValueError(f"dpo: beta must be > 0 and kappa, penalty >= 0; got {self.beta}, {self.kappa}, {self.penalty}.")
+        if not (0.0 <= self.ema_decay < 1.0):
+            raise ValueError(f"`dpo.ema_decay` must be in [0, 1), got {self.ema_decay}.")
+        if self.negative_buffer_size < 1:
+            raise ValueError(f"`dpo.negative_buffer_size` must be >= 1, got {self.negative_buffer_size}.")
+
+
+def dpo_loss(d_w: torch.Tensor, d_l: torch.Tensor, s: DPOSettings) -> torch.Tensor:
+    """The stabilised Diffusion-DPO loss from reference-relative errors (B,) each."""
+    capped = torch.clamp(d_l, max=s.kappa)
+    pref = -F.logsigmoid(-s.beta * (d_w - capped))
+    over = torch.relu(d_l - s.kappa)
+    return pref.mean() + s.penalty * F.smooth_l1_loss(over, torch.zeros_like(over))
+
+
+def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Sequence[EpisodeRef],
+                 negative: Sequence[EpisodeRef], settings: TrainSettings, dpo: DPOSettings, *,
+                 progress: bool = True, desc: str = "dpo") -> TrainResult:
+    """Fine-tune ``policy`` in place with DPO against a frozen copy of itself; EMA weights at the end."""
+    if not preferred or not negative:
+        raise ValueError(f"dpo needs preferred and negative rollouts, got {len(preferred)} and {len(negative)}.")
+    reference = copy.deepcopy(policy).eval().requires_grad_(False)
+    lengths = {r: episodes.episode_length(r) for r in {*preferred, *negative}}
+
+    def loader(refs, seed):
+        sampler = BranchMixSampler(list(refs), [], lengths, seed=seed)
+        return iter(torch.utils.data.DataLoader(episodes, batch_size=settings.batch_size, sampler=sampler,
+                                                num_workers=settings.num_workers))
+
+    winners, losers = loader(preferred, settings.seed), loader(negative, settings.seed + 1)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = AdamWConfig(lr=settings.lr, betas=settings.betas, eps=settings.eps,
+                            weight_decay=settings.weight_decay, grad_clip_norm=settings.grad_clip_norm).build(params)
+    scheduler = ConstantWithWarmupSchedulerConfig(num_warmup_steps=settings.warmup_steps).build(
+        optimizer, num_training_steps=settings.steps)
+    ema = [p.detach().clone() for p in params]
+    model = policy.backbone.diffusion
+    num_t = model.noise_scheduler.config.num_train_timesteps
+    torch.manual_seed(settings.seed)
+    policy.train()
+    result = TrainResult(steps=settings.steps, cond_fraction=0.0)
+    for _ in tqdm(range(settings.steps), desc=desc, disable=not progress):
+        bw, bl = preprocessor(next(winners)), preprocessor(next(losers))
+        b = min(bw["action"].shape[0], bl["action"].shape[0])
+        noise = torch.randn_like(bw["action"][:b])
+        t = torch.randint(0, num_t, (b,), device=noise.device)
+        bw, bl = _head(bw, b), _head(bl, b)
+        e_w, e_l = policy.denoising_error(bw, noise, t), policy.denoising_error(bl, noise, t)
+        with torch.no_grad():
+            r_w, r_l = reference.denoising_error(bw, noise, t), reference.denoising_error(bl, noise, t)
+        loss = dpo_loss(e_w - r_w, e_l - r_l, dpo)
+        loss.backward()
+        if settings.grad_clip_norm > 0:
+            torch.nn.utils.clip_grad_norm_(params, settings.grad_clip_norm)
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad()
+        with torch.no_grad():
+            for e, p in zip(ema, params, strict=True):
+                e.lerp_(p.detach(), 1.0 - dpo.ema_decay)
+        result.losses.append(float(loss.item()))
+    with torch.no_grad():
+        for e, p in zip(ema, params, strict=True):
+            p.copy_(e)
+    policy.eval()
+    return result
+
+
+def _head(batch: dict, b: int) -> dict:
+    return {k: (v[:b] if torch.is_tensor(v) or isinstance(v, list) else v) for k, v in batch.items()}
