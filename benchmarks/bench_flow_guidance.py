@@ -89,8 +89,8 @@ def two_pass(plain: PI05Policy, obs: dict, noise: torch.Tensor, guidance: Classi
             return x
 
         with mock.patch.object(module, "euler_integrate", capture):
-            plain.predict_action_chunk({**obs, OBS_LANGUAGE_TOKENS: obs[tokens], OBS_LANGUAGE_ATTENTION_MASK: obs[mask]},
-                                       noise=noise)
+            prompt = {OBS_LANGUAGE_TOKENS: obs[tokens], OBS_LANGUAGE_ATTENTION_MASK: obs[mask]}
+            plain.predict_action_chunk({**obs, **prompt}, noise=noise)
         velocities.append(captured["fn"])
     n = plain.config.num_inference_steps
     v_u, v_c = velocities

@@ -294,7 +294,8 @@ def test_training_step_is_lerobots_forward_on_the_task_prompt(assets, kind):
     policy = make_policy(assets, kind).train()
     plain = plain_twin(policy).train()
     chunk = policy.config.backbone.chunk_size
-    ds = LeRobotDataset("local/tiny", root=assets["root"] / "ds", delta_timestamps={"action": [i / 10 for i in range(chunk)]})
+    ds = LeRobotDataset("local/tiny", root=assets["root"] / "ds",
+                        delta_timestamps={"action": [i / 10 for i in range(chunk)]})
     pre, _ = make_prefpi_pre_post_processors(policy.config, dataset_stats=ds.meta.stats)
     batch = pre(next(iter(torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True,
                                                       generator=torch.Generator().manual_seed(0)))))
@@ -372,7 +373,8 @@ def test_paper_lora_preset_on_tiny_pi05(assets):
     batch = observations(assets, policy)
     chunk = policy.config.backbone.chunk_size
     peft_policy.train()
-    loss, _ = peft_policy(dict(batch, action=torch.randn(3, chunk, 2), action_is_pad=torch.zeros(3, chunk, dtype=torch.bool)))
+    loss, _ = peft_policy(dict(batch, action=torch.randn(3, chunk, 2),
+                               action_is_pad=torch.zeros(3, chunk, dtype=torch.bool)))
     loss.backward()
     for part in ("language_model.layers.0.self_attn.q_proj.lora_B", "gemma_expert.model.layers.1.mlp.down_proj.lora_B",
                  "vision_tower", "action_out_proj"):
