@@ -184,13 +184,16 @@ class _Handler(BaseHTTPRequestHandler):
                                                        source=session.source)
                 core.write_pending(session.iteration_dir, session.iteration, ranking, mode=data.get("mode"))
                 session.ranking, session.status = ranking, "submitted"
-                session.submitted.set()
         except core.SubmissionError as e:
             logger.info("ranking page: refused a submission: %s", e)
             return self._error(HTTPStatus.UNPROCESSABLE_ENTITY, str(e))
         preferred = select_top_successful(ranking, session.success, session.top_fraction)
         logger.info("ranking page: iteration %d submitted, preferred %s", session.iteration, preferred)
-        self._json(200, {"ok": True, "iteration": session.iteration, "order": ranking.order, "preferred": preferred})
+        try:
+            self._json(200, {"ok": True, "iteration": session.iteration, "order": ranking.order,
+                             "preferred": preferred})
+        finally:  # saved already; wake the driver only after the page has its answer
+            session.submitted.set()
 
     def _current(self, data: Any) -> RankingSession:
         session = self.server.session
