@@ -155,11 +155,14 @@ class TerminalSource:
         from lerobot_prefpi.ranking_ui.video import encode_episode_videos
 
         out = self.output_stream or sys.stdout
+        tty = bool(getattr(out, "isatty", lambda: False)())
         for i, r in enumerate(infos):
-            out.write(f"\rencoding videos {i + 1}/{len(infos)}")
-            out.flush()
+            if tty:
+                out.write(f"\rencoding videos {i + 1}/{len(infos)}")
+                out.flush()
             r.videos = encode_episode_videos(iteration_dir, r.episode, fps=self.fps)
-        out.write("\n")
+        n = sum(len(r.videos) for r in infos)
+        out.write(("\n" if tty else "") + f"{n} videos in {Path(iteration_dir) / 'videos'} (open them in any player)\n")
 
     def _table(self, iteration: int, infos: list[RolloutInfo], success: dict[int, bool], marks: dict[int, bool],
                fraction: float) -> None:
@@ -168,14 +171,15 @@ class TerminalSource:
         keys = sorted({k for r in infos for k in r.metrics}) if self.show_metrics else []
         self._print(f"iteration {iteration}: {len(infos)} rollouts, {n_ok} successful; the driver uses the top "
                     f"{fraction:g} of the successful = {need}.")
-        head = f"{'ep':>4}  {'success':<14}{'steps':>6}  " + "  ".join(f"{k[:16]:>16}" for k in keys)
+        widths = [max(len(k), 9) for k in keys]
+        head = f"{'ep':>4}  {'success':<14}{'steps':>6}  " + "  ".join(f"{k:>{w}}" for k, w in zip(keys, widths))
         self._print(head)
         for r in infos:
             verdict = "yes" if success[r.episode] else ("no" if r.detected is not None else "no detector")
             if r.episode in marks:
                 verdict = ("yes" if marks[r.episode] else "no") + " (marked)"
             row = f"{r.episode:>4}  {verdict:<14}{r.length:>6}  " + "  ".join(
-                f"{r.metrics.get(k, float('nan')):>16.4g}" for k in keys)
+                f"{r.metrics.get(k, float('nan')):>{w}.4g}" for k, w in zip(keys, widths))
             self._print(row)
             for view, path in r.videos.items():
                 self._print(f"        {view}: {path}")

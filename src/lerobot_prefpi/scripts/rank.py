@@ -65,7 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_prefpi.ranking_ui.web import WebSource
     from lerobot_prefpi.steering.io import atomic_write_json
 
-    iteration_dir, iteration = resolve_iteration_dir(args.dir)
+    try:
+        iteration_dir, iteration = resolve_iteration_dir(args.dir)
+    except FileNotFoundError as e:
+        print(f"lerobot-prefpi-rank: {e}", file=sys.stderr)
+        return 2
     if args.iteration is not None:
         iteration = args.iteration
     for done in (iteration_dir / "ranking.json", core.pending_path(iteration_dir)):
