@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from lerobot_prefpi.robots.target import GymTarget, ObsMapping, make_target
-from lerobot_prefpi.steering.config import SteerConfig
+from lerobot_prefpi.steering.config import GymTargetConfig, SteerConfig
 
 
 def obs_mapping_from(obs_map: dict[str, str]) -> ObsMapping | None:
@@ -29,13 +29,21 @@ def make_targets(cfg: SteerConfig) -> list:
         return [make_target(robot=cfg.robot)]
     if cfg.env is not None:
         return [make_target(cfg.env) for _ in range(cfg.n_envs)]
-    g = cfg.gym
+    return make_gym_targets(cfg.gym, cfg.n_envs)
+
+
+def make_gym_targets(g: GymTargetConfig, n: int) -> list[GymTarget]:
+    """``n`` targets over gymnasium id ``g.id`` with ``g.obs_map`` applied."""
     if g.package:
         import importlib
 
-        importlib.import_module(g.package)
+        module = importlib.import_module(g.package)
+        if g.package == "gymnasium_robotics":  # registers its ids only when asked
+            import gymnasium as gym
+
+            gym.register_envs(module)
     return [GymTarget(g.id, task=g.task or None, fps=g.fps, obs_mapping=obs_mapping_from(g.obs_map),
-                      gym_kwargs=g.kwargs) for _ in range(cfg.n_envs)]
+                      gym_kwargs=g.kwargs) for _ in range(n)]
 
 
 def max_episode_steps(target, default: int = 150) -> int:
