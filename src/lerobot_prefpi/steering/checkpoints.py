@@ -22,7 +22,6 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance_scale: 
     The processors (normalisation stats) are the checkpoint's own.
     """
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
-    from lerobot_prefpi.policy.guidance import GuidanceConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
     path = Path(path)
@@ -36,10 +35,7 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance_scale: 
         kw = {"device": device} if device else {}
         policy = PrefPIPolicy.from_backbone_pretrained(path, **kw)
     if guidance_scale is not None:
-        policy.config.guidance = GuidanceConfig(
-            scale=guidance_scale, start=policy.config.guidance.start, stop=policy.config.guidance.stop,
-            enabled=policy.config.guidance.enabled)
-        policy.guidance.config = policy.config.guidance
+        policy.config.guidance.scale = float(guidance_scale)  # read at every sampling step
     pre, post = make_pre_post_processors(
         policy.config, pretrained_path=str(path),
         preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}},

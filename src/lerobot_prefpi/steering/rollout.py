@@ -200,7 +200,7 @@ def rollout_episodes(
                 if done[j]:
                     continue
                 frames[j].append({**flatten_observation(obs[j]), "action": actions[j]})
-                if render:
+                if render and hasattr(target, "render"):
                     rendered[j].append(np.asarray(target.render()))
                 o, _, terminated, truncated, info = target.step(actions[j])
                 obs[j] = o
