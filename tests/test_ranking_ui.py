@@ -292,6 +292,19 @@ class Wrapper:  # the preference part of SteerConfig
     preference: PreferenceConfig = field(default_factory=HeightPreference)
 
 
+def test_web_source_returns_an_earlier_submission_without_asking(tmp_path):
+    from lerobot_prefpi.ranking_ui.web import WebSource
+
+    d = fake_iteration(tmp_path / "iter_000", success=(True, False), cams=(), render=False)
+    core.write_pending(d, 0, Ranking(order=[1, 0], source="web"))
+    src = WebSource(port=0, timeout_s=0.5, top_fraction=0.4)
+    try:
+        got = src.rank(0, [RolloutSummary(0, True, {}, 12), RolloutSummary(1, False, {}, 12)], d)
+        assert got.order == [1, 0] and src.server.session is None  # nothing was put on the page
+    finally:
+        src.close()
+
+
 def test_preference_configs_register_and_build(tmp_path, capsys):
     import draccus
 

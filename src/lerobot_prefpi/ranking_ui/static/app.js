@@ -94,6 +94,7 @@ function build(st) {
   $("#speed").value = String(S.speed);
   $("#message").textContent = ""; $("#message").className = "";
   const grid = $("#grid");
+  onScreen.disconnect();
   grid.replaceChildren(...st.rollouts.map(makeCard));
   $("#compare").hidden = true;
   update(st);
@@ -140,6 +141,13 @@ function makeCard(r) {
   return card;
 }
 
+// Fifty rollouts x several cameras: only the videos on screen play (the rest pause until scrolled to).
+const onScreen = new IntersectionObserver(entries => {
+  for (const e of entries) {
+    if (e.isIntersecting && !S.paused) e.target.play().catch(() => {}); else if (!e.isIntersecting) e.target.pause();
+  }
+});
+
 function makeVideo(url) {
   const v = document.createElement("video");
   v.src = url; v.muted = true; v.loop = true; v.autoplay = !S.paused; v.playsInline = true;
@@ -170,7 +178,7 @@ function fillViews(container, r, {large = false} = {}) {
     label.className = "label"; label.textContent = view;
     const v = makeVideo(r.videos[view]);
     v.dataset.view = view; v.dataset.episode = r.episode;
-    if (large) v.autoplay = true;
+    if (large) v.autoplay = true; else onScreen.observe(v);
     box.append(v, label);
     container.append(box);
   }
