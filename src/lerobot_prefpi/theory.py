@@ -72,7 +72,8 @@ def _check_cdf(cdf_values: np.ndarray | Sequence[float] | float) -> np.ndarray:
     if not np.all(np.isfinite(F)) or np.any(F < 0.0) or np.any(F > 1.0):
         bad = F[~(np.isfinite(F) & (F >= 0.0) & (F <= 1.0))].ravel()[:5]
         raise ValueError(
-            f"`cdf_values` must be CDF values F(u) in [0, 1] (the utility's CDF at each u), got e.g. {bad.tolist()}."
+            "`cdf_values` must be CDF values F(u) in [0, 1] (the utility's CDF at each u), "
+            f"got e.g. {bad.tolist()}."
         )
     return F
 
@@ -90,8 +91,9 @@ def log_selection_probability(cdf_values: np.ndarray | Sequence[float] | float, 
         with m < N) the value is floored at log(float64 tiny) ~ -708 instead of -inf, so that
         g^w = exp(w log g) is 1 at w = 0 and ~0 for w > 0.
 
-    The sum over j < m runs as a log-add-exp loop (O(m) vector operations, O(size) memory), stable
-    for F near 0 or 1 where the naive product under/overflows.
+    Both binomial tails are summed as log-add-exp loops (O(N) vector operations, O(size) memory):
+    the lower tail is log g, the upper tail log(1 - g), used through log1p where g > 1/2 so that
+    g near 1 keeps full precision; no product under/overflows for F near 0 or 1.
     """
     n, m = _check_n_m(n, m)
     F = _check_cdf(cdf_values)
@@ -101,11 +103,18 @@ def log_selection_probability(cdf_values: np.ndarray | Sequence[float] | float, 
     q = 1.0 - F  # Pr(another rollout beats u)
     with np.errstate(divide="ignore"):
         log_q, log_p = np.log(q), np.log(F)
-    out = np.full_like(F, -np.inf)
-    for j in range(m):  # m - 1 < k here
+    lower = np.full_like(F, -np.inf)  # log sum_{j < m} of the Binomial(k, q) pmf: log g
+    upper = np.full_like(F, -np.inf)  # log sum_{j >= m}: log (1 - g)
+    for j in range(k + 1):  # m - 1 < k here
         log_comb = math.lgamma(k + 1) - math.lgamma(j + 1) - math.lgamma(k - j + 1)
-        term = log_comb + (j * log_q if j > 0 else 0.0) + (k - j) * log_p  # k - j >= 1
-        out = np.logaddexp(out, term)
+        term = log_comb + (j * log_q if j > 0 else 0.0) + ((k - j) * log_p if j < k else 0.0)
+        if j < m:
+            lower = np.logaddexp(lower, term)
+        else:
+            upper = np.logaddexp(upper, term)
+    # near g = 1 the complement is the accurate one (log1p(-(1 - g))); elsewhere the direct sum
+    with np.errstate(divide="ignore", invalid="ignore"):  # the branch np.where discards
+        out = np.where(upper < math.log(0.5), np.log1p(-np.exp(upper)), lower)
     return np.maximum(np.minimum(out, 0.0), _LOG_TINY)
 
 
@@ -259,7 +268,9 @@ def tilted_moments(
     log_g = np.asarray(log_g, dtype=np.float64).ravel()
     scales = np.atleast_1d(np.asarray(scales, dtype=np.float64))
     if u.shape != log_g.shape or u.size < 2:
-        raise ValueError(f"`u` and `log_g` must be 1-D of the same length >= 2, got {u.shape} and {log_g.shape}.")
+        raise ValueError(
+            f"`u` and `log_g` must be 1-D of the same length >= 2, got {u.shape} and {log_g.shape}."
+        )
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(log_g)) and np.all(log_g <= 0)):
         raise ValueError("`u` must be finite and `log_g` finite and <= 0 (log of a probability).")
     if not np.all(np.isfinite(scales)):
@@ -305,7 +316,9 @@ def normal_mixture_cdf(
     mu = np.asarray(means, dtype=np.float64)
     sd = np.asarray(stds, dtype=np.float64)
     if not (w.shape == mu.shape == sd.shape and w.ndim == 1 and w.size >= 1):
-        raise ValueError(f"`weights`, `means`, `stds` must be 1-D of one length, got {w.shape}, {mu.shape}, {sd.shape}.")
+        raise ValueError(
+            f"`weights`, `means`, `stds` must be 1-D of one length, got {w.shape}, {mu.shape}, {sd.shape}."
+        )
     if np.any(w < 0) or w.sum() <= 0 or np.any(sd <= 0):
         raise ValueError("`weights` must be >= 0 with a positive sum and `stds` > 0.")
     u = np.asarray(u, dtype=np.float64)
