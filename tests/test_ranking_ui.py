@@ -27,7 +27,7 @@ import pytest
 
 import lerobot_prefpi  # noqa: F401
 from lerobot_prefpi.ranking_ui import core
-from lerobot_prefpi.ranking_ui.episodes import RolloutInfo, read_rollouts
+from lerobot_prefpi.ranking_ui.episodes import read_rollouts
 from lerobot_prefpi.ranking_ui.server import RankingServer, RankingSession
 from lerobot_prefpi.ranking_ui.video import encode_mp4, video_path, views_in
 from lerobot_prefpi.steering.io import atomic_write_json, atomic_write_npz
@@ -153,7 +153,8 @@ def test_file_names_agree_with_the_rollout_module(tmp_path):
     from lerobot_prefpi.steering import rollout
 
     assert episodes.render_npz(tmp_path, 7) == rollout.render_path(tmp_path, 7)
-    assert (episodes.episode_npz(tmp_path, 7), episodes.episode_json(tmp_path, 7)) == rollout._episode_paths(tmp_path, 7)
+    ours = (episodes.episode_npz(tmp_path, 7), episodes.episode_json(tmp_path, 7))
+    assert ours == rollout._episode_paths(tmp_path, 7)
     fake_iteration(tmp_path, success=(True, None))
     infos = read_rollouts(tmp_path)
     assert [(i.episode, i.detected, i.success) for i in infos] == [(0, True, True), (1, None, False)]
@@ -356,7 +357,8 @@ def browser():
     except ImportError:
         why = "selenium is not installed (bash scripts/install_browser.sh)"
     if why is None and not (os.access(CHROMIUM, os.X_OK) and os.access(CHROMEDRIVER, os.X_OK)):
-        why = f"{CHROMIUM} / {CHROMEDRIVER} missing (apt-get install chromium chromium-driver; scripts/install_browser.sh)"
+        why = (f"{CHROMIUM} / {CHROMEDRIVER} missing "
+               "(apt-get install chromium chromium-driver; scripts/install_browser.sh)")
     if why is not None:
         if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
             pytest.fail(f"browser tests need a headless Chromium in CI: {why}")
@@ -409,6 +411,10 @@ def click(drv, selector):
     drv.execute_script("document.querySelector(arguments[0]).click()", selector)
 
 
+def text(drv, selector):
+    return drv.execute_script("return document.querySelector(arguments[0]).textContent", selector)
+
+
 def card(ep, inner=""):
     return f'#grid .card[data-episode="{ep}"] {inner}'.strip()
 
@@ -450,9 +456,9 @@ def test_page_in_chromium_standalone_rank_cli(browser, tmp_path):
         assert not drv.execute_script(visible, card(0, ".metrics"))  # hidden: no anchoring
         click(drv, "#show-metrics")
         assert drv.execute_script(visible, card(0, ".metrics"))
-        assert "max_height_grasped" in drv.execute_script(f"return document.querySelector('{card(1, '.metrics')}').textContent")
+        assert "max_height_grasped" in text(drv, card(1, ".metrics"))
         # 3 successful -> pick 2. Mark episode 4 (no detector) succeeded and episode 0 failed: still 3 -> 2.
-        assert "no detector" in drv.execute_script(f"return document.querySelector('{card(4, '.verdict')}').textContent")
+        assert "no detector" in text(drv, card(4, ".verdict"))
         click(drv, card(4, ".mark-btn"))
         click(drv, card(0, ".mark-btn"))
         click(drv, card(0, ".pick-btn"))  # refused on the page: marked failed
@@ -467,10 +473,12 @@ def test_page_in_chromium_standalone_rank_cli(browser, tmp_path):
         # reload: marks, picks and the metrics toggle are kept (server-side draft)
         drv.refresh()
         wait_videos_loaded(drv, 15)
-        assert drv.execute_script("return [...document.querySelectorAll('#grid .card.picked')].map(c => c.dataset.episode)") == ["3"]
+        assert drv.execute_script("return [...document.querySelectorAll('#grid .card.picked')]"
+                                  ".map(c => c.dataset.episode)") == ["3"]
         assert drv.execute_script("return document.getElementById('show-metrics').checked")
-        assert drv.execute_script(f"return document.querySelector('{card(0, '.verdict')}').textContent") == "failed"
-        assert drv.execute_script(f"return document.querySelector('{card(4, '.verdict')}').className").endswith("marked")
+        assert text(drv, card(0, ".verdict")) == "failed"
+        assert drv.execute_script("return document.querySelector(arguments[0]).className",
+                                  card(4, ".verdict")).endswith("marked")
         # compare two side by side
         click(drv, card(1, ".compare-btn"))
         click(drv, card(3, ".compare-btn"))

@@ -29,11 +29,11 @@ class WebPreference(PreferenceConfig):
         open_browser: open the page in this machine's default browser.
     """
 
-    host: str = "127.0.0.1"
-    port: int = 8765
-    timeout_s: float = 0.0
-    fps: int = 10
-    open_browser: bool = False
+    host: str = "127.0.0.1"  # 0.0.0.0: listen on every interface
+    port: int = 8765  # 0: a free port (the URL is printed)
+    timeout_s: float = 0.0  # per iteration; 0: wait forever
+    fps: int = 10  # video playback rate
+    open_browser: bool = False  # open the page in this machine's browser
 
     def __post_init__(self) -> None:
         if not (0 <= self.port <= 65535):
@@ -64,10 +64,10 @@ class TerminalPreference(PreferenceConfig):
         confirm: ask before accepting a ranking.
     """
 
-    fps: int = 10
-    videos: bool = True
-    show_metrics: bool = True
-    confirm: bool = True
+    fps: int = 10  # frame rate of the MP4s
+    videos: bool = True  # encode MP4s of every view and list their paths
+    show_metrics: bool = True  # list the scripted metrics
+    confirm: bool = True  # ask before accepting a ranking
 
     def __post_init__(self) -> None:
         if self.fps < 1:

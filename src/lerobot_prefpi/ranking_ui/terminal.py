@@ -78,7 +78,8 @@ class TerminalSource:
         episodes = [r.episode for r in rollouts]
         earlier = core.read_pending(iteration_dir, iteration, episodes)
         if earlier is not None:
-            self._print(f"iteration {iteration}: using the ranking already submitted ({core.pending_path(iteration_dir)})")
+            self._print(f"iteration {iteration}: using the ranking already submitted "
+                        f"({core.pending_path(iteration_dir)})")
             return earlier
         fraction = resolve_top_fraction(self)
         infos = rollout_infos(rollouts, iteration_dir)
@@ -148,7 +149,8 @@ class TerminalSource:
             return core.ranking_from_order(eps, success, marks, source=self.name)
         except core.SubmissionError as e:
             if len(eps) == need and len(eps) < len(infos):
-                raise core.SubmissionError(f"{e} To pick the preferred subset instead, type: pick {' '.join(map(str, eps))}") from None
+                hint = f"To pick the preferred subset instead, type: pick {' '.join(map(str, eps))}"
+                raise core.SubmissionError(f"{e} {hint}") from None
             raise
 
     def _encode(self, infos: list[RolloutInfo], iteration_dir: Path) -> None:
