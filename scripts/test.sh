@@ -6,6 +6,11 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
+# Debian's Chromium + chromedriver for the ranking page's browser tests (CI must have them).
+if ! bash scripts/install_browser.sh; then
+  if [ "${CI:-}" = true ]; then echo "test.sh: could not install the browser for the ranking-page tests" >&2; exit 1; fi
+  echo "test.sh: no browser; the ranking-page browser tests will be skipped (with the reason)" >&2
+fi
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
 export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 set +e

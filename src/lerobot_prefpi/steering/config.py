@@ -98,7 +98,7 @@ class SteerConfig:
     # Algorithm 1
     iterations: int = 3  # K
     rollouts: int = 40  # N per iteration
-    top_fraction: float = 0.4  # D+_k = top 40% of the successful rollouts
+    top_fraction: float = 0.4  # D+_k = the top 40 percent of the successful rollouts
     buffer_size: int = 40  # FIFO capacity of D+
     uncond_ratio: float = 0.4  # episodes drawn uncond : cond = 0.4 : 1
     guidance_scale: float = 5.0  # w of the policy each iteration deploys

@@ -54,6 +54,8 @@ class SteeringRun:
 
     def __init__(self, cfg: SteerConfig, targets: list, preference: PreferenceSource):
         self.cfg, self.targets, self.preference = cfg, targets, preference
+        if hasattr(preference, "top_fraction"):  # a person's page shows how many the driver will use
+            preference.top_fraction = cfg.top_fraction
         self.out = Path(cfg.output_dir)
         self.state_path = self.out / "state.json"
 
