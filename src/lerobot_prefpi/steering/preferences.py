@@ -165,17 +165,30 @@ def _metric(r: RolloutSummary, key: str) -> float:
     return float(r.metrics[key])
 
 
-@PreferenceConfig.register_subclass("height")
+@PreferenceConfig.register_subclass("metric")
 @dataclass
-class HeightPreference(PreferenceConfig):
-    """Higher transport (max cube height while grasped) preferred. ``lower=true`` inverts it."""
+class MetricPreference(PreferenceConfig):
+    """Any episode metric the target reports, higher (or ``lower=true``) preferred."""
 
     metric: str = "max_height_grasped"
     lower: bool = False
 
     def build(self) -> PreferenceSource:
         sign = -1.0 if self.lower else 1.0
-        return ScriptedScorer(self.type, lambda r: sign * _metric(r, self.metric))
+        return ScriptedScorer(f"metric:{self.metric}", lambda r: sign * _metric(r, self.metric))
+
+
+@PreferenceConfig.register_subclass("height")
+@dataclass
+class HeightPreference(MetricPreference):
+    """Higher transport (max cube height while grasped) preferred. ``lower=true`` inverts it."""
+
+    metric: str = "max_height_grasped"
+
+    def build(self) -> PreferenceSource:
+        source = super().build()
+        source.name = self.type
+        return source
 
 
 @PreferenceConfig.register_subclass("time")
@@ -231,17 +244,6 @@ class SuccessPreference(PreferenceConfig):
         return ScriptedScorer(self.type, lambda r: 0.0)
 
 
-@PreferenceConfig.register_subclass("metric")
-@dataclass
-class MetricPreference(PreferenceConfig):
-    """Any episode metric the target reports, higher (or ``lower=true``) preferred."""
-
-    metric: str = "max_height_grasped"
-    lower: bool = False
-
-    def build(self) -> PreferenceSource:
-        sign = -1.0 if self.lower else 1.0
-        return ScriptedScorer(f"metric:{self.metric}", lambda r: sign * _metric(r, self.metric))
 
 
 class FileSource:
