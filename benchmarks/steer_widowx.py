@@ -1,0 +1,117 @@
+"""The headline experiment in simulation: PrefPI vs IFBC vs DPO from one base policy.
+
+Demonstrations with transport heights spread around 10 cm -> one base diffusion policy (the
+README's main job makes both: `bash examples/widowx_height.sh`) -> for each method and seed, K
+iterations of N rollouts ranked by the same scripted scorer -> a table and an overlay plot of the
+metric and the success rate per iteration, methods side by side.
+
+    # paper scale (3 x 50 labels), height preference, 2 seeds:
+    .venv/bin/python benchmarks/steer_widowx.py --iterations 3 --rollouts 50 --seeds 0 1
+    # the speed preference (completion time, faster preferred):
+    .venv/bin/python benchmarks/steer_widowx.py --preference time --metric completion_time
+    # small and quick:
+    .venv/bin/python benchmarks/steer_widowx.py --iterations 2 --rollouts 20 --ft-steps 200 --methods prefpi ifbc
+
+Goals (issue 7): PrefPI >= 2.0x the base height after 3 x 50 rollouts at >= 90% success, and a shift
+>= 1.5x IFBC's. Write what you measured (and where it fell short) in docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
+    if not (out / "summary.json").is_file():
+        cmd = [str(Path(sys.executable).parent / "lerobot-prefpi-steer"), f"--policy.path={args.policy}",
+               "--env.type=prefpi_widowx", "--env.obs_type=state", f"--preference.type={args.preference}",
+               f"--method={method}", f"--iterations={args.iterations}", f"--rollouts={args.rollouts}",
+               f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
+               f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={1000 + 7919 * seed}",
+               f"--guidance_scale={args.w}", f"--output_dir={out}", "--progress=false",
+               f"--resume={str((out / 'state.json').is_file()).lower()}"]
+        print(" ".join(cmd), flush=True)
+        subprocess.run(cmd, check=True, env=args.env, stdout=subprocess.DEVNULL)
+    return json.loads((out / "summary.json").read_text())["history"]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", default=str(ROOT / "outputs/widowx_height/base/checkpoints/last/pretrained_model"))
+    p.add_argument("--methods", nargs="+", default=["prefpi", "ifbc", "dpo"])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--preference", default="height")
+    p.add_argument("--metric", default="max_height_grasped")
+    p.add_argument("--iterations", type=int, default=3)
+    p.add_argument("--rollouts", type=int, default=50)
+    p.add_argument("--n-envs", type=int, default=10)
+    p.add_argument("--ft-steps", type=int, default=300)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--w", type=float, default=5.0)
+    p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
+    args = p.parse_args()
+    if not Path(args.policy, "model.safetensors").is_file():
+        sys.exit(f"no base policy at {args.policy}: run `bash examples/widowx_height.sh` first, or pass --policy")
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1"}
+    menagerie = ROOT.parent / "shared" / "menagerie"
+    if "MENAGERIE_ROOT" not in env and (menagerie / "trossen_wx250s").is_dir():
+        env["MENAGERIE_ROOT"] = str(menagerie)
+    args.env = env
+    tag = f"{args.preference}_K{args.iterations}_N{args.rollouts}"
+    results: dict[str, list[list[dict]]] = {}
+    for method in args.methods:
+        results[method] = [run_method(args, method, s, args.out / tag / f"{method}_seed{s}") for s in args.seeds]
+
+    m = args.metric
+    print(f"\n== {tag}: {m} (mean over rollouts; mean ± std over seeds) and success per iteration ==")
+    print(f"{'method':>8} " + " ".join(f"{'iter ' + str(k):>20}" for k in range(args.iterations)) + f" {'ratio vs base':>14}")
+    summary = {}
+    for method, runs in results.items():
+        vals = np.array([[h["metrics"][m]["mean"] for h in run] for run in runs])  # (seeds, K)
+        succ = np.array([[h["success_rate"] for h in run] for run in runs])
+        cells = [f"{vals[:, k].mean():8.4f}±{vals[:, k].std():.3f} {100 * succ[:, k].mean():3.0f}%"
+                 for k in range(vals.shape[1])]
+        ratio = vals[:, -1].mean() / vals[:, 0].mean() if vals[:, 0].mean() else float("nan")
+        print(f"{method:>8} " + " ".join(f"{c:>20}" for c in cells) + f" {ratio:>14.2f}")
+        summary[method] = {"metric_mean": vals.mean(0).tolist(), "metric_std": vals.std(0).tolist(),
+                           "success": succ.mean(0).tolist(), "ratio_last_vs_first": float(ratio)}
+    print("(iteration k = rollouts of pi_k; iteration 0 is the shared base policy)")
+    (args.out / tag).mkdir(parents=True, exist_ok=True)
+    (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
+    _plot(summary, m, args.out / tag / "headline.png")
+    print(f"wrote {args.out / tag / 'headline.json'} and headline.png")
+
+
+def _plot(summary: dict, metric: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for method, s in summary.items():
+        ks = range(len(s["metric_mean"]))
+        a.errorbar(ks, s["metric_mean"], yerr=s["metric_std"], marker="o", capsize=3, label=method)
+        b.plot(ks, [100 * v for v in s["success"]], marker="o", label=method)
+    a.set(xlabel="iteration", ylabel=metric, title=f"{metric} per iteration")
+    b.set(xlabel="iteration", ylabel="success [%]", ylim=(0, 105), title="success rate")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
