@@ -244,3 +244,26 @@ def test_physics_blow_up_ends_episode_as_failure(raw_env, tmp_path, monkeypatch)
     obs, reward, term, _, info = raw_env.step(np.r_[np.array(C.HOME_QPOS), 1.0].astype(np.float32))
     assert term and reward == 0.0 and info["failure_reason"] == "physics_unstable"
     assert raw_env.observation_space.contains(obs)
+
+
+def test_scene_randomization_scales_the_pose_ranges():
+    import gymnasium as gym
+    import numpy as np
+    import pytest
+
+    from lerobot_prefpi.envs import WIDOWX_GYM_ID
+
+    def poses(s, seeds):
+        env = gym.make(WIDOWX_GYM_ID, obs_type="state", render_mode=None, scene_randomization=s)
+        out = []
+        for seed in seeds:
+            _, info = env.reset(seed=seed)
+            out.append(np.abs(np.asarray(info["cube_pos"][:2])))  # |y|: the side stays random
+        env.close()
+        return np.array(out)
+
+    full, fixed, narrow = poses(1.0, range(6)), poses(0.0, range(6)), poses(0.2, range(6))
+    assert np.ptp(fixed, axis=0).max() < 1e-6  # same nominal pose every seed
+    assert np.ptp(full, axis=0).min() > 4 * np.ptp(narrow, axis=0).max() > 0
+    with pytest.raises(ValueError, match="scene_randomization"):
+        gym.make(WIDOWX_GYM_ID, obs_type="state", render_mode=None, scene_randomization=1.5)

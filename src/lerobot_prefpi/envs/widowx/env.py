@@ -96,6 +96,9 @@ class WidowXCubePickPlaceEnv(gym.Env):
         control_mode: "joint" or "ee_delta".
         terminate_on_success: end the episode on the first successful step.
         init_joint_noise: std [rad] of Gaussian noise on the home pose at reset.
+        scene_randomization: in [0, 1], scales the cube/plate position ranges about their centres
+            and the cube yaw range (1 = the full workspace, 0 = fixed nominal poses; which side of
+            the x axis the cube is on stays random). Small values suit CPU-sized demo sets.
         ee_max_delta, ee_max_dyaw: ee_delta scaling [m / step], [rad / step].
         instruction: the language task (the ``task`` and ``task_description`` attributes).
 
@@ -116,6 +119,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         control_mode: str = "joint",
         terminate_on_success: bool = True,
         init_joint_noise: float = 0.02,
+        scene_randomization: float = 1.0,
         ee_max_delta: float = 0.03,
         ee_max_dyaw: float = 0.2,
         instruction: str = C.TASK,
@@ -141,6 +145,9 @@ class WidowXCubePickPlaceEnv(gym.Env):
         self.vis_height, self.vis_width = visualization_height, visualization_width
         self.terminate_on_success = terminate_on_success
         self.init_joint_noise = init_joint_noise
+        if not 0.0 <= scene_randomization <= 1.0:
+            raise ValueError(f"scene_randomization must be in [0, 1], got {scene_randomization}")
+        self.scene_randomization = float(scene_randomization)
         self.ee_max_delta, self.ee_max_dyaw = ee_max_delta, ee_max_dyaw
         self.task = instruction  # LeRobot's eval reads `task_description`, then `task`
         self.task_description = instruction
@@ -190,9 +197,13 @@ class WidowXCubePickPlaceEnv(gym.Env):
         d.ctrl[self._act[C.GRIPPER]] = C.FINGER_OPEN
 
         side = 1.0 if rng.random() < 0.5 else -1.0
-        cube_xy = np.array([rng.uniform(*C.WORKSPACE_X), side * rng.uniform(*C.WORKSPACE_Y_ABS)])
-        plate_xy = np.array([rng.uniform(*C.WORKSPACE_X), -side * rng.uniform(*C.WORKSPACE_Y_ABS)])
-        cube_yaw = rng.uniform(*C.CUBE_YAW_RANGE)
+        def draw(lo_hi):  # uniform over the range shrunk about its centre by scene_randomization
+            c, h = (lo_hi[0] + lo_hi[1]) / 2, (lo_hi[1] - lo_hi[0]) / 2 * self.scene_randomization
+            return rng.uniform(c - h, c + h)
+
+        cube_xy = np.array([draw(C.WORKSPACE_X), side * draw(C.WORKSPACE_Y_ABS)])
+        plate_xy = np.array([draw(C.WORKSPACE_X), -side * draw(C.WORKSPACE_Y_ABS)])
+        cube_yaw = draw(C.CUBE_YAW_RANGE)
         cube_xy = np.asarray(options.pop("cube_pos", cube_xy), float)[:2]
         plate_xy = np.asarray(options.pop("plate_pos", plate_xy), float)[:2]
         cube_yaw = float(options.pop("cube_yaw", cube_yaw))

@@ -46,6 +46,7 @@ class WidowXEnvConfig(EnvConfig):
     control_mode: str = "joint"  # joint: 7 absolute joint targets; ee_delta: 5-D [dx, dy, dz, dyaw, g]
     terminate_on_success: bool = True
     init_joint_noise: float = 0.02  # [rad] std on the home pose at reset
+    scene_randomization: float = 1.0  # 1 = full workspace of cube/plate poses, 0 = fixed nominal poses
     instruction: str = C.TASK  # language task, exposed as the env's task / task_description
 
     features: dict[str, PolicyFeature] = field(default_factory=dict)
@@ -106,6 +107,7 @@ class WidowXEnvConfig(EnvConfig):
             "control_mode": self.control_mode,
             "terminate_on_success": self.terminate_on_success,
             "init_joint_noise": self.init_joint_noise,
+            "scene_randomization": self.scene_randomization,
             "instruction": self.instruction,
             "max_episode_steps": self.episode_length,
         }
