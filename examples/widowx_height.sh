@@ -15,6 +15,8 @@ ITERATIONS="${ITERATIONS:-3}"
 ROLLOUTS="${ROLLOUTS:-30}"
 FT_STEPS="${FT_STEPS:-300}"
 SCENE="${SCENE:-0.2}"   # cube/plate pose randomisation (1 = full workspace); small suits a CPU-sized demo set
+# and the cube always starts on the same side (--mirror_scene=false): 40 demos and a 15-minute CPU
+# training do not learn the full randomised task (measured: 0/30 successes at SCENE=1 and at 0.2 mirrored)
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
 [ -d "$MENAGERIE_ROOT/trossen_wx250s" ] || unset MENAGERIE_ROOT   # then mujoco_menagerie downloads it once
 export MUJOCO_GL="${MUJOCO_GL:-egl}" WANDB_MODE=disabled HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
@@ -25,7 +27,7 @@ step "1/3 scripted demonstrations: $DEMOS episodes, state observations, heights 
 if [ ! -f "$OUT/demos/meta/info.json" ]; then
   $BIN/lerobot-prefpi-demos --repo_id=local/widowx_height_demos --root="$OUT/demos" --overwrite=true \
     --num_episodes="$DEMOS" --cameras='[]' --height.center=0.10 --height.spread=0.08 \
-    --scene_randomization="$SCENE"
+    --scene_randomization="$SCENE" --mirror_scene=false
 else echo "already there"; fi
 
 step "2/3 base diffusion policy with lerobot-train: $BASE_STEPS steps -> $OUT/base"
@@ -43,7 +45,7 @@ else echo "already there"; fi
 step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport -> $OUT/steer"
 RESUME=false; [ -f "$OUT/steer/state.json" ] && RESUME=true
 $BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
-  --env.scene_randomization="$SCENE" \
+  --env.scene_randomization="$SCENE" --env.mirror_scene=false \
   --preference.type=height --iterations="$ITERATIONS" --rollouts="$ROLLOUTS" --n_envs=6 \
   --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=1e-4 --guidance_scale=5 \
   --output_dir="$OUT/steer" --resume=$RESUME

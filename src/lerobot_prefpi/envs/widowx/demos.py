@@ -69,6 +69,7 @@ class DemosConfig:
     max_steps: int = 150  # control steps per episode
     max_failure_fraction: float = 0.5  # give up when more than this fraction of the seeds fail
     scene_randomization: float = 1.0  # cube/plate pose ranges (1 = full workspace); match --env.scene_randomization
+    mirror_scene: bool = True  # cube/plate sides random; match --env.mirror_scene
 
     # behaviour priors of the scripted expert
     height: Spread = field(default_factory=lambda: Spread(0.10, 0.0))  # transport height [m]
@@ -145,7 +146,8 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
     obs_type = "pixels_agent_pos_state" if cfg.cameras else "state"
     env = gym.make(WIDOWX_GYM_ID, obs_type=obs_type, observation_height=cfg.image_height,
                    observation_width=cfg.image_width, render_mode=None, max_episode_steps=cfg.max_steps,
-                   instruction=cfg.task, scene_randomization=cfg.scene_randomization)
+                   instruction=cfg.task, scene_randomization=cfg.scene_randomization,
+                   mirror_scene=cfg.mirror_scene)
     ds = LeRobotDataset.create(repo_id=cfg.repo_id, fps=C.CONTROL_FPS, features=dataset_features(cfg),
                                root=cfg.root, robot_type="widowx250_sim", use_videos=cfg.video,
                                image_writer_threads=2 if cfg.cameras else 0)

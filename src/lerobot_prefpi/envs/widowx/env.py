@@ -99,6 +99,8 @@ class WidowXCubePickPlaceEnv(gym.Env):
         scene_randomization: in [0, 1], scales the cube/plate position ranges about their centres
             and the cube yaw range (1 = the full workspace, 0 = fixed nominal poses; which side of
             the x axis the cube is on stays random). Small values suit CPU-sized demo sets.
+        mirror_scene: cube and plate swap sides of the x axis at random (True), or the cube is
+            always on the +y side (False).
         ee_max_delta, ee_max_dyaw: ee_delta scaling [m / step], [rad / step].
         instruction: the language task (the ``task`` and ``task_description`` attributes).
 
@@ -120,6 +122,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         terminate_on_success: bool = True,
         init_joint_noise: float = 0.02,
         scene_randomization: float = 1.0,
+        mirror_scene: bool = True,
         ee_max_delta: float = 0.03,
         ee_max_dyaw: float = 0.2,
         instruction: str = C.TASK,
@@ -148,6 +151,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         if not 0.0 <= scene_randomization <= 1.0:
             raise ValueError(f"scene_randomization must be in [0, 1], got {scene_randomization}")
         self.scene_randomization = float(scene_randomization)
+        self.mirror_scene = bool(mirror_scene)
         self.ee_max_delta, self.ee_max_dyaw = ee_max_delta, ee_max_dyaw
         self.task = instruction  # LeRobot's eval reads `task_description`, then `task`
         self.task_description = instruction
@@ -196,7 +200,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         d.ctrl[self._arm_act] = q
         d.ctrl[self._act[C.GRIPPER]] = C.FINGER_OPEN
 
-        side = 1.0 if rng.random() < 0.5 else -1.0
+        side = 1.0 if rng.random() < 0.5 or not self.mirror_scene else -1.0
         def draw(lo_hi):  # uniform over the range shrunk about its centre by scene_randomization
             c, h = (lo_hi[0] + lo_hi[1]) / 2, (lo_hi[1] - lo_hi[0]) / 2 * self.scene_randomization
             return rng.uniform(c - h, c + h)

@@ -47,6 +47,7 @@ class WidowXEnvConfig(EnvConfig):
     terminate_on_success: bool = True
     init_joint_noise: float = 0.02  # [rad] std on the home pose at reset
     scene_randomization: float = 1.0  # 1 = full workspace of cube/plate poses, 0 = fixed nominal poses
+    mirror_scene: bool = True  # cube/plate swap sides at random; false: cube always on +y
     instruction: str = C.TASK  # language task, exposed as the env's task / task_description
 
     features: dict[str, PolicyFeature] = field(default_factory=dict)
@@ -108,6 +109,7 @@ class WidowXEnvConfig(EnvConfig):
             "terminate_on_success": self.terminate_on_success,
             "init_joint_noise": self.init_joint_noise,
             "scene_randomization": self.scene_randomization,
+            "mirror_scene": self.mirror_scene,
             "instruction": self.instruction,
             "max_episode_steps": self.episode_length,
         }
