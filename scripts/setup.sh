@@ -44,7 +44,7 @@ if [ "$cache" = off ]; then venv="$root/.venv"; else venv="$cache/venv-$key"; fi
 
 if [ "$(cat "$venv/.deps-key" 2>/dev/null)" != "$key" ]; then
   echo "setup: creating $venv with $py (first time for these dependencies: LeRobot 0.6.1 + torch, ~10 min)"
-  if [ "$venv" = "$root/.venv" ] || [ -L .venv ]; then rm -rf .venv; fi
+  # A linked .venv keeps pointing at the old cache until the new one is complete (below).
   rm -rf "$venv"; mkdir -p "$(dirname "$venv")"
   "$py" -m venv "$venv"
   "$venv/bin/python" -m pip install -q --upgrade pip
