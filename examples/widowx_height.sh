@@ -15,8 +15,9 @@ ITERATIONS="${ITERATIONS:-3}"
 ROLLOUTS="${ROLLOUTS:-30}"
 FT_STEPS="${FT_STEPS:-300}"
 SCENE="${SCENE:-0.2}"   # cube/plate pose randomisation (1 = full workspace); small suits a CPU-sized demo set
-# and the cube always starts on the same side (--mirror_scene=false): 40 demos and a 15-minute CPU
-# training do not learn the full randomised task (measured: 0/30 successes at SCENE=1 and at 0.2 mirrored)
+# and the cube always starts on the same side (--mirror_scene=false). Measured on a 2-core CPU: this
+# base policy (2500 steps) still fails the grasp (0/30 at SCENE=1, at 0.2 mirrored and at 0.2 unmirrored),
+# so the steering finds no successful rollout to select; raise DEMOS / BASE_STEPS (docs/benchmarks.md).
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
 [ -d "$MENAGERIE_ROOT/trossen_wx250s" ] || unset MENAGERIE_ROOT   # then mujoco_menagerie downloads it once
 export MUJOCO_GL="${MUJOCO_GL:-egl}" WANDB_MODE=disabled HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
