@@ -271,6 +271,23 @@ class GuidedFlowPolicy:
 
 
 class _GuidedPaliGemmaPolicy(GuidedFlowPolicy):
+    model_cls: type  # GuidedPI0Model / GuidedPI05Model
+
+    def __init__(self, config: PI0Config | PI05Config, *, guidance: ClassifierFreeGuidance,
+                 vlm_size: VLMSizeConfig | None = None):
+        # Not PI0Policy/PI05Policy.__init__: it would build a second, unguided (full-size) model.
+        require_package("transformers", extra="pi")
+        PreTrainedPolicy.__init__(self, config)
+        config.validate_features()
+        self.config = config
+        self.guidance = guidance
+        self.init_rtc_processor()
+        self.model = self.model_cls(config, self.rtc_processor, guidance=guidance, vlm_size=vlm_size)
+        if config.gradient_checkpointing:
+            self.model.gradient_checkpointing_enable()
+        self.model.to(config.device)
+        self.reset()
+
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs: Any) -> Tensor:
         """Guided chunk, (B, chunk_size, action_dim); ``noise`` (B, chunk_size, max_action_dim)."""
@@ -287,39 +304,14 @@ class GuidedPI0Policy(_GuidedPaliGemmaPolicy, modeling_pi0.PI0Policy):
     """LeRobot's ``PI0Policy`` over :class:`GuidedPI0Model` (keys, queues, forward: LeRobot's)."""
 
     name = "prefpi_pi0_backbone"
-
-    def __init__(self, config: PI0Config, *, guidance: ClassifierFreeGuidance, vlm_size: VLMSizeConfig | None = None):
-        # Not PI0Policy.__init__: it would build a second, unguided (full-size) model.
-        require_package("transformers", extra="pi")
-        PreTrainedPolicy.__init__(self, config)
-        config.validate_features()
-        self.config = config
-        self.guidance = guidance
-        self.init_rtc_processor()
-        self.model = GuidedPI0Model(config, self.rtc_processor, guidance=guidance, vlm_size=vlm_size)
-        if config.gradient_checkpointing:
-            self.model.gradient_checkpointing_enable()
-        self.model.to(config.device)
-        self.reset()
+    model_cls = GuidedPI0Model
 
 
 class GuidedPI05Policy(_GuidedPaliGemmaPolicy, modeling_pi05.PI05Policy):
     """LeRobot's ``PI05Policy`` over :class:`GuidedPI05Model`."""
 
     name = "prefpi_pi05_backbone"
-
-    def __init__(self, config: PI05Config, *, guidance: ClassifierFreeGuidance, vlm_size: VLMSizeConfig | None = None):
-        require_package("transformers", extra="pi")
-        PreTrainedPolicy.__init__(self, config)
-        config.validate_features()
-        self.config = config
-        self.guidance = guidance
-        self.init_rtc_processor()
-        self.model = GuidedPI05Model(config, self.rtc_processor, guidance=guidance, vlm_size=vlm_size)
-        if config.gradient_checkpointing:
-            self.model.gradient_checkpointing_enable()
-        self.model.to(config.device)
-        self.reset()
+    model_cls = GuidedPI05Model
 
 
 class GuidedSmolVLAModel(GuidedFlowModel, modeling_smolvla.VLAFlowMatching):
