@@ -38,14 +38,10 @@ from lerobot_prefpi.steering.config import SteerConfig
 @parser.wrap()
 def steer(cfg: SteerConfig):
     from lerobot_prefpi.steering.loop import SteeringRun
-    from lerobot_prefpi.steering.targets import make_targets
+    from lerobot_prefpi.steering.targets import closing_all, make_targets
 
-    targets = make_targets(cfg)
-    try:
+    with closing_all(make_targets(cfg)) as targets:
         return SteeringRun(cfg, targets, cfg.preference.build()).run()
-    finally:
-        for t in targets:
-            t.close()
 
 
 def main() -> None:

@@ -54,15 +54,12 @@ class SweepConfig:
 def sweep(cfg: SweepConfig):
     from lerobot_prefpi.robots.target import make_target
     from lerobot_prefpi.steering.sweep import guidance_sweep
+    from lerobot_prefpi.steering.targets import closing_all
 
-    targets = [make_target(cfg.env) for _ in range(cfg.n_envs)]
-    try:
+    with closing_all([make_target(cfg.env) for _ in range(cfg.n_envs)]) as targets:
         return guidance_sweep(cfg.policy.pretrained_path, targets, cfg.scales, cfg.rollouts, cfg.output_dir,
                               metric=cfg.metric, seed=cfg.seed, max_steps=cfg.max_steps, device=cfg.device,
                               progress=cfg.progress)
-    finally:
-        for t in targets:
-            t.close()
 
 
 def main() -> None:

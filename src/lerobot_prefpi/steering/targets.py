@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 from lerobot_prefpi.robots.target import GymTarget, ObsMapping, make_target
 from lerobot_prefpi.steering.config import GymTargetConfig, SteerConfig
 
@@ -56,3 +59,13 @@ def max_episode_steps(target, default: int = 150) -> int:
         if value:
             return int(value)
     return default
+
+
+@contextlib.contextmanager
+def closing_all(targets: list) -> Iterator[list]:
+    """``with closing_all(make_targets(cfg)) as targets:`` closes every target (envs, robots) on exit."""
+    try:
+        yield targets
+    finally:
+        for t in targets:
+            t.close()
