@@ -37,7 +37,8 @@ def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
                f"--method={method}", f"--iterations={args.iterations}", f"--rollouts={args.rollouts}",
                f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
                f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={1000 + 7919 * seed}",
-               f"--guidance_scale={args.w}", f"--output_dir={out}", "--progress=false",
+               f"--guidance_scale={args.w}", f"--eval_rollouts={args.eval_rollouts or args.rollouts}",
+               f"--output_dir={out}", "--progress=false",
                f"--resume={str((out / 'state.json').is_file()).lower()}"]
         print(" ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, env=args.env, stdout=subprocess.DEVNULL)
@@ -53,6 +54,7 @@ def main() -> None:
     p.add_argument("--metric", default="max_height_grasped")
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--rollouts", type=int, default=50)
+    p.add_argument("--eval-rollouts", type=int, default=0, help="rollouts of the final policy (default: --rollouts)")
     p.add_argument("--n-envs", type=int, default=10)
     p.add_argument("--ft-steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=64)
@@ -74,7 +76,8 @@ def main() -> None:
 
     m = args.metric
     print(f"\n== {tag}: {m} (mean over rollouts; mean ± std over seeds) and success per iteration ==")
-    print(f"{'method':>8} " + " ".join(f"{'iter ' + str(k):>20}" for k in range(args.iterations)) + f" {'ratio vs base':>14}")
+    print(f"{'method':>8} " + " ".join(f"{'pi_' + str(k):>20}" for k in range(args.iterations + 1))
+          + f" {'ratio vs base':>14}")
     summary = {}
     for method, runs in results.items():
         vals = np.array([[h["metrics"][m]["mean"] for h in run] for run in runs])  # (seeds, K)
@@ -85,7 +88,8 @@ def main() -> None:
         print(f"{method:>8} " + " ".join(f"{c:>20}" for c in cells) + f" {ratio:>14.2f}")
         summary[method] = {"metric_mean": vals.mean(0).tolist(), "metric_std": vals.std(0).tolist(),
                            "success": succ.mean(0).tolist(), "ratio_last_vs_first": float(ratio)}
-    print("(iteration k = rollouts of pi_k; iteration 0 is the shared base policy)")
+    print(f"(column pi_k = rollouts of pi_k: pi_0 is the shared base policy, pi_{args.iterations} the final policy "
+          "evaluated after the last iteration; ratio = final / base)")
     (args.out / tag).mkdir(parents=True, exist_ok=True)
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
     _plot(summary, m, args.out / tag / "headline.png")

@@ -159,6 +159,34 @@ def test_resume_after_crash_in_each_phase(base, tmp_path, monkeypatch, phase):
     assert rollouts == [f"ep_{i:04d}.npz" for i in range(N)]
 
 
+def test_final_evaluation_rollouts_and_resume(base, tmp_path, monkeypatch):
+    """--eval_rollouts: pi_K rolled out into iter_K/ (no ranking, no training), resumable."""
+    import lerobot_prefpi.steering.rollout as ro
+
+    src = CountingSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+    cfg = make_cfg(base, out, eval_rollouts=3)
+    cfg.iterations = 1
+    with monkeypatch.context() as m:  # die mid-evaluation: after iteration 0's N and 2 eval episodes
+        _crash_once(m, ro, "_save_episode", after_calls=N + 2)
+        with pytest.raises(Crash):
+            run(cfg, src)
+    resumed = make_cfg(base, out, resume=True, eval_rollouts=3)
+    resumed.iterations = 1
+    history = run(resumed, src)
+    assert src.calls == 1 and len(history) == 2
+    final = json.loads((out / "iter_001" / "metrics.json").read_text())
+    assert final["evaluation"] is True and final["iteration"] == 1 and final["rollouts"] == 3
+    assert final["train"] is None and final["buffers"] == {"accumulated": 3, "preferred": 2}
+    assert sorted(p.name for p in (out / "iter_001" / "rollouts").glob("ep_*.npz")) == [
+        f"ep_{i:04d}.npz" for i in range(3)]
+    assert not (out / "iter_001" / "ranking.json").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert [h["iteration"] for h in summary["history"]] == [0, 1]
+    with pytest.raises(ValueError, match="eval_rollouts.*-1"):
+        make_cfg(base, tmp_path / "bad", eval_rollouts=-1)
+
+
 def test_bad_ranking_is_rejected_and_nothing_lost(base, tmp_path):
     d = tmp_path / "rankings"
     d.mkdir()

@@ -102,6 +102,9 @@ class SteerConfig:
     buffer_size: int = 40  # FIFO capacity of D+
     uncond_ratio: float = 0.4  # episodes drawn uncond : cond = 0.4 : 1
     guidance_scale: float = 5.0  # w of the policy each iteration deploys
+    # After the last iteration, roll out the final policy pi_K this many times (no ranking, no
+    # training) into iter_K/ so the summary ends with how the steered policy behaves; 0 = skip.
+    eval_rollouts: int = 0
     train: TrainSettings = field(default_factory=TrainSettings)
     dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only
 
@@ -146,6 +149,8 @@ class SteerConfig:
         for name in ("iterations", "rollouts", "buffer_size", "n_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+        if self.eval_rollouts < 0:
+            raise ValueError(f"`eval_rollouts` must be >= 0, got {self.eval_rollouts}.")
         if self.uncond_ratio < 0:
             raise ValueError(f"`uncond_ratio` must be >= 0, got {self.uncond_ratio}.")
         if self.guidance_scale < 0:

@@ -10,6 +10,8 @@
         pi_{k+1} = finetune(pi_k; uncond on D_acc, [cfg] on D+, 0.4 : 1)
         save pi_{k+1} with guidance w                       # iter_k/pretrained_model/
         metrics                                             # iter_k/metrics.json
+    if eval_rollouts:                                       # iter_K/: rollouts of pi_K + metrics.json
+        D_K = rollout(pi_K, eval_rollouts)                  # (no ranking, no training)
 
 ``state.json`` records the last finished phase; ``--resume=true`` continues from there. Every
 artefact is written atomically, rollouts episode by episode, so a kill at any point loses at
@@ -92,6 +94,10 @@ class SteeringRun:
                 history.append(read_json(self.iter_dir(k) / "metrics.json"))
                 continue
             history.append(self.iteration(k))
+        if cfg.eval_rollouts:
+            k = cfg.iterations
+            done = self._done(k, "done")
+            history.append(read_json(self.iter_dir(k) / "metrics.json") if done else self.evaluate(k))
         report.summarize(self.out, history, metric=getattr(cfg.preference, "metric", None))
         return history
 
@@ -134,14 +140,33 @@ class SteeringRun:
         report.log_iteration(metrics)
         return metrics
 
+    def evaluate(self, k: int) -> dict[str, Any]:
+        """Roll out pi_k (the final policy) ``eval_rollouts`` times; no ranking, no training."""
+        cfg, d = self.cfg, self.iter_dir(k)
+        logger.info("=== evaluation of the final policy pi_%d: %d rollouts -> %s", k, cfg.eval_rollouts, d)
+        clock = _PhaseClock()
+        with clock("load"):
+            policy, pre, post = load_policy(self._policy_path(k), device=cfg.device)
+        with clock("rollout"):
+            records = self._rollouts(k, policy, pre, post, self.targets[0].task, n=cfg.eval_rollouts)
+        success = self._success(records)
+        buffers = Buffers.from_json(read_json(self.iter_dir(k - 1) / "buffers.json"))
+        metrics = report.iteration_metrics(k, records, success, None, [], buffers, None)
+        metrics["evaluation"] = True
+        metrics["timing_s"] = clock.seconds
+        atomic_write_json(d / "metrics.json", metrics)
+        self._mark(k, "done")
+        report.log_iteration(metrics)
+        return metrics
+
     # ---- phases ----------------------------------------------------------------------------
 
-    def _rollouts(self, k, policy, pre, post, task):
+    def _rollouts(self, k, policy, pre, post, task, n: int | None = None):
         cfg = self.cfg
         _check_features(policy, self.targets[0])
         runner = PolicyRunner(policy, pre, post, task)
         max_steps = cfg.max_steps or max_episode_steps(self.targets[0])
-        records = rollout_episodes(self.targets, runner, cfg.rollouts, self.iter_dir(k) / "rollouts",
+        records = rollout_episodes(self.targets, runner, n or cfg.rollouts, self.iter_dir(k) / "rollouts",
                                    seed=cfg.seed + 100_000 * k, max_steps=max_steps, reset_act=runner.reset,
                                    progress=cfg.progress, desc=f"iter {k} rollouts",
                                    render=bool(getattr(self.preference, "wants_video", False)))

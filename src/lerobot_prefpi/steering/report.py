@@ -35,7 +35,7 @@ def iteration_metrics(k, records, success, ranking, preferred, buffers, train) -
         "buffers": {"accumulated": len(buffers.accumulated), "preferred": len(buffers.preferred)},
         "train": None if train is None else {"steps": train.steps, "final_loss": train.final_loss,
                                              "cond_fraction": train.cond_fraction},
-        "ranking_source": ranking.source,
+        "ranking_source": None if ranking is None else ranking.source,
     }
 
 
@@ -51,8 +51,11 @@ def summary_table(history: list[dict[str, Any]], metric: str | None) -> str:
     for m in history:
         s = m["metrics"].get(metric, _stats([]))
         loss = m["train"]["final_loss"] if m.get("train") else math.nan
-        lines.append(f"{m['iteration']:>4} {100 * m['success_rate']:>7.0f}% {s['mean']:>24.4f} {s['std']:>8.4f} "
+        it = f"{m['iteration']}*" if m.get("evaluation") else str(m["iteration"])
+        lines.append(f"{it:>4} {100 * m['success_rate']:>7.0f}% {s['mean']:>24.4f} {s['std']:>8.4f} "
                      f"{s['max']:>8.4f} {m['buffers']['accumulated']:>6} {m['buffers']['preferred']:>4} {loss:>8.4f}")
+    if any(m.get("evaluation") for m in history):
+        lines.append("   * the final policy, evaluated (no ranking, no training)")
     return "\n".join(lines)
 
 
@@ -111,7 +114,9 @@ def plot_trajectories(out: Path, n_iterations: int, path: Path) -> None:
                 continue
             dist = np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)
             ax.plot(dist, pos[:, 2], color="tab:blue" if meta["success"] else "tab:red", alpha=0.5, lw=1)
-        ax.set(title=f"iteration {k}: cube paths (blue = success)", xlabel="horizontal distance from start [m]",
+        final = read_json(out / f"iter_{k:03d}" / "metrics.json", {}).get("evaluation")
+        label = f"final policy pi_{k} (evaluation)" if final else f"iteration {k}"
+        ax.set(title=f"{label}: cube paths (blue = success)", xlabel="horizontal distance from start [m]",
                ylabel="cube z [m]")
         ax.grid(alpha=0.3)
     fig.tight_layout()

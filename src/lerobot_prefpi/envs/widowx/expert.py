@@ -1,7 +1,7 @@
 """Scripted expert for the WidowX cube pick-and-place: privileged poses, IK waypoints.
 
 The expert reads the true cube and plate poses from the simulator at reset, lays out a grasp-site
-path (approach above the cube, descend, close, lift to the commanded transport height, carry along
+path (approach above the cube, descend, settle, close, lift to the commanded transport height, carry along
 a straight or sideways-bent path to above the plate, descend, open, retreat), samples it at the
 control rate for the commanded speed, and turns each waypoint into absolute joint targets with
 warm-started damped-least-squares IK (gripper pointing down). Its knobs are the behaviours that
@@ -42,6 +42,9 @@ class ExpertConfig:
     joint_noise [rad]     std of Gaussian noise added to every joint target
     waypoint_noise [m]    std of Gaussian noise on the grasp / place positions (xy)
     approach_height [m]   clearance above the cube top before descending
+    settle_steps          control steps to hold still, open, at the grasp pose before closing (the
+                          arm catches up with its targets; a learned policy that closes a step or
+                          two early still closes around the cube)
     grasp_steps, release_steps  control steps to hold while the gripper closes / opens
     place_clearance [m]   cube bottom above the plate top when the gripper opens
     release_distance [m]  0: place the cube. > 0: toss it, opening the gripper while still carrying
@@ -55,6 +58,7 @@ class ExpertConfig:
     joint_noise: float = 0.0
     waypoint_noise: float = 0.0
     approach_height: float = 0.06
+    settle_steps: int = 4
     grasp_steps: int = 5
     release_steps: int = 5
     place_clearance: float = 0.01
@@ -71,6 +75,8 @@ class ExpertConfig:
                      "release_distance"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.settle_steps < 0:
+            raise ValueError(f"settle_steps must be >= 0 control steps, got {self.settle_steps}")
         for name in ("grasp_steps", "release_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1 control step, got {getattr(self, name)}")
@@ -123,6 +129,7 @@ class ScriptedExpert:
         path: list[tuple[np.ndarray, float]] = []
         path += [(p, 1.0) for p in _segment(ee0, above, fast)]
         path += [(p, 1.0) for p in _segment(above, grasp, slow)]
+        path += [(grasp, 1.0)] * cfg.settle_steps
         path += [(grasp, 0.0)] * cfg.grasp_steps
         path += [(p, 0.0) for p in _segment(grasp, lift, slow if carry_z < 0.06 else fast)]
         carry = self._carry(lift, over_plate, fast)
