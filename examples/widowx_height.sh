@@ -10,25 +10,23 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 OUT="${OUT:-outputs/widowx_height}"
 DEMOS="${DEMOS:-40}"
-BASE_STEPS="${BASE_STEPS:-2500}"
+BASE_STEPS="${BASE_STEPS:-6000}"
 ITERATIONS="${ITERATIONS:-3}"
 ROLLOUTS="${ROLLOUTS:-30}"
 FT_STEPS="${FT_STEPS:-300}"
 SCENE="${SCENE:-0.2}"   # cube/plate pose randomisation (1 = full workspace); small suits a CPU-sized demo set
-# and the cube always starts on the same side (--mirror_scene=false). Measured on a 2-core CPU: this
-# base policy (2500 steps) still fails the grasp (0/30 at SCENE=1, at 0.2 mirrored and at 0.2 unmirrored),
-# so the steering finds no successful rollout to select; raise DEMOS / BASE_STEPS (docs/benchmarks.md).
+# and the cube always starts on the same side (--mirror_scene=false).
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
 [ -d "$MENAGERIE_ROOT/trossen_wx250s" ] || unset MENAGERIE_ROOT   # then mujoco_menagerie downloads it once
 export MUJOCO_GL="${MUJOCO_GL:-egl}" WANDB_MODE=disabled HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
 BIN=.venv/bin
 step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
 
-step "1/3 scripted demonstrations: $DEMOS episodes, state observations, heights 6-14 cm, scene randomisation $SCENE -> $OUT/demos"
+step "1/3 scripted demonstrations: $DEMOS episodes, state observations, arcs peaking at 6-14 cm, scene randomisation $SCENE -> $OUT/demos"
 if [ ! -f "$OUT/demos/meta/info.json" ]; then
   $BIN/lerobot-prefpi-demos --repo_id=local/widowx_height_demos --root="$OUT/demos" --overwrite=true \
     --num_episodes="$DEMOS" --cameras='[]' --height.center=0.10 --height.spread=0.08 \
-    --scene_randomization="$SCENE" --mirror_scene=false
+    --scene_randomization="$SCENE" --mirror_scene=false --carry_path=arc
 else echo "already there"; fi
 
 step "2/3 base diffusion policy with lerobot-train: $BASE_STEPS steps -> $OUT/base"
@@ -37,18 +35,21 @@ if [ ! -f "$BASE/model.safetensors" ]; then
   rm -rf "$OUT/base"
   $BIN/lerobot-train --policy.type=diffusion --policy.device=cpu --policy.push_to_hub=false \
     --dataset.repo_id=local/widowx_height_demos --dataset.root="$OUT/demos" \
-    --policy.horizon=16 --policy.n_action_steps=8 --policy.n_obs_steps=2 '--policy.down_dims=[64,128,256]' \
+    --policy.horizon=16 --policy.n_action_steps=4 --policy.n_obs_steps=2 '--policy.down_dims=[64,128,256]' \
     --policy.noise_scheduler_type=DDIM --policy.num_inference_steps=10 \
+    '--policy.normalization_mapping={"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ACTION": "MIN_MAX", "ENV": "MIN_MAX"}' \
+    --policy.optimizer_lr=1e-3 --policy.scheduler_warmup_steps=200 \
     --batch_size=64 --steps="$BASE_STEPS" --save_freq="$BASE_STEPS" --log_freq=250 --num_workers=1 \
     --output_dir="$OUT/base"
 else echo "already there"; fi
 
-step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport -> $OUT/steer"
+step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport, then $ROLLOUTS rollouts of the final policy -> $OUT/steer"
 RESUME=false; [ -f "$OUT/steer/state.json" ] && RESUME=true
 $BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
   --env.scene_randomization="$SCENE" --env.mirror_scene=false \
   --preference.type=height --iterations="$ITERATIONS" --rollouts="$ROLLOUTS" --n_envs=6 \
   --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=1e-4 --guidance_scale=5 \
+  --eval_rollouts="$ROLLOUTS" \
   --output_dir="$OUT/steer" --resume=$RESUME
 
 echo; echo "plots: $OUT/steer/learning_curve.png $OUT/steer/trajectories.png; per-iteration data: $OUT/steer/iter_*/"

@@ -45,6 +45,30 @@ def test_measured_height_is_monotone_in_command(env):
     assert np.all(np.diff(measured) > 0.03), measured
 
 
+@pytest.mark.parametrize("height", [0.06, 0.14])
+def test_arc_carry_succeeds_and_peaks_at_the_command(env, height):
+    cfg = ExpertConfig(transport_height=height, carry_path="arc")
+    results = [episode_metrics(run_expert(env, seed, cfg)) for seed in range(5)]
+    assert all(r["success"] for r in results)
+    heights = np.array([r["max_height_grasped"] for r in results])
+    assert np.all(np.abs(heights - height) < 0.01), heights
+
+
+def test_arc_height_reveals_the_mode_along_the_carry(env):
+    """On an arc the cube is higher at every point of the carry for a higher command (so the
+    state tells a policy which mode it is in); on a box path all heights share the vertical lift."""
+    def cube_z_at_progress(cfg, fractions=(0.25, 0.5, 0.75)):
+        infos = run_expert(env, 3, cfg)
+        pos = np.array([i["cube_pos"] for i in infos if i["grasped"]])
+        xy = np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)
+        return np.array([pos[np.argmin(np.abs(xy - f * xy.max())), 2] for f in fractions])
+
+    low, high = (cube_z_at_progress(ExpertConfig(transport_height=h, carry_path="arc")) for h in (0.06, 0.14))
+    assert np.all(high - low > 0.02), (low, high)
+    with pytest.raises(ValueError, match=r"carry_path.*box.*arc.*'loop'"):
+        ExpertConfig(carry_path="loop")
+
+
 def test_lateral_offset_and_speed_steer_the_metrics(env):
     straight = episode_metrics(run_expert(env, 5, ExpertConfig()))
     left = episode_metrics(run_expert(env, 5, ExpertConfig(lateral_offset=0.06)))

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_prefpi.envs.widowx import constants as C
+from lerobot_prefpi.envs.widowx.expert import CARRY_PATHS
 
 logger = logging.getLogger(__name__)
 
@@ -78,6 +79,7 @@ class DemosConfig:
     release_distance: Spread = field(default_factory=lambda: Spread(0.0, 0.0))  # [m], > 0 tosses the cube
     joint_noise: float = 0.0  # [rad]
     waypoint_noise: float = 0.0  # [m]
+    carry_path: str = "box"  # "box" (up, level, down) or "arc" (one arc peaking at the height)
 
     def __post_init__(self):
         if self.num_episodes < 1:
@@ -90,6 +92,8 @@ class DemosConfig:
         for name in ("image_height", "image_width", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.carry_path not in CARRY_PATHS:
+            raise ValueError(f"carry_path must be one of {CARRY_PATHS}, got {self.carry_path!r}")
         lo, hi = self.height.center - self.height.spread / 2, self.height.center + self.height.spread / 2
         if lo < 0 or hi > 0.30:
             raise ValueError(f"height range [{lo:.3f}, {hi:.3f}] m must lie within [0, 0.30] m")
@@ -165,7 +169,7 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
             k = len(seeds)
             p = {name: float(v[k]) for name, v in plan.items()}
             expert = ScriptedExpert(ExpertConfig(**p, joint_noise=cfg.joint_noise,
-                                                 waypoint_noise=cfg.waypoint_noise))
+                                                 waypoint_noise=cfg.waypoint_noise, carry_path=cfg.carry_path))
             obs, _ = env.reset(seed=seed)
             expert.reset(env, seed=seed)
             success = False

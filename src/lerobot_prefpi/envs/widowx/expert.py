@@ -30,6 +30,7 @@ from lerobot_prefpi.envs.widowx import constants as C
 # [m] the cube settles this much below the grasp site once lifted (soft contacts and friction
 # under the ~2.8 N grip; measured over 100 episodes, 0.002 spread): the carry target compensates.
 GRASP_SAG = 0.004
+CARRY_PATHS = ("box", "arc")
 
 
 @dataclass
@@ -47,6 +48,12 @@ class ExpertConfig:
                           two early still closes around the cube)
     grasp_steps, release_steps  control steps to hold while the gripper closes / opens
     place_clearance [m]   cube bottom above the plate top when the gripper opens
+    carry_path            "box": lift straight up to the transport height, carry level, descend over
+                          the plate. "arc": lift ``arc_clearance``, then one parabolic arc whose apex
+                          is the transport height, ending ``arc_clearance`` above the place pose. On
+                          an arc the height at each point of the carry reveals the episode's
+                          transport height, so a state-based policy cannot drift between modes.
+    arc_clearance [m]     vertical lift off the table / approach to the plate at both ends of an arc
     release_distance [m]  0: place the cube. > 0: toss it, opening the gripper while still carrying
                           at transport height and speed, this far (along the path) before the
                           point above the plate; the cube flies on (``throw_distance``)
@@ -63,8 +70,12 @@ class ExpertConfig:
     release_steps: int = 5
     place_clearance: float = 0.01
     release_distance: float = 0.0
+    carry_path: str = "box"
+    arc_clearance: float = 0.03
 
     def __post_init__(self):
+        if self.carry_path not in CARRY_PATHS:
+            raise ValueError(f"carry_path must be one of {CARRY_PATHS}, got {self.carry_path!r}")
         if not 0.0 <= self.transport_height <= 0.30:
             raise ValueError(f"transport_height must be in [0, 0.30] m, got {self.transport_height}")
         if not 0.01 <= self.speed <= 1.0:
@@ -72,7 +83,7 @@ class ExpertConfig:
         if abs(self.lateral_offset) > 0.15:
             raise ValueError(f"|lateral_offset| must be <= 0.15 m, got {self.lateral_offset}")
         for name in ("joint_noise", "waypoint_noise", "approach_height", "place_clearance",
-                     "release_distance"):
+                     "release_distance", "arc_clearance"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.settle_steps < 0:
@@ -131,8 +142,14 @@ class ScriptedExpert:
         path += [(p, 1.0) for p in _segment(above, grasp, slow)]
         path += [(grasp, 1.0)] * cfg.settle_steps
         path += [(grasp, 0.0)] * cfg.grasp_steps
-        path += [(p, 0.0) for p in _segment(grasp, lift, slow if carry_z < 0.06 else fast)]
-        carry = self._carry(lift, over_plate, fast)
+        if cfg.carry_path == "arc":  # lift a little, one arc peaking at the transport height, descend
+            lift = grasp + [0.0, 0.0, cfg.arc_clearance]
+            over_plate = place + [0.0, 0.0, cfg.arc_clearance]
+            path += [(p, 0.0) for p in _segment(grasp, lift, slow)]
+            carry = self._carry(lift, over_plate, fast, apex_z=max(carry_z, lift[2], over_plate[2]))
+        else:
+            path += [(p, 0.0) for p in _segment(grasp, lift, slow if carry_z < 0.06 else fast)]
+            carry = self._carry(lift, over_plate, fast)
         if cfg.release_distance > 0:  # toss: open on the move, then rise away from the flying cube
             steps = np.linalg.norm(np.diff(np.vstack([lift, *carry]), axis=0), axis=1)
             to_go = np.cumsum(steps[::-1])[::-1] - steps  # path length left after each point
@@ -157,19 +174,27 @@ class ScriptedExpert:
             self._plan.append(np.r_[q, g])
         self._k = 0
 
-    def _carry(self, p0: np.ndarray, p1: np.ndarray, step: float) -> list[np.ndarray]:
-        """Carry path: a quadratic Bezier whose midpoint is ``lateral_offset`` left of the chord."""
+    def _carry(self, p0: np.ndarray, p1: np.ndarray, step: float, apex_z: float | None = None) -> list[np.ndarray]:
+        """Carry path: a quadratic Bezier whose midpoint is ``lateral_offset`` left of the chord;
+        with ``apex_z`` also a vertical parabola through p0 and p1 that peaks at ``apex_z``."""
         off = self.config.lateral_offset
         chord = p1 - p0
-        if abs(off) < 1e-9 or np.linalg.norm(chord[:2]) < 1e-9:
+        if apex_z is None and (abs(off) < 1e-9 or np.linalg.norm(chord[:2]) < 1e-9):
             return _segment(p0, p1, step)
-        u = chord[:2] / np.linalg.norm(chord[:2])
-        left = np.array([-u[1], u[0], 0.0])
+        if np.linalg.norm(chord[:2]) > 1e-9:
+            u = chord[:2] / np.linalg.norm(chord[:2])
+            left = np.array([-u[1], u[0], 0.0])
+        else:
+            left = np.zeros(3)
         ctrl = 0.5 * (p0 + p1) + 2.0 * off * left  # Bezier midpoint = (p0 + 2 ctrl + p1) / 4
-        length = np.linalg.norm(chord) + 2 * abs(off)
+        rise = 0.0 if apex_z is None else 2.0 * (apex_z - 0.5 * (p0[2] + p1[2]))  # arc length, roughly
+        length = np.linalg.norm(chord) + 2 * abs(off) + rise
         n = max(1, math.ceil(length / step))
         s = np.arange(1, n + 1)[:, None] / n
-        return list((1 - s) ** 2 * p0 + 2 * (1 - s) * s * ctrl + s**2 * p1)
+        pts = (1 - s) ** 2 * p0 + 2 * (1 - s) * s * ctrl + s**2 * p1
+        if apex_z is not None:  # z(s): linear between the ends plus a bump; max exactly apex_z
+            pts[:, 2] = _arc_heights(s[:, 0], p0[2], p1[2], apex_z)
+        return list(pts)
 
     @property
     def n_planned(self) -> int:
@@ -185,6 +210,19 @@ class ScriptedExpert:
         if self.config.joint_noise > 0:
             a[:6] += self._rng.normal(0.0, self.config.joint_noise, 6)
         return a.astype(np.float32)
+
+
+def _arc_heights(s: np.ndarray, z0: float, z1: float, apex: float) -> np.ndarray:
+    """z(s), s in [0, 1]: the parabola through (0, z0) and (1, z1) whose maximum is ``apex``."""
+    if apex <= max(z0, z1) + 1e-9:
+        return z0 + (z1 - z0) * s
+    # z = z0 + b s - a s^2 with z(1) = z1 and max z = apex: b = z1 - z0 + a, apex = z0 + b^2 / (4a)
+    d = z1 - z0
+    h = apex - z0
+    # b^2 = 4 a h  and  b = d + a  ->  a^2 + (2d - 4h) a + d^2 = 0, the root with s* = b / 2a in (0, 1)
+    a = (4 * h - 2 * d + math.sqrt((4 * h - 2 * d) ** 2 - 4 * d * d)) / 2
+    b = d + a
+    return z0 + b * s - a * s * s
 
 
 def _rot(yaw: float) -> np.ndarray:
