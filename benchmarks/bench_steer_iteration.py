@@ -32,6 +32,8 @@ def main() -> None:
     p.add_argument("--policy", default=str(ROOT / "outputs/widowx_height/base/checkpoints/last/pretrained_model"))
     p.add_argument("--rollouts", type=int, default=50)
     p.add_argument("--n-envs", type=int, default=10)
+    p.add_argument("--scene", type=float, default=0.2, help="--env.scene_randomization (the main job's demos: 0.2)")
+    p.add_argument("--mirror", action="store_true", help="--env.mirror_scene=true (the main job's demos: false)")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=12)
     p.add_argument("--out", default=str(ROOT / "outputs/bench_steer_iteration"))
@@ -44,7 +46,8 @@ def main() -> None:
     if "MENAGERIE_ROOT" not in env and (menagerie / "trossen_wx250s").is_dir():
         env["MENAGERIE_ROOT"] = str(menagerie)
     cmd = [str(Path(sys.executable).parent / "lerobot-prefpi-steer"), f"--policy.path={args.policy}",
-           "--env.type=prefpi_widowx", "--env.obs_type=state", "--preference.type=height", "--iterations=1",
+           "--env.type=prefpi_widowx", "--env.obs_type=state", f"--env.scene_randomization={args.scene}",
+           f"--env.mirror_scene={str(args.mirror).lower()}", "--preference.type=height", "--iterations=1",
            f"--rollouts={args.rollouts}", f"--n_envs={args.n_envs}", f"--train.steps={args.steps}",
            f"--train.batch_size={args.batch_size}", f"--output_dir={args.out}", "--progress=false"]
     print(" ".join(cmd), flush=True)

@@ -33,7 +33,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
     if not (out / "summary.json").is_file():
         cmd = [str(Path(sys.executable).parent / "lerobot-prefpi-steer"), f"--policy.path={args.policy}",
-               "--env.type=prefpi_widowx", "--env.obs_type=state", f"--preference.type={args.preference}",
+               "--env.type=prefpi_widowx", "--env.obs_type=state", f"--env.scene_randomization={args.scene}",
+               f"--env.mirror_scene={str(args.mirror).lower()}", f"--preference.type={args.preference}",
                f"--method={method}", f"--iterations={args.iterations}", f"--rollouts={args.rollouts}",
                f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
                f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={1000 + 7919 * seed}",
@@ -56,6 +57,8 @@ def main() -> None:
     p.add_argument("--rollouts", type=int, default=50)
     p.add_argument("--eval-rollouts", type=int, default=0, help="rollouts of the final policy (default: --rollouts)")
     p.add_argument("--n-envs", type=int, default=10)
+    p.add_argument("--scene", type=float, default=0.2, help="--env.scene_randomization (the main job's demos: 0.2)")
+    p.add_argument("--mirror", action="store_true", help="--env.mirror_scene=true (the main job's demos: false)")
     p.add_argument("--ft-steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-4)
