@@ -94,6 +94,10 @@ def test_failed_expert_episodes_are_left_out_and_counted(tmp_path):
     assert ds.num_episodes == 3
     assert list(ds.meta.episodes["prefpi/seed"]) == [float(s) for s in res.seeds]
     assert max(ds.meta.episodes["length"]) <= 71
+    # The cube quaternion's normalisation range is its natural one, not the demos' tiny tilt range.
+    env_stats = ds.meta.stats["observation.environment_state"]
+    assert list(env_stats["min"][3:7]) == [-1.0] * 4 and list(env_stats["max"][3:7]) == [1.0] * 4
+    assert env_stats["max"][0] - env_stats["min"][0] < 0.2  # cube x: as measured
 
 
 def test_expert_that_always_fails_raises(tmp_path):

@@ -203,11 +203,35 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
         env.close()
     root = Path(ds.root)
     _write_episode_columns(root, params)
+    widen_quaternion_stats(root)
     if cfg.push_to_hub:
         LeRobotDataset(cfg.repo_id, root=root).push_to_hub(private=cfg.private)
     logger.info("saved %d episodes to %s (%d failed expert episodes discarded)", len(seeds), root, failed)
     return DemosResult(root=root, repo_id=cfg.repo_id, num_saved=len(seeds), num_failed=failed,
                        seeds=seeds, episode_params=params)
+
+
+QUATERNION_DIMS = (3, 4, 5, 6)  # cube_qw, cube_qx, cube_qy, cube_qz in observation.environment_state
+
+
+def widen_quaternion_stats(root: Path) -> None:
+    """Set the min/max of the cube quaternion in ``meta/stats.json`` to its natural range [-1, 1].
+
+    Expert demos hardly tilt the cube, so the observed range of qx / qy is a few thousandths; a
+    policy that MIN_MAX-normalises ``observation.environment_state`` (``"ENV": "MIN_MAX"``) then maps
+    the few degrees of tilt of its own less precise grasp to |x| >> 1 (measured: 10.8) and fails
+    after every grasp. Mean, std and quantiles stay as measured.
+    """
+    from lerobot_prefpi.steering.io import atomic_write_json, read_json
+
+    path = root / "meta" / "stats.json"
+    stats = read_json(path)
+    feat = (stats or {}).get("observation.environment_state")
+    if not feat:
+        return
+    for i in QUATERNION_DIMS:
+        feat["min"][i], feat["max"][i] = -1.0, 1.0
+    atomic_write_json(path, stats)
 
 
 def _write_episode_columns(root: Path, params: list[dict[str, float]]) -> None:
