@@ -192,7 +192,7 @@ class ScriptedExpert:
         n = max(1, math.ceil(length / step))
         s = np.arange(1, n + 1)[:, None] / n
         pts = (1 - s) ** 2 * p0 + 2 * (1 - s) * s * ctrl + s**2 * p1
-        if apex_z is not None:  # z(s): linear between the ends plus a bump; max exactly apex_z
+        if apex_z is not None:  # z(s): the parabola through both ends whose maximum is apex_z
             pts[:, 2] = _arc_heights(s[:, 0], p0[2], p1[2], apex_z)
         return list(pts)
 
