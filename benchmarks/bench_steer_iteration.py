@@ -37,6 +37,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=12)
     p.add_argument("--out", default=str(ROOT / "outputs/bench_steer_iteration"))
+    p.add_argument("--mark-all-successful", action="store_true",
+                   help="timing only: rank through a file source that marks every rollout successful, so the "
+                        "fine-tune runs at full size even when the policy never succeeds")
     args = p.parse_args()
     if not Path(args.policy, "model.safetensors").is_file():
         sys.exit(f"no checkpoint at {args.policy}: run the README's main job first, or pass --policy")
@@ -47,9 +50,16 @@ def main() -> None:
         env["MENAGERIE_ROOT"] = str(menagerie)
     cmd = [str(Path(sys.executable).parent / "lerobot-prefpi-steer"), f"--policy.path={args.policy}",
            "--env.type=prefpi_widowx", "--env.obs_type=state", f"--env.scene_randomization={args.scene}",
-           f"--env.mirror_scene={str(args.mirror).lower()}", "--preference.type=height", "--iterations=1",
+           f"--env.mirror_scene={str(args.mirror).lower()}", "--iterations=1",
            f"--rollouts={args.rollouts}", f"--n_envs={args.n_envs}", f"--train.steps={args.steps}",
            f"--train.batch_size={args.batch_size}", f"--output_dir={args.out}", "--progress=false"]
+    if args.mark_all_successful:
+        ranking = Path(args.out + "_ranking.json")
+        ranking.write_text(json.dumps({"order": list(range(args.rollouts)),
+                                       "success_overrides": {str(i): True for i in range(args.rollouts)}}))
+        cmd += ["--preference.type=file", f"--preference.path={ranking}"]
+    else:
+        cmd += ["--preference.type=height"]
     print(" ".join(cmd), flush=True)
     t0 = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
@@ -62,7 +72,7 @@ def main() -> None:
     inner = sum(m["timing_s"].values())
     print(f"{'sum':>8}: {inner:8.1f} s  ({inner / 60:.2f} min; goal <= 6 min)")
     print(f"{'process':>8}: {total:8.1f} s  (incl. start-up, imports, env creation)")
-    print(f"success {100 * m['success_rate']:.0f}%, D_acc {m['buffers']['accumulated']}, D+ {m['buffers']['preferred']}")
+    print(f"success {100 * m['success_rate']:.0f}% (detector; --mark-all-successful overrides it for selection), D_acc {m['buffers']['accumulated']}, D+ {m['buffers']['preferred']}")
 
 
 if __name__ == "__main__":
