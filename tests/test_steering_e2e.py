@@ -183,6 +183,10 @@ def test_final_evaluation_rollouts_and_resume(base, tmp_path, monkeypatch):
     assert not (out / "iter_001" / "ranking.json").exists()
     summary = json.loads((out / "summary.json").read_text())
     assert [h["iteration"] for h in summary["history"]] == [0, 1]
+    longer = make_cfg(base, out, resume=True)  # more iterations after an evaluation: refused, kept
+    with pytest.raises(ValueError, match="final-policy evaluation.*iterations=2"):
+        run(longer, src)
+    assert json.loads((out / "iter_001" / "metrics.json").read_text())["evaluation"] is True
     with pytest.raises(ValueError, match="eval_rollouts.*-1"):
         make_cfg(base, tmp_path / "bad", eval_rollouts=-1)
 

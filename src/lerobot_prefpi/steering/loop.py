@@ -91,7 +91,14 @@ class SteeringRun:
         history = []
         for k in range(cfg.iterations):
             if self._done(k, "done"):
-                history.append(read_json(self.iter_dir(k) / "metrics.json"))
+                m = read_json(self.iter_dir(k) / "metrics.json")
+                if m.get("evaluation"):
+                    raise ValueError(
+                        f"{self.iter_dir(k)} holds the final-policy evaluation of a {k}-iteration run, so it "
+                        f"cannot continue to --iterations={cfg.iterations}; start a new --output_dir with "
+                        f"--policy.path={self._policy_path(k)}."
+                    )
+                history.append(m)
                 continue
             history.append(self.iteration(k))
         if cfg.eval_rollouts:
