@@ -85,15 +85,15 @@ def test_video_demos_load_with_lerobot_dataset(tmp_path):
 def test_failed_expert_episodes_are_left_out_and_counted(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    # 71 control steps are too few for the expert on some seeds (its episodes take 65-77 steps)
+    # 76 control steps are too few for the expert on some seeds (its episodes take 69-81 steps)
     res = record_demos(DemosConfig(repo_id="local/widowx_fail", root=str(tmp_path / "d"), num_episodes=3,
-                                   cameras=[], max_steps=71))
+                                   cameras=[], max_steps=76))
     assert res.num_saved == 3 and res.num_failed >= 1
     assert len(res.seeds) == 3 and res.seeds[-1] == 2 + res.num_failed  # seeds 0.. with failures skipped
     ds = LeRobotDataset("local/widowx_fail", root=tmp_path / "d")
     assert ds.num_episodes == 3
     assert list(ds.meta.episodes["prefpi/seed"]) == [float(s) for s in res.seeds]
-    assert max(ds.meta.episodes["length"]) <= 71
+    assert max(ds.meta.episodes["length"]) <= 76
     # The cube quaternion's normalisation range is its natural one, not the demos' tiny tilt range.
     env_stats = ds.meta.stats["observation.environment_state"]
     assert list(env_stats["min"][3:7]) == [-1.0] * 4 and list(env_stats["max"][3:7]) == [1.0] * 4

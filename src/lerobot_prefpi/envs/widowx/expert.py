@@ -2,7 +2,7 @@
 
 The expert reads the true cube and plate poses from the simulator at reset, lays out a grasp-site
 path (approach above the cube, descend, settle, close, lift to the commanded transport height, carry along
-a straight or sideways-bent path to above the plate, descend, open, retreat), samples it at the
+a straight or sideways-bent path to above the plate, descend, settle, open, retreat), samples it at the
 control rate for the commanded speed, and turns each waypoint into absolute joint targets with
 warm-started damped-least-squares IK (gripper pointing down). Its knobs are the behaviours that
 preferences steer: transport height (detour), speed, lateral offset of the path, and noise.
@@ -47,7 +47,12 @@ class ExpertConfig:
                           arm catches up with its targets; a learned policy that closes a step or
                           two early still closes around the cube)
     grasp_steps, release_steps  control steps to hold while the gripper closes / opens
-    place_clearance [m]   cube bottom above the plate top when the gripper opens
+    place_settle_steps    control steps to hold still, closed, at the place pose before opening (the
+                          mirror of ``settle_steps``: the data then shows "arrived over the plate,
+                          still closed -> open" on several frames, so a learned policy that arrives
+                          a little late or low still opens)
+    place_clearance [m]   grasp-site target for the cube bottom above the plate top when the
+                          gripper opens (the held cube sags ~``GRASP_SAG`` below it)
     carry_path            "box": lift straight up to the transport height, carry level, descend over
                           the plate. "arc": lift ``arc_clearance``, then one parabolic arc whose apex
                           is the transport height, ending ``arc_clearance`` above the place pose. On
@@ -67,8 +72,9 @@ class ExpertConfig:
     approach_height: float = 0.06
     settle_steps: int = 4
     grasp_steps: int = 5
-    release_steps: int = 5
-    place_clearance: float = 0.01
+    place_settle_steps: int = 4
+    release_steps: int = 8
+    place_clearance: float = 0.005
     release_distance: float = 0.0
     carry_path: str = "box"
     arc_clearance: float = 0.03
@@ -86,8 +92,9 @@ class ExpertConfig:
                      "release_distance", "arc_clearance"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.settle_steps < 0:
-            raise ValueError(f"settle_steps must be >= 0 control steps, got {self.settle_steps}")
+        for name in ("settle_steps", "place_settle_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 control steps, got {getattr(self, name)}")
         for name in ("grasp_steps", "release_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1 control step, got {getattr(self, name)}")
@@ -158,6 +165,7 @@ class ScriptedExpert:
         else:
             path += [(p, 0.0) for p in carry]
             path += [(p, 0.0) for p in _segment(over_plate, place, slow)]
+            path += [(place, 0.0)] * cfg.place_settle_steps
             path += [(place, 1.0)] * cfg.release_steps
             path += [(p, 1.0) for p in _segment(place, retreat, slow)]
 
