@@ -97,6 +97,27 @@ def test_expert_with_noise_still_succeeds(env):
     assert np.mean(ok) >= 0.8, ok
 
 
+@pytest.mark.parametrize("settle", [0, 4])
+def test_place_settle_holds_closed_at_the_place_pose_then_opens(env, settle):
+    """The plan ends the descent onto the plate with ``place_settle_steps`` identical closed actions,
+    then ``release_steps`` open ones at the same joint targets; the episode still succeeds."""
+    from lerobot_prefpi.envs.widowx.expert import ScriptedExpert
+
+    cfg = ExpertConfig(place_settle_steps=settle, release_steps=6)
+    env.reset(seed=4)
+    expert = ScriptedExpert(cfg)
+    expert.reset(env, seed=4)
+    plan = np.array(expert._plan)
+    opening = plan[:, 6]
+    first_open = int(np.flatnonzero((opening[1:] > 0.5) & (opening[:-1] < 0.5))[-1]) + 1  # the release
+    k = first_open
+    while np.allclose(plan[k - 1, :6], plan[first_open, :6]) and plan[k - 1, 6] == 0.0:
+        k -= 1
+    assert first_open - k == settle + 1  # the descent's last point, then the dwell
+    assert np.all(opening[first_open:first_open + 6] == 1.0)
+    assert episode_metrics(run_expert(env, 4, cfg))["success"] == 1.0
+
+
 def test_expert_config_validation_names_the_field():
     with pytest.raises(ValueError, match="transport_height"):
         ExpertConfig(transport_height=0.5)
@@ -104,6 +125,8 @@ def test_expert_config_validation_names_the_field():
         ExpertConfig(speed=0.0)
     with pytest.raises(ValueError, match="grasp_steps"):
         ExpertConfig(grasp_steps=0)
+    with pytest.raises(ValueError, match="place_settle_steps.*-1"):
+        ExpertConfig(place_settle_steps=-1)
 
 
 def test_episode_info_carries_the_scorer_quantities(env):
