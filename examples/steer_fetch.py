@@ -13,7 +13,7 @@ This example, end to end on a CPU:
      return (Fetch's sparse reward is -1 per step away from the goal, so higher return = the
      object reaches the goal sooner).
 
-    pip install -e '.[robotics]'     # gymnasium-robotics (it needs MuJoCo < 4: the extra pins it)
+    pip install -e '.[robotics]'     # gymnasium-robotics (it needs MuJoCo < 3.12: the extra pins it)
     MUJOCO_GL=egl python examples/steer_fetch.py --out outputs/fetch [--demos 60 --base-steps 2000]
 """
 
