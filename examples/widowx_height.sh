@@ -5,12 +5,12 @@
 #   3. PrefPI iterations steering the transport height upward with the scripted height scorer
 #   4. summary table + plots (outputs/widowx_height/steer/{learning_curve,trajectories}.png)
 # Re-running skips the stages that already finished; a killed steering run resumes.
-# Sizes can be overridden from the environment, e.g. BASE_STEPS=4000 ITERATIONS=5 bash examples/widowx_height.sh
+# Sizes can be overridden from the environment, e.g. BASE_STEPS=6000 ITERATIONS=5 bash examples/widowx_height.sh
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 OUT="${OUT:-outputs/widowx_height}"
 DEMOS="${DEMOS:-40}"
-BASE_STEPS="${BASE_STEPS:-6000}"
+BASE_STEPS="${BASE_STEPS:-4000}"
 ITERATIONS="${ITERATIONS:-3}"
 ROLLOUTS="${ROLLOUTS:-30}"
 FT_STEPS="${FT_STEPS:-300}"

@@ -100,6 +100,26 @@ def test_failed_expert_episodes_are_left_out_and_counted(tmp_path):
     assert env_stats["max"][0] - env_stats["min"][0] < 0.2  # cube x: as measured
 
 
+@pytest.mark.parametrize("post", [0, 6])
+def test_demos_keep_recording_the_release_after_success(tmp_path, post):
+    """With post_success_steps=P an episode goes on P frames past the first successful step, with
+    the gripper open (the rest of the release, then the retreat); with 0 it ends on the opening frame."""
+    import pandas as pd
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / f"d{post}"
+    record_demos(DemosConfig(repo_id="local/widowx_post", root=str(root), num_episodes=1, cameras=[],
+                             post_success_steps=post))
+    ds = LeRobotDataset("local/widowx_post", root=root)
+    frames = pd.concat(pd.read_parquet(f) for f in sorted((root / "data").rglob("*.parquet")))
+    gripper = np.stack(frames["action"].to_numpy())[:, 6]
+    opening = np.flatnonzero(gripper > 0.5)
+    assert len(opening) == 1 + post and np.all(np.diff(opening) == 1)  # open from the release to the end
+    assert opening[-1] == ds.num_frames - 1
+    with pytest.raises(ValueError, match="post_success_steps.*-1"):
+        DemosConfig(post_success_steps=-1)
+
+
 def test_expert_that_always_fails_raises(tmp_path):
     # with 8 steps per episode the expert cannot finish: every seed fails -> error after 5 tries
     with pytest.raises(RuntimeError, match="failed"):

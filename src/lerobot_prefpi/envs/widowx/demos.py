@@ -68,6 +68,10 @@ class DemosConfig:
     image_width: int = 96
     video: bool = True  # MP4 videos (True) or PNG images (False)
     max_steps: int = 150  # control steps per episode
+    # keep recording the expert's plan this many control steps after the first successful step
+    # (the rest of the release, then the retreat): without it an episode ends on the one frame
+    # whose action opens the gripper, and a learned policy hardly ever opens (measured: 0/30)
+    post_success_steps: int = 10
     max_failure_fraction: float = 0.5  # give up when more than this fraction of the seeds fail
     scene_randomization: float = 1.0  # cube/plate pose ranges (1 = full workspace); match --env.scene_randomization
     mirror_scene: bool = True  # cube/plate sides random; match --env.mirror_scene
@@ -92,6 +96,8 @@ class DemosConfig:
         for name in ("image_height", "image_width", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.post_success_steps < 0:
+            raise ValueError(f"post_success_steps must be >= 0 control steps, got {self.post_success_steps}")
         if self.carry_path not in CARRY_PATHS:
             raise ValueError(f"carry_path must be one of {CARRY_PATHS}, got {self.carry_path!r}")
         lo, hi = self.height.center - self.height.spread / 2, self.height.center + self.height.spread / 2
@@ -151,7 +157,7 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
     env = gym.make(WIDOWX_GYM_ID, obs_type=obs_type, observation_height=cfg.image_height,
                    observation_width=cfg.image_width, render_mode=None, max_episode_steps=cfg.max_steps,
                    instruction=cfg.task, scene_randomization=cfg.scene_randomization,
-                   mirror_scene=cfg.mirror_scene)
+                   mirror_scene=cfg.mirror_scene, terminate_on_success=False)
     ds = LeRobotDataset.create(repo_id=cfg.repo_id, fps=C.CONTROL_FPS, features=dataset_features(cfg),
                                root=cfg.root, robot_type="widowx250_sim", use_videos=cfg.video,
                                image_writer_threads=2 if cfg.cameras else 0)
@@ -172,7 +178,7 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
                                                  waypoint_noise=cfg.waypoint_noise, carry_path=cfg.carry_path))
             obs, _ = env.reset(seed=seed)
             expert.reset(env, seed=seed)
-            success = False
+            success, after = False, 0
             for _ in range(cfg.max_steps):
                 action = expert.act()
                 frame = {
@@ -185,8 +191,9 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
                     frame[f"observation.images.{cam}"] = obs["pixels"][cam]
                 ds.add_frame(frame)
                 obs, _, terminated, truncated, info = env.step(action)
+                after += success  # steps recorded after the first successful one
                 success = success or bool(info["is_success"])
-                if terminated or truncated:
+                if terminated or truncated or (success and after >= cfg.post_success_steps):
                     break
             if success:
                 ds.save_episode()
