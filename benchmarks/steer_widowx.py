@@ -78,21 +78,30 @@ def main() -> None:
         results[method] = [run_method(args, method, s, args.out / tag / f"{method}_seed{s}") for s in args.seeds]
 
     m = args.metric
-    print(f"\n== {tag}: {m} (mean over rollouts; mean ± std over seeds) and success per iteration ==")
-    print(f"{'method':>8} " + " ".join(f"{'pi_' + str(k):>20}" for k in range(args.iterations + 1))
-          + f" {'ratio vs base':>14}")
-    summary = {}
-    for method, runs in results.items():
-        vals = np.array([[h["metrics"][m]["mean"] for h in run] for run in runs])  # (seeds, K)
-        succ = np.array([[h["success_rate"] for h in run] for run in runs])
-        cells = [f"{vals[:, k].mean():8.4f}±{vals[:, k].std():.3f} {100 * succ[:, k].mean():3.0f}%"
-                 for k in range(vals.shape[1])]
-        ratio = vals[:, -1].mean() / vals[:, 0].mean() if vals[:, 0].mean() else float("nan")
-        print(f"{method:>8} " + " ".join(f"{c:>20}" for c in cells) + f" {ratio:>14.2f}")
-        summary[method] = {"metric_mean": vals.mean(0).tolist(), "metric_std": vals.std(0).tolist(),
-                           "success": succ.mean(0).tolist(), "ratio_last_vs_first": float(ratio)}
+    summary = {method: {} for method in results}
+    for key, label in (("metrics", "all rollouts"), ("metrics_successful", "successful rollouts")):
+        print(f"\n== {tag}: {m}, mean over {label} (± std over seeds), and success per policy ==")
+        print(f"{'method':>8} " + " ".join(f"{'pi_' + str(k):>20}" for k in range(args.iterations + 1))
+              + f" {'ratio vs base':>14}")
+        for method, runs in results.items():
+            vals = np.array([[h[key][m]["mean"] for h in run] for run in runs])  # (seeds, K + 1)
+            succ = np.array([[h["success_rate"] for h in run] for run in runs])
+            cells = [f"{vals[:, k].mean():8.4f}±{vals[:, k].std():.3f} {100 * succ[:, k].mean():3.0f}%"
+                     for k in range(vals.shape[1])]
+            ratio = vals[:, -1].mean() / vals[:, 0].mean() if vals[:, 0].mean() else float("nan")
+            print(f"{method:>8} " + " ".join(f"{c:>20}" for c in cells) + f" {ratio:>14.2f}")
+            suffix = "" if key == "metrics" else "_successful"
+            summary[method].update({f"metric_mean{suffix}": vals.mean(0).tolist(),
+                                    f"metric_std{suffix}": vals.std(0).tolist(), "success": succ.mean(0).tolist(),
+                                    f"ratio_last_vs_first{suffix}": float(ratio),
+                                    f"shift{suffix}": float(vals[:, -1].mean() - vals[:, 0].mean())})
     print(f"(column pi_k = rollouts of pi_k: pi_0 is the shared base policy, pi_{args.iterations} the final policy "
           "evaluated after the last iteration; ratio = final / base)")
+    if "prefpi" in summary and "ifbc" in summary:
+        for suffix, label in (("", "all rollouts"), ("_successful", "successful rollouts")):
+            a_, b_ = summary["prefpi"][f"shift{suffix}"], summary["ifbc"][f"shift{suffix}"]
+            print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f}, "
+                  f"prefpi / ifbc = {a_ / b_ if b_ else float('nan'):.2f}")
     (args.out / tag).mkdir(parents=True, exist_ok=True)
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
     _plot(summary, m, args.out / tag / "headline.png")
@@ -108,13 +117,15 @@ def _plot(summary: dict, metric: str, path: Path) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
     for method, s in summary.items():
         ks = range(len(s["metric_mean"]))
-        a.errorbar(ks, s["metric_mean"], yerr=s["metric_std"], marker="o", capsize=3, label=method)
+        line = a.errorbar(ks, s["metric_mean"], yerr=s["metric_std"], marker="o", capsize=3, label=f"{method} (all)")
+        a.plot(ks, s["metric_mean_successful"], marker="s", ls="--", color=line[0].get_color(),
+               label=f"{method} (successful)")
         b.plot(ks, [100 * v for v in s["success"]], marker="o", label=method)
     a.set(xlabel="iteration", ylabel=metric, title=f"{metric} per iteration")
     b.set(xlabel="iteration", ylabel="success [%]", ylim=(0, 105), title="success rate")
     for ax in (a, b):
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -111,3 +111,21 @@ def test_file_source(tmp_path):
     (tmp_path / "r_2.json").write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         src.rank(2, s, tmp_path)
+
+
+def test_summary_reports_the_metric_over_successful_rollouts_too():
+    """A never-grasped failure has height 0: the table shows the mean over all rollouts and over
+    the successful ones, from the same per-iteration metrics."""
+    from types import SimpleNamespace
+
+    from lerobot_prefpi.steering.report import iteration_metrics, summary_table
+
+    recs = [SimpleNamespace(episode=i, metrics={"max_height_grasped": h}) for i, h in enumerate([0.0, 0.12, 0.16])]
+    success = {0: False, 1: True, 2: True}
+    bufs = SimpleNamespace(accumulated=[1, 2], preferred=[2])
+    m = iteration_metrics(0, recs, success, None, [2], bufs, None)
+    assert m["metrics"]["max_height_grasped"]["mean"] == pytest.approx(0.28 / 3)
+    assert m["metrics_successful"]["max_height_grasped"]["mean"] == pytest.approx(0.14)
+    table = summary_table([m], "max_height_grasped").splitlines()
+    assert "mean (succ.)" in table[0]
+    assert table[1].split()[:6] == ["0", "67%", "0.0933", "0.0680", "0.1600", "0.1400"]

@@ -46,14 +46,19 @@ def log_iteration(m: dict[str, Any]) -> None:
 
 
 def summary_table(history: list[dict[str, Any]], metric: str | None) -> str:
+    """One row per iteration: success, the metric over all rollouts and over the successful ones
+    (a failed rollout's metric is often not the behaviour: a cube never grasped has height 0)."""
     metric = metric or "success"
-    lines = [f"{'iter':>4} {'success':>8} {metric + ' mean':>24} {'std':>8} {'max':>8} {'D_acc':>6} {'D+':>4} {'loss':>8}"]
+    lines = [f"{'iter':>4} {'success':>8} {metric + ' mean':>24} {'std':>8} {'max':>8} {'mean (succ.)':>12} "
+             f"{'D_acc':>6} {'D+':>4} {'loss':>8}"]
     for m in history:
         s = m["metrics"].get(metric, _stats([]))
+        ok = m.get("metrics_successful", {}).get(metric, _stats([]))
         loss = m["train"]["final_loss"] if m.get("train") else math.nan
         it = f"{m['iteration']}*" if m.get("evaluation") else str(m["iteration"])
         lines.append(f"{it:>4} {100 * m['success_rate']:>7.0f}% {s['mean']:>24.4f} {s['std']:>8.4f} "
-                     f"{s['max']:>8.4f} {m['buffers']['accumulated']:>6} {m['buffers']['preferred']:>4} {loss:>8.4f}")
+                     f"{s['max']:>8.4f} {ok['mean']:>12.4f} {m['buffers']['accumulated']:>6} "
+                     f"{m['buffers']['preferred']:>4} {loss:>8.4f}")
     if any(m.get("evaluation") for m in history):
         lines.append("   * the final policy, evaluated (no ranking, no training)")
     return "\n".join(lines)
@@ -82,9 +87,12 @@ def plot_learning_curve(history, metric: str, path: Path) -> None:
     ks = [m["iteration"] for m in history]
     mean = np.array([m["metrics"].get(metric, _stats([]))["mean"] for m in history])
     std = np.array([m["metrics"].get(metric, _stats([]))["std"] for m in history])
+    ok = np.array([m.get("metrics_successful", {}).get(metric, _stats([]))["mean"] for m in history])
     succ = [100 * m["success_rate"] for m in history]
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
-    a.errorbar(ks, mean, yerr=std, marker="o", capsize=3)
+    a.errorbar(ks, mean, yerr=std, marker="o", capsize=3, label="all rollouts (mean ± std)")
+    a.plot(ks, ok, marker="s", ls="--", label="successful rollouts (mean)")
+    a.legend(fontsize=8)
     a.set(xlabel="iteration (rollouts of pi_k)", ylabel=metric, title=f"{metric} per iteration")
     b.plot(ks, succ, marker="o", color="tab:green")
     b.set(xlabel="iteration", ylabel="success rate [%]", ylim=(0, 105), title="success rate")
