@@ -100,8 +100,8 @@ def main() -> None:
     if "prefpi" in summary and "ifbc" in summary:
         for suffix, label in (("", "all rollouts"), ("_successful", "successful rollouts")):
             a_, b_ = summary["prefpi"][f"shift{suffix}"], summary["ifbc"][f"shift{suffix}"]
-            print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f}, "
-                  f"prefpi / ifbc = {a_ / b_ if b_ else float('nan'):.2f}")
+            ratio = f"prefpi / ifbc = {a_ / b_:.2f}" if b_ > 0 else "ifbc did not move it the preferred way"
+            print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f}, {ratio}")
     (args.out / tag).mkdir(parents=True, exist_ok=True)
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
     _plot(summary, m, args.out / tag / "headline.png")
