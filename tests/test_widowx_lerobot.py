@@ -113,9 +113,8 @@ def test_demos_keep_recording_the_release_after_success(tmp_path, post):
     ds = LeRobotDataset("local/widowx_post", root=root)
     frames = pd.concat(pd.read_parquet(f) for f in sorted((root / "data").rglob("*.parquet")))
     gripper = np.stack(frames["action"].to_numpy())[:, 6]
-    opening = np.flatnonzero(gripper > 0.5)
-    assert len(opening) == 1 + post and np.all(np.diff(opening) == 1)  # open from the release to the end
-    assert opening[-1] == ds.num_frames - 1
+    last_closed = int(np.flatnonzero(gripper < 0.5)[-1])  # open during the approach, closed while carrying
+    assert ds.num_frames - 1 - last_closed == 1 + post  # the opening frame, then `post` more, all open
     with pytest.raises(ValueError, match="post_success_steps.*-1"):
         DemosConfig(post_success_steps=-1)
 
