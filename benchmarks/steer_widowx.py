@@ -78,28 +78,29 @@ def main() -> None:
         results[method] = [run_method(args, method, s, args.out / tag / f"{method}_seed{s}") for s in args.seeds]
 
     m = args.metric
-    summary = {method: {} for method in results}
-    for key, label in (("metrics", "all rollouts"), ("metrics_successful", "successful rollouts")):
+    views = (("metrics", "", "all rollouts"), ("metrics_successful", "_successful", "successful rollouts"))
+    summary = {method: {"success": np.mean([[h["success_rate"] for h in run] for run in runs], axis=0).tolist()}
+               for method, runs in results.items()}
+    for key, suffix, label in views:
         print(f"\n== {tag}: {m}, mean over {label} (± std over seeds), and success per policy ==")
         print(f"{'method':>8} " + " ".join(f"{'pi_' + str(k):>20}" for k in range(args.iterations + 1))
               + f" {'ratio vs base':>14}")
         for method, runs in results.items():
             vals = np.array([[h[key][m]["mean"] for h in run] for run in runs])  # (seeds, K + 1)
-            succ = np.array([[h["success_rate"] for h in run] for run in runs])
-            cells = [f"{vals[:, k].mean():8.4f}±{vals[:, k].std():.3f} {100 * succ[:, k].mean():3.0f}%"
+            succ = summary[method]["success"]
+            cells = [f"{vals[:, k].mean():8.4f}±{vals[:, k].std():.3f} {100 * succ[k]:3.0f}%"
                      for k in range(vals.shape[1])]
             ratio = vals[:, -1].mean() / vals[:, 0].mean() if vals[:, 0].mean() else float("nan")
             print(f"{method:>8} " + " ".join(f"{c:>20}" for c in cells) + f" {ratio:>14.2f}")
-            suffix = "" if key == "metrics" else "_successful"
             summary[method].update({f"metric_mean{suffix}": vals.mean(0).tolist(),
-                                    f"metric_std{suffix}": vals.std(0).tolist(), "success": succ.mean(0).tolist(),
-                                    f"ratio_last_vs_first{suffix}": float(ratio),
-                                    f"shift{suffix}": float(vals[:, -1].mean() - vals[:, 0].mean())})
+                                    f"metric_std{suffix}": vals.std(0).tolist(),
+                                    f"ratio_last_vs_first{suffix}": float(ratio)})
     print(f"(column pi_k = rollouts of pi_k: pi_0 is the shared base policy, pi_{args.iterations} the final policy "
           "evaluated after the last iteration; ratio = final / base)")
     if "prefpi" in summary and "ifbc" in summary:
-        for suffix, label in (("", "all rollouts"), ("_successful", "successful rollouts")):
-            a_, b_ = summary["prefpi"][f"shift{suffix}"], summary["ifbc"][f"shift{suffix}"]
+        for _, suffix, label in views:
+            a_, b_ = (summary[meth][f"metric_mean{suffix}"][-1] - summary[meth][f"metric_mean{suffix}"][0]
+                      for meth in ("prefpi", "ifbc"))
             ratio = f"prefpi / ifbc = {a_ / b_:.2f}" if b_ > 0 else "ifbc did not move it the preferred way"
             print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f}, {ratio}")
     (args.out / tag).mkdir(parents=True, exist_ok=True)

@@ -104,15 +104,14 @@ def test_failed_expert_episodes_are_left_out_and_counted(tmp_path):
 def test_demos_keep_recording_the_release_after_success(tmp_path, post):
     """With post_success_steps=P an episode goes on P frames past the first successful step, with
     the gripper open (the rest of the release, then the retreat); with 0 it ends on the opening frame."""
-    import pandas as pd
+    import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / f"d{post}"
     record_demos(DemosConfig(repo_id="local/widowx_post", root=str(root), num_episodes=1, cameras=[],
                              post_success_steps=post))
     ds = LeRobotDataset("local/widowx_post", root=root)
-    frames = pd.concat(pd.read_parquet(f) for f in sorted((root / "data").rglob("*.parquet")))
-    gripper = np.stack(frames["action"].to_numpy())[:, 6]
+    gripper = torch.stack(list(ds.hf_dataset["action"])).numpy()[:, 6]
     last_closed = int(np.flatnonzero(gripper < 0.5)[-1])  # open during the approach, closed while carrying
     assert ds.num_frames - 1 - last_closed == 1 + post  # the opening frame, then `post` more, all open
     with pytest.raises(ValueError, match="post_success_steps.*-1"):
