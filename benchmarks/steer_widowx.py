@@ -53,6 +53,8 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--preference", default="height")
     p.add_argument("--metric", default="max_height_grasped")
+    p.add_argument("--lower-is-better", action="store_true",
+                   help="the preferred direction of --metric is down (implied by --preference time)")
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--rollouts", type=int, default=50)
     p.add_argument("--eval-rollouts", type=int, default=0, help="rollouts of the final policy (default: --rollouts)")
@@ -97,12 +99,17 @@ def main() -> None:
                                     f"ratio_last_vs_first{suffix}": float(ratio)})
     print(f"(column pi_k = rollouts of pi_k: pi_0 is the shared base policy, pi_{args.iterations} the final policy "
           "evaluated after the last iteration; ratio = final / base)")
+    sign = -1.0 if args.lower_is_better or args.preference == "time" else 1.0
     if "prefpi" in summary and "ifbc" in summary:
         for _, suffix, label in views:
             a_, b_ = (summary[meth][f"metric_mean{suffix}"][-1] - summary[meth][f"metric_mean{suffix}"][0]
                       for meth in ("prefpi", "ifbc"))
-            ratio = f"prefpi / ifbc = {a_ / b_:.2f}" if b_ > 0 else "ifbc did not move it the preferred way"
-            print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f}, {ratio}")
+            pa, pb = sign * a_, sign * b_  # shifts in the preferred direction
+            ratio = (f"prefpi / ifbc = {pa / pb:.2f}" if pa > 0 and pb > 0 else
+                     "no ratio: " + " and ".join(f"{n} did not move it the preferred way"
+                                                 for n, v in (("prefpi", pa), ("ifbc", pb)) if v <= 0))
+            print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f} "
+                  f"(preferred: {'lower' if sign < 0 else 'higher'}), {ratio}")
     (args.out / tag).mkdir(parents=True, exist_ok=True)
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
     _plot(summary, m, args.out / tag / "headline.png")
