@@ -63,7 +63,7 @@ def main() -> None:
     p.add_argument("--mirror", action="store_true", help="--env.mirror_scene=true (the main job's demos: false)")
     p.add_argument("--ft-steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--lr", type=float, default=3e-5)
     p.add_argument("--w", type=float, default=5.0)
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
     args = p.parse_args()

@@ -92,7 +92,7 @@ def test_reset_randomises_cube_and_plate_in_workspace(raw_env):
 def test_no_dead_action_dimensions(raw_env):
     """Changing any single action dimension changes the robot's measured state."""
     raw_env.reset(seed=0)
-    base = np.r_[np.array(C.HOME_QPOS), 0.5].astype(np.float32)
+    base = np.r_[np.array(C.HOME_QPOS), 0.3].astype(np.float32)  # gripper closed; +0.4 opens it
     results = []
     for dim in range(C.ACTION_DIM):
         raw_env.reset(seed=0)
@@ -107,6 +107,30 @@ def test_no_dead_action_dimensions(raw_env):
     for dim, obs in enumerate(results):
         moved = np.abs(obs - ref["agent_pos"])
         assert moved[dim] > 0.1, f"action dim {dim} ({C.JOINT_NAMES[dim]}) moved its joint by only {moved[dim]:.4f}"
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_gripper_command_is_binary_by_default_or_linear(binary):
+    """Binary: a command wobbling below 1 (0.8) keeps the fingers fully open, 0.4 closes them;
+    linear: 0.8 leaves them part-closed, in proportion."""
+    from lerobot_prefpi.envs.widowx.env import WidowXCubePickPlaceEnv
+
+    env = WidowXCubePickPlaceEnv(obs_type="state", render_mode=None, binary_gripper=binary)
+    opening = {}
+    for g in (1.0, 0.8, 0.4):
+        env.reset(seed=0)
+        a = np.r_[np.array(C.HOME_QPOS), g].astype(np.float32)
+        for _ in range(5):
+            obs, *_ = env.step(a)
+        opening[g] = float(obs["agent_pos"][6])
+    env.close()
+    assert opening[1.0] > 0.95
+    if binary:
+        assert abs(opening[0.8] - opening[1.0]) < 0.01, opening
+        assert opening[0.4] < 0.05, opening
+    else:
+        assert 0.7 < opening[0.8] < 0.9, opening
+        assert 0.3 < opening[0.4] < 0.5, opening
 
 
 def test_rendered_frames_have_configured_shape_from_both_cameras():

@@ -10,12 +10,17 @@ obs_type: "state" (agent_pos + environment_state), "pixels", "pixels_agent_pos",
 "pixels_agent_pos_state".
 
 Actions at 10 Hz (50 physics substeps of 2 ms):
-    control_mode="joint"     (7,) absolute targets: 6 arm joints [rad] + gripper opening [0, 1];
-                             they map 1:1 to the real arm's servos.
+    control_mode="joint"     (7,) absolute targets: 6 arm joints [rad] + gripper command [0, 1];
+                             the arm joints map 1:1 to the real arm's servos.
     control_mode="ee_delta"  (5,) [dx, dy, dz, dyaw, gripper]: the first four in [-1, 1] scale
                              ``ee_max_delta`` [m] / ``ee_max_dyaw`` [rad] per step of a top-down
                              grasp-site target, solved to joint targets by damped-least-squares IK;
-                             gripper opening in [0, 1].
+                             gripper command in [0, 1].
+The gripper command is binary by default (``binary_gripper=True``): >= 0.5 opens the fingers fully,
+< 0.5 closes them, like an open/close gripper. With ``binary_gripper=False`` it is the opening,
+mapped linearly to the finger slide. (Why binary: a learned policy's gripper samples wobble around
+1.0 while it approaches; linearly applied, that half-closes the fingers, the observed opening
+drops, and a policy fine-tuned on its own rollouts reads that as "grasping" and closes early.)
 Out-of-range actions are clipped (``info["action_clipped"]``); a non-finite action ends the episode
 as a failure (``info["failure_reason"] = "non_finite_action"``) without being applied.
 
@@ -94,6 +99,8 @@ class WidowXCubePickPlaceEnv(gym.Env):
         render_mode: "rgb_array" (``render()`` returns the agentview at the visualization size) or None.
         visualization_height, visualization_width: ``render()`` image size [px].
         control_mode: "joint" or "ee_delta".
+        binary_gripper: gripper command >= 0.5 = fully open, < 0.5 = closed (True), or the
+            opening mapped linearly to the fingers (False).
         terminate_on_success: end the episode on the first successful step.
         init_joint_noise: std [rad] of Gaussian noise on the home pose at reset.
         scene_randomization: in [0, 1], scales the cube/plate position ranges about their centres
@@ -119,6 +126,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         visualization_height: int = 256,
         visualization_width: int = 256,
         control_mode: str = "joint",
+        binary_gripper: bool = True,
         terminate_on_success: bool = True,
         init_joint_noise: float = 0.02,
         scene_randomization: float = 1.0,
@@ -147,6 +155,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         self.obs_height, self.obs_width = observation_height, observation_width
         self.vis_height, self.vis_width = visualization_height, visualization_width
         self.terminate_on_success = terminate_on_success
+        self.binary_gripper = bool(binary_gripper)
         self.init_joint_noise = init_joint_noise
         if not 0.0 <= scene_randomization <= 1.0:
             raise ValueError(f"scene_randomization must be in [0, 1], got {scene_randomization}")
@@ -312,13 +321,19 @@ class WidowXCubePickPlaceEnv(gym.Env):
         d = self.data
         if self.control_mode == "joint":
             d.ctrl[self._arm_act] = action[:6]
-            d.ctrl[self._act[C.GRIPPER]] = gripper_to_finger(action[6])
+            d.ctrl[self._act[C.GRIPPER]] = self._finger_target(action[6])
             return
         self._ee_target = np.clip(self._ee_target + action[:3] * self.ee_max_delta, EE_TARGET_LOW, EE_TARGET_HIGH)
         self._ee_yaw += float(action[3]) * self.ee_max_dyaw
         q = self.ik.solve(self._ee_target, self.arm_ctrl, top_down_rotation(self._ee_yaw), max_iters=20).q
         d.ctrl[self._arm_act] = q
-        d.ctrl[self._act[C.GRIPPER]] = gripper_to_finger(action[4])
+        d.ctrl[self._act[C.GRIPPER]] = self._finger_target(action[4])
+
+    def _finger_target(self, g: float) -> float:
+        """Gripper command -> left finger slide target [m] (binary or linear, see the class doc)."""
+        if self.binary_gripper:
+            return C.FINGER_OPEN if g >= 0.5 else C.FINGER_CLOSED
+        return gripper_to_finger(g)
 
     def _instability_count(self) -> int:
         w = self.data.warning

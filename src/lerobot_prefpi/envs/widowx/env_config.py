@@ -44,6 +44,7 @@ class WidowXEnvConfig(EnvConfig):
 
     # control and episode
     control_mode: str = "joint"  # joint: 7 absolute joint targets; ee_delta: 5-D [dx, dy, dz, dyaw, g]
+    binary_gripper: bool = True  # gripper command >= 0.5 opens fully, < 0.5 closes; false: linear opening
     terminate_on_success: bool = True
     init_joint_noise: float = 0.02  # [rad] std on the home pose at reset
     scene_randomization: float = 1.0  # 1 = full workspace of cube/plate poses, 0 = fixed nominal poses
@@ -106,6 +107,7 @@ class WidowXEnvConfig(EnvConfig):
             "visualization_height": self.visualization_height,
             "visualization_width": self.visualization_width,
             "control_mode": self.control_mode,
+            "binary_gripper": self.binary_gripper,
             "terminate_on_success": self.terminate_on_success,
             "init_joint_noise": self.init_joint_noise,
             "scene_randomization": self.scene_randomization,
