@@ -294,6 +294,18 @@ def test_goals_are_clipped_to_limits_and_relative_cap(robot, sim_bus):
         robot.send_action(home | {"wrist_angle.pos": float("nan")})
 
 
+def test_binary_gripper_sends_open_or_closed(robot, sim_bus):
+    robot.connect()
+    robot.config.max_relative_target = None
+    home = dict.fromkeys(robot.action_features, 0.0)
+    assert robot.send_action(home | {"gripper.pos": 0.8})["gripper.pos"] == pytest.approx(0.8)  # default: linear
+    robot.config.binary_gripper = True
+    for g, want, ticks in ((0.8, 1.0, 2600), (0.5, 1.0, 2600), (0.3, 0.0, 1400)):
+        sim_bus.writes.clear()
+        assert robot.send_action(home | {"gripper.pos": g})["gripper.pos"] == want
+        assert {id_: v for id_, addr, v in sim_bus.writes if addr == 116}[9] == ticks
+
+
 def test_missing_servo_fails_connect_with_its_id(robot, sim_bus):
     del sim_bus.servos[5]
     with pytest.raises(RuntimeError, match="5"):

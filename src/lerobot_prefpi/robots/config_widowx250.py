@@ -29,6 +29,9 @@ class WidowX250Config(RobotConfig):
     max_relative_target: float | None = 0.35
     # PWM limit of the gripper servo (XL430 raw units, max 885): bounds the squeezing force.
     gripper_pwm_limit: int = 350
+    # Gripper goal as open/close (>= 0.5 -> fully open, < 0.5 -> closed), as the sim env does by
+    # default. Off by default here: teleoperated recording wants the leader's continuous gripper.
+    binary_gripper: bool = False
     # Let the shadow servos follow their masters via Dynamixel's Secondary_ID (as Interbotix does).
     use_secondary_id_for_shadows: bool = True
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
