@@ -36,7 +36,7 @@ BASE = ROOT / "outputs/widowx_height/base/checkpoints/last/pretrained_model"
 DEMOS = ROOT / "outputs/widowx_height/demos"
 
 
-def branches(run_iter: Path, cond: str, data: str) -> tuple[list[int], list[int], dict[int, float]]:
+def branches(run_iter: Path, cond: str) -> tuple[list[int], list[int], dict[int, float]]:
     """(uncond episodes, cond episodes, height per successful episode) of one iteration."""
     sel = json.loads((run_iter / "selection.json").read_text())
     succ = sel["successful"]
@@ -97,7 +97,7 @@ def main() -> None:
     policy, pre, post = load_policy(args.checkpoint or args.base, device="cpu")
     if args.checkpoint is None:
         it_dir = args.run / f"iter_{args.iteration:03d}"
-        succ, chosen, height = branches(it_dir, args.cond, args.data)
+        succ, chosen, height = branches(it_dir, args.cond)
         root = it_dir / "dataset"
         delta = resolve_delta_timestamps(policy.config, LeRobotDataset("local/controls", root=root).meta)
         if args.data == "demos":
