@@ -15,6 +15,11 @@ rolls the result out at each w on fixed env seeds:
     # evaluate a saved checkpoint without training
     .venv/bin/python benchmarks/finetune_controls.py --checkpoint outputs/controls/x/ckpt --gripper binary
 
+The table in docs/benchmarks.md used iteration 0 of the control run made before the fixes (lower
+preferred, linear gripper, lr 1e-4): ``lerobot-prefpi-steer ... --preference.type=height
+--preference.lower=true --env.binary_gripper=false --train.lr=1e-4 --output_dir=outputs/control_lower``
+(the command in docs/benchmarks.md, "Control: the height preference inverted", with those two flags).
+
 Prints success and the mean carry height over successful rollouts per w; writes
 ``<out>/<name>/results.json`` and the checkpoint.
 """
