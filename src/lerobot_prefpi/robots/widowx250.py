@@ -212,7 +212,7 @@ class WidowX250(Robot):
             goal[f"{j}.pos"] = float(np.clip(goal[f"{j}.pos"], lo, hi))
         goal["gripper.pos"] = float(np.clip(goal["gripper.pos"], 0.0, 1.0))
         if self.config.binary_gripper:
-            goal["gripper.pos"] = 1.0 if goal["gripper.pos"] >= 0.5 else 0.0
+            goal["gripper.pos"] = float(goal["gripper.pos"] >= C.GRIPPER_BINARY_THRESHOLD)
         if self.config.max_relative_target is not None:
             present = self._from_ticks(self.bus.sync_read("Present_Position", list(PRIMARY), normalize=False))
             cap = self.config.max_relative_target

@@ -33,6 +33,8 @@ ARM_JOINT_LIMITS: dict[str, tuple[float, float]] = {
 # left finger slide [m] (the right finger mirrors it through an equality constraint).
 FINGER_CLOSED = 0.015  # [m] left_finger slide when closed (joint lower limit)
 FINGER_OPEN = 0.037  # [m] left_finger slide when open (joint upper limit)
+# binary_gripper (sim env default, opt-in on the real arm): a command >= this opens fully, below closes.
+GRIPPER_BINARY_THRESHOLD = 0.5
 
 # Home pose [rad] (Menagerie keyframe "home") with the gripper open.
 HOME_QPOS: tuple[float, ...] = (0.0, -0.96, 1.16, 0.0, -0.3, 0.0)

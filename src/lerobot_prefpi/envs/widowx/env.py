@@ -332,7 +332,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
     def _finger_target(self, g: float) -> float:
         """Gripper command -> left finger slide target [m] (binary or linear, see the class doc)."""
         if self.binary_gripper:
-            return C.FINGER_OPEN if g >= 0.5 else C.FINGER_CLOSED
+            return C.FINGER_OPEN if g >= C.GRIPPER_BINARY_THRESHOLD else C.FINGER_CLOSED
         return gripper_to_finger(g)
 
     def _instability_count(self) -> int:
