@@ -38,7 +38,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from lerobot_prefpi.policy.backbones import flow
 from lerobot_prefpi.policy.backbones.tiny_vla import build_tiny_tokenizer, tiny_prefpi_config
 from lerobot_prefpi.policy.condition_prompt import branch_keys
-from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance, GuidanceConfig
+from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
 from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
@@ -58,7 +58,7 @@ def build(size: str, tokenizer_dir: Path, batch: int):
            "observation.images.cam": PolicyFeature(FeatureType.VISUAL, (3, s["image"], s["image"]))}
     out = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
     cfg = tiny_prefpi_config("pi05", tokenizer_dir=tokenizer_dir, vlm_size=s["vlm"], input_features=inp,
-                             output_features=out, guidance=GuidanceConfig(scale=5.0),
+                             output_features=out, guidance=CFGConfig(scale=5.0),
                              backbone_overrides=dict(image_resolution=(s["image"], s["image"]), chunk_size=s["chunk"],
                                                      n_action_steps=s["chunk"], num_inference_steps=s["steps"],
                                                      tokenizer_max_length=s["tokens"]))

@@ -26,7 +26,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
-from lerobot_prefpi.policy.guidance import GuidanceConfig
+from lerobot_prefpi.policy.guidance import CFGConfig
 from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
 
@@ -81,7 +81,7 @@ def main() -> None:
 
     plain = DiffusionPolicy(backbone(args, inp, out)).to(args.device).eval()
     cfg = PrefPIConfig(backbone=backbone(args, inp, out), input_features=inp, output_features=out,
-                       device=args.device, guidance=GuidanceConfig(scale=5.0))
+                       device=args.device, guidance=CFGConfig(scale=5.0))
     ours = PrefPIPolicy(cfg).to(args.device).eval()
 
     def obs(b=1):

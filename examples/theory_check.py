@@ -33,7 +33,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_prefpi import theory
-from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance, GuidanceConfig
+from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
 
 # ---- Part A: the 1-D toy --------------------------------------------------------------------
 TOY_WEIGHTS, TOY_MEANS, TOY_STDS = [0.7, 0.3], [0.0, 2.5], [1.0, 0.5]  # utility distribution p(u)
@@ -208,7 +208,7 @@ def sample_cfg(
     ``ClassifierFreeGuidance`` (pred_uncond + w (pred_cond - pred_uncond)).
 
     Euler steps for "flow", deterministic DDIM (eta = 0) for "ddim"."""
-    guidance = ClassifierFreeGuidance(GuidanceConfig(scale=float(scale)))
+    guidance = ClassifierFreeGuidance(CFGConfig(scale=float(scale)))
     x = torch.randn(num_samples, 2, generator=torch.Generator().manual_seed(seed))
     c = torch.cat([torch.zeros(num_samples, dtype=torch.long), torch.ones(num_samples, dtype=torch.long)])
     ts = (
@@ -218,7 +218,7 @@ def sample_cfg(
     )
     for i in range(num_steps):
         t = ts[i].expand(2 * num_samples)
-        pred = guidance.combine_batched(model(torch.cat([x, x]), t, c), progress=i / num_steps)
+        pred = guidance.combine_batched(model(torch.cat([x, x]), t, c), i, num_steps)
         if objective == "flow":
             x = x + (ts[i + 1] - ts[i]) * pred
         else:

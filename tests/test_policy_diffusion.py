@@ -14,7 +14,7 @@ from helpers import TASK, features_of, tiny_dataset, tiny_diffusion_backbone
 import lerobot_prefpi  # noqa: F401  (registers the configs)
 from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
-from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance, GuidanceConfig
+from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
 from lerobot.configs.policies import PreTrainedConfig
 
 
@@ -33,7 +33,7 @@ def make_policy(dataset, scale=5.0, **kw):
 
     inp, out = features_of(dataset)
     cfg = PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=inp, output_features=out,
-                       condition_embed_dim=8, device="cpu", guidance=GuidanceConfig(scale=scale), **kw)
+                       condition_embed_dim=8, device="cpu", guidance=CFGConfig(scale=scale), **kw)
     policy = PrefPIPolicy(cfg)
     # Make the condition matter: fresh FiLM columns are zero (function-preserving init).
     with torch.no_grad():
@@ -108,11 +108,11 @@ def _chain(e):
 
 def test_direct_errors():
     with pytest.raises(ValueError, match=r"guidance.scale.*>= 0.*-0.5"):
-        GuidanceConfig(scale=-0.5)
+        CFGConfig(scale=-0.5)
     with pytest.raises(ValueError, match="condition_token"):
         PrefPIConfig(condition_token="  ")
     with pytest.raises(ValueError, match="guidance.stop"):
-        GuidanceConfig(start=0.5, stop=0.2)
+        CFGConfig(start=0.5, stop=0.2)
 
 
 def test_dataset_without_needed_features(dataset):
@@ -174,12 +174,12 @@ def test_single_branch_runs_one_unet_pass(dataset):
 
 
 def test_guidance_window():
-    cfg = GuidanceConfig(scale=4.0, start=0.2, stop=0.6)
+    cfg = CFGConfig(scale=4.0, start=0.2, stop=0.6)
     g = ClassifierFreeGuidance(cfg)
     u, c = torch.zeros(2), torch.ones(2)
-    assert torch.equal(g.combine(u, c, progress=0.1), c)
-    assert torch.equal(g.combine(u, c, progress=0.3), 4 * c)
-    assert g.branches(0.7) == (False, True)
+    assert torch.equal(g.combine(u, c, 1, 10), c)
+    assert torch.equal(g.combine(u, c, 3, 10), 4 * c)
+    assert g.branches(7, 10) == (False, True)
 
 
 def test_training_uses_each_samples_condition(dataset):
@@ -249,7 +249,7 @@ def test_init_from_plain_diffusion_checkpoint(dataset, tmp_path):
     base.save_pretrained(tmp_path / "base")
 
     policy = PrefPIPolicy.from_backbone_pretrained(tmp_path / "base", device="cpu",
-                                                  guidance=GuidanceConfig(scale=5.0)).eval()
+                                                  guidance=CFGConfig(scale=5.0)).eval()
     assert policy.config.backbone.horizon == 8 and policy.config.base_policy == str(tmp_path / "base")
     assert policy.config.init_from is None
     # Same weights; the condition has no effect yet, so guided == plain for the same noise.
@@ -270,3 +270,108 @@ def test_init_from_plain_diffusion_checkpoint(dataset, tmp_path):
     cfg.backbone.down_dims = (16, 32)  # simulate an architecture that does not fit the weights
     with pytest.raises(ValueError, match="init_from"):
         PrefPIPolicy(cfg)
+
+
+@pytest.fixture()
+def plain_checkpoint(dataset, tmp_path):
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    inp, out = features_of(dataset)
+    base = DiffusionPolicy(tiny_diffusion_backbone(input_features=inp, output_features=out,
+                                                   noise_scheduler_type="DDIM")).eval()
+    with torch.no_grad():  # large predictions: samples leave the [-1, 1] box and the clip binds
+        for p in base.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+        for p in base.diffusion.unet.final_conv.parameters():
+            p.mul_(30.0)
+    base.save_pretrained(tmp_path / "base")
+    return base, tmp_path / "base"
+
+
+def _chunk(policy, noise, seed=5):
+    torch.manual_seed(seed)
+    policy.reset()
+    return policy.predict_action_chunk(obs_batch(), noise=noise)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1.0])
+def test_plain_checkpoint_samples_as_lerobot_does_at_w0_and_w1(plain_checkpoint, scale):
+    """With action_bounds off, prefpi's guided loop at w = 0 / 1 is LeRobot's own sampling loop (its
+    scalar clip included) on that branch, bit for bit; and within float rounding of the plain policy."""
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+
+    base, ckpt = plain_checkpoint
+    noise = torch.randn(3, 8, 2)
+    theirs = _chunk(base, noise)
+    assert theirs.abs().max() == 1.0  # LeRobot's clip_sample binds on this model
+    for path in ("embedding", "mlp"):  # the mlp path starts as the embedding path, exactly
+        policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", condition_path=path,
+                                                      guidance=CFGConfig(scale=scale)).eval()
+        ours = _chunk(policy, noise)
+        model = policy.backbone.diffusion
+        batch = obs_batch()
+        batch[CONDITION_KEY] = torch.full((3,), int(scale), dtype=torch.long)
+        torch.manual_seed(5)
+        lerobot_loop = super(type(model), model).conditional_sample(
+            3, global_cond=model._prepare_global_conditioning(batch), noise=noise)[:, 1:5]
+        torch.testing.assert_close(ours, lerobot_loop, atol=0, rtol=0)
+        torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=0)  # widened FiLM layers: rounding only
+
+
+def test_action_bounds_bound_every_sampled_action(plain_checkpoint):
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+
+    _, ckpt = plain_checkpoint
+    bounds = [[-0.2, 0.3], [-1.6, 1.6]]
+    noise = torch.randn(3, 8, 2)
+    wide = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", guidance=CFGConfig(scale=3.0),
+                                                action_bounds=bounds).eval()
+    plain = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", guidance=CFGConfig(scale=3.0)).eval()
+    got, ref = _chunk(wide, noise), _chunk(plain, noise)
+    low, high = torch.tensor(bounds).unbind(-1)
+    assert torch.all(got >= low - 1e-5) and torch.all(got <= high + 1e-5)
+    assert (ref[..., 0] > 0.3).any() or (ref[..., 0] < -0.2).any()  # the bound on dim 0 binds
+    assert got[..., 1].abs().max() > 1.0  # dim 1 left LeRobot's [-1, 1] box
+    assert ref.abs().max() <= 1.0
+    # the config round-trips and rebuilds the same bounds
+    cfg = PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=wide.config.input_features,
+                       output_features=wide.config.output_features, action_bounds=[(-1, 1), (0, 2)])
+    assert cfg.action_bounds == [[-1.0, 1.0], [0.0, 2.0]]
+
+
+@pytest.mark.parametrize("bounds, match", [
+    ([[-1, 1]], r"one \[low, high\] per action dimension \(2\), got 1"),
+    ([[1, -1], [-1, 1]], r"low < high.*dimensions \[0\]"),
+    ([[-1, float("inf")], [-1, 1]], r"finite"),
+    ([1, 2], r"list of \[low, high\] pairs"),
+])
+def test_bad_action_bounds_name_the_field(dataset, bounds, match):
+    inp, out = features_of(dataset)
+    with pytest.raises(ValueError, match=r"policy\.action_bounds.*" + match):
+        PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=inp, output_features=out,
+                     action_bounds=bounds)
+
+
+def test_mlp_condition_path_lets_the_condition_depend_on_the_observation(dataset):
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+
+    inp, out = features_of(dataset)
+    cfg = PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=inp, output_features=out,
+                       condition_embed_dim=8, condition_path="mlp", condition_mlp_dim=16, device="cpu")
+    policy = PrefPIPolicy(cfg).train()
+    model = policy.backbone.diffusion
+    last = model.condition_mlp[-1]
+    assert torch.count_nonzero(last.weight) == 0 and torch.count_nonzero(last.bias) == 0
+    batch = {"observation.state": torch.randn(4, 2, 4), "observation.environment_state": torch.randn(4, 2, 3),
+             "action": torch.randn(4, 8, 2), "action_is_pad": torch.zeros(4, 8, dtype=torch.bool),
+             "task": [f"[cfg] {TASK}", TASK, TASK, f"[cfg] {TASK}"]}
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert last.weight.grad.abs().sum() > 0  # it trains from the zero init
+    with torch.no_grad():
+        last.weight.normal_()
+    obs = model._prepare_global_conditioning({k: v for k, v in batch.items() if k.startswith("observation")})
+    shift = obs.cond - obs.uncond  # (B, width): the condition's effect on the conditioning
+    assert not torch.allclose(shift[0], shift[1], atol=1e-4)  # differs between observations
+    with pytest.raises(ValueError, match="condition_path"):
+        PrefPIConfig(backbone=tiny_diffusion_backbone(), condition_path="attention")

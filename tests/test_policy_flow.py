@@ -21,7 +21,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.common import flow_matching
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from lerobot_prefpi.policy.condition_prompt import branch_keys
-from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance, GuidanceConfig
+from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
 
 KINDS = ["pi05", "pi0", "smolvla"]
@@ -47,7 +47,7 @@ def make_config(assets, kind, scale=5.0, **kw):
 
     inp, out = features_of(assets["ds"])
     return tiny_prefpi_config(kind, tokenizer_dir=assets["tok"], smolvlm_dir=assets["smolvlm"], input_features=inp,
-                              output_features=out, guidance=GuidanceConfig(scale=scale), **kw)
+                              output_features=out, guidance=CFGConfig(scale=scale), **kw)
 
 
 def make_policy(assets, kind, scale=5.0, **kw):
@@ -224,9 +224,9 @@ def test_batched_guidance_equals_two_lerobot_passes(assets, kind, window):
     v_cond = captured_velocity(plain, with_prompt(batch, "cond"))
     cfg = ClassifierFreeGuidance(policy.config.guidance)
     n = num_steps(policy.config.backbone)
-    progress = lambda t: round((1 - float(t[0])) * n) / n  # noqa: E731
+    step = lambda t: round((1 - float(t[0])) * n)  # noqa: E731
     reference = flow_matching.euler_integrate(
-        lambda x, t: cfg.combine(v_uncond(x, t), v_cond(x, t), progress(t)), noise, n)
+        lambda x, t: cfg.combine(v_uncond(x, t), v_cond(x, t), step(t), n), noise, n)
     reference = reference[:, :, : guided.shape[-1]]
     torch.testing.assert_close(guided, reference, rtol=1e-4, atol=1e-5)
     assert not torch.allclose(guided, predict_plain(plain, with_prompt(batch, "cond"), noise), atol=1e-3)
@@ -338,7 +338,7 @@ def test_init_from_plain_lerobot_pi05_checkpoint(assets, tmp_path):
         PI05Policy(cfg.backbone).save_pretrained(tmp_path / "base")  # a plain LeRobot checkpoint dir
         reference = PI05Policy.from_pretrained(tmp_path / "base").eval()  # how LeRobot loads it
     policy = PrefPIPolicy.from_backbone_pretrained(tmp_path / "base", tokenizer_name=str(assets["tok"]),
-                                                   vlm_size=VLMSizeConfig(), guidance=GuidanceConfig(scale=0.0)).eval()
+                                                   vlm_size=VLMSizeConfig(), guidance=CFGConfig(scale=0.0)).eval()
     assert policy.config.base_policy == str(tmp_path / "base") and policy.config.backbone_type == "pi05"
     ours, theirs = policy.backbone.state_dict(), reference.state_dict()
     assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)

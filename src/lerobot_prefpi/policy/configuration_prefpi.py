@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ from lerobot.optim import AdamWConfig, LRSchedulerConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
 from lerobot_prefpi.policy import condition_prompt as _condition_prompt  # noqa: F401  (registers its processor step)
-from lerobot_prefpi.policy.guidance import GuidanceConfig
+from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
 
 logger = logging.getLogger(__name__)
@@ -107,7 +108,20 @@ class PrefPIConfig(PreTrainedConfig):
         condition_token: prefix of the ``task`` string marking a preference-branch sample.
         condition_embed_dim: size of the learned {uncond, cond} embedding appended to the
             diffusion backbone's global conditioning (unused by flow backbones).
-        guidance: classifier-free guidance at inference (scale w, default 5).
+        condition_path: diffusion backbone: ``embedding`` (the embedding alone: the same FiLM shift
+            for every observation) or ``mlp`` (plus a zero-initialised MLP over [observation
+            features, embedding] added to the global conditioning, so the condition's effect can
+            depend on the observation). See ``backbones/diffusion.py``.
+        condition_mlp_dim: hidden width of that MLP.
+        action_bounds: diffusion backbone: ``[[low, high], ...]`` per action dimension, in the
+            policy's normalised action units (MIN_MAX: -1 / +1 = the training data's min / max),
+            bounding the sampled clean action chunk at every denoising step in place of the
+            backbone's scalar ``clip_sample_range``; None = LeRobot's clip unchanged. The
+            steering driver widens it from what the successful rollouts reached
+            (``--action_margin``). Read when the policy is built.
+        guidance: classifier-free guidance at inference: ``--policy.guidance.type=cfg`` (the
+            paper's, w = scale, default 5), ``apg`` or ``cfg_zero_star``, each with an interval
+            and a schedule of w over the denoising steps (``policy/guidance.py``).
         tokenizer_name: flow backbones: tokenizer (Hub id or local dir) replacing the backbone's
             (pi0/pi0.5: LeRobot's hard-coded ``google/paligemma-3b-pt-224``; SmolVLA:
             ``backbone.vlm_model_name``). Set it to a local copy to run offline.
@@ -123,9 +137,12 @@ class PrefPIConfig(PreTrainedConfig):
     # Preference condition
     condition_token: str = DEFAULT_CONDITION_TOKEN
     condition_embed_dim: int = 32
+    condition_path: str = "embedding"
+    condition_mlp_dim: int = 256
 
     # Inference
-    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    guidance: GuidanceConfig = field(default_factory=CFGConfig)  # type: ignore[assignment]
+    action_bounds: list[list[float]] | None = None
 
     # Flow backbones (pi0 / pi05 / smolvla)
     tokenizer_name: str | None = None
@@ -159,6 +176,13 @@ class PrefPIConfig(PreTrainedConfig):
             raise ValueError(f"`policy.condition_embed_dim` must be > 0, got {self.condition_embed_dim}.")
         if not isinstance(self.guidance, GuidanceConfig):
             raise ValueError(f"`policy.guidance` must be a GuidanceConfig, got {type(self.guidance).__name__}.")
+        paths = ("embedding", "mlp")
+        if self.condition_path not in paths:
+            raise ValueError(f"`policy.condition_path` must be one of {paths}, got {self.condition_path!r}.")
+        if self.condition_mlp_dim <= 0:
+            raise ValueError(f"`policy.condition_mlp_dim` must be > 0, got {self.condition_mlp_dim}.")
+        if self.action_bounds is not None:
+            self.action_bounds = _check_bounds(self.action_bounds)
         if self.init_from:
             self.backbone = _backbone_from_checkpoint(self.init_from, self.backbone)
             # The checkpoint's features, unless LeRobot (dataset/env) or the user set them.
@@ -169,6 +193,18 @@ class PrefPIConfig(PreTrainedConfig):
                 f"`policy.tokenizer_name` / `policy.vlm_size` apply to the flow backbones (pi0, pi05, smolvla); "
                 f"the backbone is {self.backbone_type!r}."
             )
+        if (self.condition_path != "embedding" or self.action_bounds is not None) and self.is_flow:
+            raise ValueError(
+                f"`policy.condition_path` / `policy.action_bounds` apply to the diffusion backbone; the backbone "
+                f"is {self.backbone_type!r} (flow backbones see the condition through the `[cfg]` prompt)."
+            )
+        if self.action_bounds is not None and self.output_features and "action" in self.output_features:
+            dim = self.output_features["action"].shape[0]
+            if len(self.action_bounds) != dim:
+                raise ValueError(
+                    f"`policy.action_bounds` must have one [low, high] per action dimension ({dim}), "
+                    f"got {len(self.action_bounds)}."
+                )
         if self.vlm_size is not None and self.backbone_type == "smolvla":
             raise ValueError(
                 "`policy.vlm_size` applies to pi0/pi05; for a small SmolVLA point `policy.backbone.vlm_model_name` "
@@ -247,6 +283,23 @@ class PrefPIConfig(PreTrainedConfig):
         saved = dataclasses.replace(self, init_from=None, base_policy=self.base_policy or self.init_from)
         with open(Path(save_directory) / CONFIG_NAME, "w") as f:
             json.dump(draccus.encode(saved, PreTrainedConfig), f, indent=4)
+
+
+def _check_bounds(bounds: Any) -> list[list[float]]:
+    """``[[low, high], ...]`` with finite low < high, as floats; a clear error otherwise."""
+    try:
+        out = [[float(lo), float(hi)] for lo, hi in bounds]
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"`policy.action_bounds` must be a list of [low, high] pairs, one per action dimension, got {bounds!r}."
+        ) from None
+    bad = [i for i, (lo, hi) in enumerate(out) if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi)]
+    if not out or bad:
+        raise ValueError(
+            f"`policy.action_bounds` must be non-empty finite [low, high] pairs with low < high; "
+            f"dimensions {bad} are not: {[out[i] for i in bad]}."
+        )
+    return out
 
 
 def _backbone_from_checkpoint(path: str, requested: PreTrainedConfig) -> PreTrainedConfig:

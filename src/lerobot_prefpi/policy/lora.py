@@ -165,7 +165,7 @@ def full_size_report(backbone_type: str = "pi05") -> tuple[ParamCount, ParamCoun
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
     from lerobot_prefpi.policy.backbones.flow import GuidedPI0Model, GuidedPI05Model
-    from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance, GuidanceConfig
+    from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
 
     _check_backbone(backbone_type)
     config_cls, model_cls = (PI05Config, GuidedPI05Model) if backbone_type == "pi05" else (PI0Config, GuidedPI0Model)
@@ -175,7 +175,7 @@ def full_size_report(backbone_type: str = "pi05") -> tuple[ParamCount, ParamCoun
                         "observation.state": PolicyFeature(FeatureType.STATE, (8,))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
     )
-    guidance = ClassifierFreeGuidance(GuidanceConfig())
+    guidance = ClassifierFreeGuidance(CFGConfig())
     with torch.device("meta"):
         model = model_cls(config, guidance=guidance)
         plain = count_parameters(model)

@@ -45,7 +45,9 @@ def make_backbone(config: PrefPIConfig, guidance: ClassifierFreeGuidance) -> Pre
         from lerobot_prefpi.policy.backbones.diffusion import GuidedDiffusionPolicy
 
         return GuidedDiffusionPolicy(
-            config.backbone, guidance=guidance, condition_embed_dim=config.condition_embed_dim
+            config.backbone, guidance=guidance, condition_embed_dim=config.condition_embed_dim,
+            condition_path=config.condition_path, condition_mlp_dim=config.condition_mlp_dim,
+            action_bounds=config.action_bounds,
         )
     from lerobot_prefpi.policy.backbones.flow import make_guided_flow_policy
 
@@ -150,7 +152,7 @@ class PrefPIPolicy(PreTrainedPolicy):
         """A PrefPI policy initialised from a plain LeRobot checkpoint (dir or Hub repo id).
 
         The backbone config and weights are the checkpoint's; ``config_kwargs`` set the other
-        ``PrefPIConfig`` fields (``guidance=GuidanceConfig(scale=3)``, ``device="cuda"``...).
+        ``PrefPIConfig`` fields (``guidance=CFGConfig(scale=3)``, ``device="cuda"``...).
         """
         config = PrefPIConfig(init_from=str(path), **config_kwargs)
         policy = cls(config)
@@ -170,7 +172,7 @@ class PrefPIPolicy(PreTrainedPolicy):
             state = adapt(state)
         own = self.backbone.state_dict()
         unexpected = sorted(set(state) - set(own))
-        missing = sorted(k for k in set(own) - set(state) if "condition_embedding" not in k)
+        missing = sorted(k for k in set(own) - set(state) if not k.startswith(_NEW_TENSOR_PREFIXES))
         if unexpected or missing:
             raise ValueError(
                 f"`policy.init_from` ({path}) does not match the {self.config.backbone_type} backbone: "
@@ -192,6 +194,11 @@ class PrefPIPolicy(PreTrainedPolicy):
                     f"expects {tuple(dst.shape)} (do the checkpoint's features match the dataset's?)."
                 )
         self.backbone.load_state_dict(merged, strict=False)
+
+
+# Tensors PrefPI adds to a plain backbone (absent from plain checkpoints; initialised so that the
+# plain checkpoint's behaviour is reproduced).
+_NEW_TENSOR_PREFIXES = ("diffusion.condition_embedding.", "diffusion.condition_mlp.")
 
 
 def _device(module: nn.Module) -> torch.device:

@@ -5,6 +5,19 @@ UNet's global conditioning (observation features ++ embedding). The UNet's FiLM 
 widened for it with zero-initialised columns, so a model initialised from a plain LeRobot
 diffusion checkpoint computes exactly what that checkpoint computed until it is fine-tuned.
 
+Condition paths (``PrefPIConfig.condition_path``):
+- ``embedding``: the embedding alone; through each FiLM block's Linear layer it shifts every
+  block's scale and bias by the same amount whatever the observation.
+- ``mlp``: also a small MLP over [observation features, embedding] whose output is added to the
+  global conditioning, so the condition's effect can depend on the observation (the branches can
+  differ only where the preferred data differ). Its last layer is zero-initialised: a plain
+  checkpoint is still reproduced exactly.
+
+Action bounds (``PrefPIConfig.action_bounds``): per-dimension limits on the predicted clean
+action chunk in normalised units, applied at every scheduler step in place of the scheduler's
+scalar ``clip_sample_range`` (the predicted noise is made consistent with the clipped sample, as
+diffusers' ``use_clipped_model_output`` does). None leaves LeRobot's scheduler untouched.
+
 Guided sampling: observation features are encoded once; at every scheduler step the UNet runs
 once on ``[uncond; cond]`` (2B) and the two noise predictions are combined by
 :class:`~lerobot_prefpi.policy.guidance.ClassifierFreeGuidance`. A step that needs only one
@@ -13,6 +26,7 @@ branch (w = 0, w = 1, or outside the guidance window) runs only that branch.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -30,6 +44,9 @@ from lerobot.utils.import_utils import require_package
 
 from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
+
+
+CONDITION_PATHS = ("embedding", "mlp")
 
 
 class GuidedConditioning(NamedTuple):
@@ -64,11 +81,32 @@ class PrefPIDiffusionModel(DiffusionModel):
     sampling loop know about the condition.
     """
 
-    def __init__(self, config: DiffusionConfig, guidance: ClassifierFreeGuidance, condition_embed_dim: int):
+    def __init__(self, config: DiffusionConfig, guidance: ClassifierFreeGuidance, condition_embed_dim: int,
+                 condition_path: str = "embedding", condition_mlp_dim: int = 256,
+                 action_bounds: Sequence[Sequence[float]] | None = None):
         super().__init__(config)
+        if condition_path not in CONDITION_PATHS:
+            raise ValueError(f"`policy.condition_path` must be one of {CONDITION_PATHS}, got {condition_path!r}.")
         self.guidance = guidance
         self.condition_embedding = nn.Embedding(2, condition_embed_dim)
+        obs_dim = _global_cond_dim(self.unet, config)
         widen_film_inputs(self.unet, condition_embed_dim)
+        self.condition_mlp = None
+        if condition_path == "mlp":
+            width = obs_dim + condition_embed_dim
+            self.condition_mlp = nn.Sequential(nn.Linear(width, condition_mlp_dim), nn.Mish(),
+                                               nn.Linear(condition_mlp_dim, width))
+            nn.init.zeros_(self.condition_mlp[-1].weight)
+            nn.init.zeros_(self.condition_mlp[-1].bias)
+        bounds = None if action_bounds is None else torch.as_tensor(action_bounds, dtype=torch.float32)
+        self.register_buffer("action_bounds", bounds, persistent=False)  # (action_dim, 2) or None
+        if bounds is not None:  # the bounds replace the scheduler's scalar clip
+            self.noise_scheduler.register_to_config(clip_sample=False)
+
+    def _condition(self, obs: Tensor, embedding: Tensor) -> Tensor:
+        """Global conditioning (B, obs_dim + embed_dim) of observation features and condition embedding."""
+        g = torch.cat([obs, embedding], dim=-1)
+        return g if self.condition_mlp is None else g + self.condition_mlp(g)
 
     def _prepare_global_conditioning(self, batch: dict[str, Tensor]) -> Tensor | GuidedConditioning:
         """Observation features ++ condition embedding.
@@ -79,17 +117,16 @@ class PrefPIDiffusionModel(DiffusionModel):
         obs = super()._prepare_global_conditioning(batch)  # (B, obs_dim), encoded once
         condition = batch.get(CONDITION_KEY)
         if condition is not None:
-            return torch.cat([obs, self.condition_embedding(condition.to(obs.device))], dim=-1)
+            return self._condition(obs, self.condition_embedding(condition.to(obs.device)))
         emb = self.condition_embedding.weight.to(obs.dtype)  # (2, embed_dim)
         b = obs.shape[0]
-        return GuidedConditioning(
-            uncond=torch.cat([obs, emb[0].expand(b, -1)], dim=-1),
-            cond=torch.cat([obs, emb[1].expand(b, -1)], dim=-1),
-        )
+        return GuidedConditioning(uncond=self._condition(obs, emb[0].expand(b, -1)),
+                                  cond=self._condition(obs, emb[1].expand(b, -1)))
 
-    def denoise(self, sample: Tensor, t: Tensor, global_cond: GuidedConditioning, progress: float) -> Tensor:
-        """Guided noise (or sample) prediction for one scheduler step; (B, T, action_dim)."""
-        need_uncond, need_cond = self.guidance.branches(progress)
+    def denoise(self, sample: Tensor, t: Tensor, global_cond: GuidedConditioning, step: int,
+                num_steps: int) -> Tensor:
+        """Guided noise (or sample) prediction for scheduler step ``step`` of ``num_steps``; (B, T, action_dim)."""
+        need_uncond, need_cond = self.guidance.branches(step, num_steps)
         timestep = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)
         if need_uncond and need_cond:  # one batched UNet call on [uncond; cond]
             out = self.unet(
@@ -97,9 +134,20 @@ class PrefPIDiffusionModel(DiffusionModel):
                 torch.cat([timestep, timestep]),
                 global_cond=torch.cat([global_cond.uncond, global_cond.cond]),
             )
-            return self.guidance.combine_batched(out, progress)
-        branch = global_cond.cond if need_cond else global_cond.uncond
-        return self.unet(sample, timestep, global_cond=branch)
+            return self.guidance.combine_batched(out, step, num_steps)
+        out = self.unet(sample, timestep, global_cond=global_cond.cond if need_cond else global_cond.uncond)
+        return self.guidance.combine(None if need_cond else out, out if need_cond else None, step, num_steps)
+
+    def bound(self, model_output: Tensor, sample: Tensor, t: Tensor) -> Tensor:
+        """``model_output`` whose implied clean sample lies within ``action_bounds`` (per dimension)."""
+        low, high = self.action_bounds.to(sample.dtype).unbind(-1)  # (action_dim,) each
+        if self.config.prediction_type == "sample":
+            return torch.maximum(torch.minimum(model_output, high), low)
+        alpha = self.noise_scheduler.alphas_cumprod[t].to(sample.device, sample.dtype)
+        a, s = alpha.sqrt(), (1 - alpha).sqrt()
+        x0 = (sample - s * model_output) / a
+        x0_bounded = torch.maximum(torch.minimum(x0, high), low)
+        return (sample - a * x0_bounded) / s
 
     def conditional_sample(
         self,
@@ -108,8 +156,10 @@ class PrefPIDiffusionModel(DiffusionModel):
         generator: torch.Generator | None = None,
         noise: Tensor | None = None,
     ) -> Tensor:
-        """LeRobot's sampling loop with the UNet call replaced by :meth:`denoise`."""
+        """LeRobot's sampling loop with the UNet call replaced by :meth:`denoise` (and :meth:`bound`)."""
         if not isinstance(global_cond, GuidedConditioning):
+            if self.action_bounds is not None:
+                raise NotImplementedError("`action_bounds` applies to guided sampling (PrefPIPolicy.select_action).")
             return super().conditional_sample(batch_size, global_cond, generator, noise)
         device = get_device_from_parameters(self)
         dtype = get_dtype_from_parameters(self)
@@ -120,7 +170,9 @@ class PrefPIDiffusionModel(DiffusionModel):
         self.noise_scheduler.set_timesteps(self.num_inference_steps)
         timesteps = self.noise_scheduler.timesteps
         for i, t in enumerate(timesteps):
-            model_output = self.denoise(sample, t, global_cond, progress=i / len(timesteps))
+            model_output = self.denoise(sample, t, global_cond, i, len(timesteps))
+            if self.action_bounds is not None:
+                model_output = self.bound(model_output, sample, t)
             sample = self.noise_scheduler.step(model_output, t, sample, generator=generator).prev_sample
         return sample
 
@@ -129,16 +181,28 @@ class GuidedDiffusionPolicy(DiffusionPolicy):
     """LeRobot's ``DiffusionPolicy`` (queues, select_action, forward) over :class:`PrefPIDiffusionModel`.
 
     Used as the backbone inside ``PrefPIPolicy``; its state-dict keys (``diffusion.*``) are those
-    of a plain LeRobot diffusion policy plus ``diffusion.condition_embedding.weight``.
+    of a plain LeRobot diffusion policy plus ``diffusion.condition_embedding.weight`` (and
+    ``diffusion.condition_mlp.*`` with the ``mlp`` condition path).
     """
 
     name = "prefpi_diffusion_backbone"
 
-    def __init__(self, config: DiffusionConfig, *, guidance: ClassifierFreeGuidance, condition_embed_dim: int):
+    def __init__(self, config: DiffusionConfig, *, guidance: ClassifierFreeGuidance, condition_embed_dim: int,
+                 condition_path: str = "embedding", condition_mlp_dim: int = 256,
+                 action_bounds: Sequence[Sequence[float]] | None = None):
         # Not DiffusionPolicy.__init__: it would build a second, unguided DiffusionModel.
         require_package("diffusers", extra="diffusion")
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
         self._queues = None
-        self.diffusion = PrefPIDiffusionModel(config, guidance, condition_embed_dim)
+        self.diffusion = PrefPIDiffusionModel(config, guidance, condition_embed_dim, condition_path=condition_path,
+                                              condition_mlp_dim=condition_mlp_dim, action_bounds=action_bounds)
         self.reset()
+
+
+def _global_cond_dim(unet: nn.Module, config: DiffusionConfig) -> int:
+    """The UNet's global conditioning width (observation features), before any widening."""
+    for block in unet.modules():
+        if isinstance(block, DiffusionConditionalResidualBlock1d):
+            return block.cond_encoder[1].in_features - config.diffusion_step_embed_dim
+    raise ValueError("LeRobot's diffusion UNet has no conditional residual block (did LeRobot change its layout?)")

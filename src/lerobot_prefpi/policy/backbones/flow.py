@@ -85,8 +85,7 @@ def _pad_right(tokens: Tensor, masks: Tensor, length: int) -> tuple[Tensor, Tens
 
 def branches_used(guidance: ClassifierFreeGuidance, num_steps: int) -> tuple[bool, bool]:
     """Whether any of the ``num_steps`` Euler steps needs the (uncond, cond) branch."""
-    per_step = [guidance.branches(k / num_steps) for k in range(num_steps)]
-    return any(u for u, _ in per_step), any(c for _, c in per_step)
+    return guidance.uses(num_steps)
 
 
 # ---- the model: guided prefix and velocity ----------------------------------------------
@@ -140,25 +139,26 @@ class GuidedFlowModel:
         if prefix_pad_masks.shape[0] == b:
             return super().denoise_step(prefix_pad_masks=prefix_pad_masks, past_key_values=past_key_values,
                                         x_t=x_t, timestep=timestep, **extra)
-        progress = self._progress(timestep)
-        need_uncond, need_cond = self.guidance.branches(progress)
+        step, n = self._step(timestep)
+        need_uncond, need_cond = self.guidance.branches(step, n)
         if need_uncond and need_cond:  # one action-expert call on [uncond; cond]
             v = super().denoise_step(prefix_pad_masks=prefix_pad_masks, past_key_values=past_key_values,
                                      x_t=_twice(x_t), timestep=_twice(timestep),
                                      **{k: _twice(v) for k, v in extra.items()})
-            return self.guidance.combine_batched(v, progress)
+            return self.guidance.combine_batched(v, step, n)
         half = slice(b, 2 * b) if need_cond else slice(0, b)
-        return super().denoise_step(prefix_pad_masks=prefix_pad_masks[half],
-                                    past_key_values=_select_cache(past_key_values, half),
-                                    x_t=x_t, timestep=timestep, **extra)
+        v = super().denoise_step(prefix_pad_masks=prefix_pad_masks[half],
+                                 past_key_values=_select_cache(past_key_values, half),
+                                 x_t=x_t, timestep=timestep, **extra)
+        return self.guidance.combine(None if need_cond else v, v if need_cond else None, step, n)
 
-    def _progress(self, timestep: Tensor) -> float:
-        """Fraction of the trajectory done at this Euler step (0 = first, pure-noise step).
+    def _step(self, timestep: Tensor) -> tuple[int, int]:
+        """(k, n): this Euler step's index (0 = first, pure-noise step) and the number of steps.
 
-        euler_integrate's time is ``1 - k / n`` at step k; rounded back to k/n exactly.
+        euler_integrate's time is ``1 - k / n`` at step k; rounded back to k exactly.
         """
         n = int(getattr(self.config, self.num_steps_field))
-        return round((1.0 - float(timestep.reshape(-1)[0])) * n) / n
+        return round((1.0 - float(timestep.reshape(-1)[0])) * n), n
 
 
 @contextmanager

@@ -1,0 +1,143 @@
+"""The guidance variants' formulas on known tensors, their degenerate cases, configs and errors."""
+
+from __future__ import annotations
+
+import math
+
+import draccus
+import pytest
+import torch
+
+from lerobot_prefpi.policy.guidance import (
+    APGConfig,
+    CFGConfig,
+    CFGZeroStarConfig,
+    ClassifierFreeGuidance,
+    GuidanceConfig,
+)
+
+N = 10
+
+
+def preds(seed=0, shape=(3, 8, 7)):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(shape, generator=g), torch.randn(shape, generator=g)
+
+
+def test_cfg_formula_and_its_ends():
+    u, c = preds()
+    g = ClassifierFreeGuidance(CFGConfig(scale=5.0))
+    torch.testing.assert_close(g.combine(u, c, 0, N), u + 5 * (c - u), rtol=0, atol=0)
+    g.config.scale = 0.0
+    assert g.combine(u, c, 0, N) is u and g.branches(0, N) == (True, False)
+    g.config.scale = 1.0
+    assert g.combine(u, c, 0, N) is c and g.branches(0, N) == (False, True)
+    assert g.combine(None, c, 0, N) is c  # the unneeded branch is not read
+
+
+@pytest.mark.parametrize("schedule, expected", [
+    ("constant", [5, 5, 5, 5, 5]),
+    ("linear_decay", [5, 4, 3, 2, 1]),
+    ("linear_rise", [1, 2, 3, 4, 5]),
+    ("cosine_decay", [5, 1 + 4 * (1 + math.cos(math.pi / 4)) / 2, 3, 1 + 4 * (1 + math.cos(3 * math.pi / 4)) / 2, 1]),
+])
+def test_schedules_over_the_interval(schedule, expected):
+    # interval [0.2, 0.6) of 10 steps = steps 2..5; f = 0, 0.25, 0.5, 0.75 there; stop itself is outside
+    g = ClassifierFreeGuidance(CFGConfig(scale=5.0, start=0.2, stop=0.6, schedule=schedule))
+    got = [g.effective_scale(k, N) for k in (2, 3, 4, 5)]
+    assert got == pytest.approx(expected[:4])
+    assert g.effective_scale(1, N) == 1.0 and g.effective_scale(6, N) == 1.0
+    u, c = preds()
+    torch.testing.assert_close(g.combine(u, c, 3, N), u + got[1] * (c - u))
+
+
+def test_uses_tells_which_branches_a_trajectory_needs():
+    assert ClassifierFreeGuidance(CFGConfig(scale=1.0)).uses(N) == (False, True)
+    assert ClassifierFreeGuidance(CFGConfig(scale=0.0)).uses(N) == (True, False)
+    assert ClassifierFreeGuidance(CFGConfig(scale=3.0, stop=0.5)).uses(N) == (True, True)
+    assert ClassifierFreeGuidance(CFGConfig(scale=3.0, enabled=False)).uses(N) == (False, True)
+
+
+def test_apg_without_cap_and_with_full_parallel_part_is_cfg():
+    u, c = preds()
+    g = ClassifierFreeGuidance(APGConfig(scale=4.0, norm_threshold=0.0, eta=1.0))
+    torch.testing.assert_close(g.combine(u, c, 0, N), u + 4 * (c - u), rtol=1e-6, atol=1e-6)
+
+
+def test_apg_caps_the_guidance_term_per_sample():
+    u, c = preds()
+    cap = 0.5
+    g = ClassifierFreeGuidance(APGConfig(scale=4.0, norm_threshold=cap, eta=1.0))
+    diff = c - u
+    norms = diff.flatten(1).norm(dim=1).view(-1, 1, 1)
+    expected = u + 4 * diff * torch.clamp(cap / norms, max=1.0)
+    torch.testing.assert_close(g.combine(u, c, 0, N), expected, rtol=1e-5, atol=1e-6)
+    update = (g.combine(u, c, 0, N) - u) / 4
+    assert torch.all(update.flatten(1).norm(dim=1) <= cap + 1e-5)
+
+
+def test_apg_eta_zero_drops_the_part_parallel_to_the_conditional_prediction():
+    u, c = preds()
+    g = ClassifierFreeGuidance(APGConfig(scale=3.0, norm_threshold=0.0, eta=0.0))
+    update = (g.combine(u, c, 0, N) - u) / 3
+    dot = (update * c).flatten(1).sum(1)
+    assert torch.allclose(dot, torch.zeros_like(dot), atol=1e-5)
+    assert update.abs().max() > 0.1
+
+
+def test_apg_momentum_restarts_with_each_trajectory():
+    u, c = preds()
+    g = ClassifierFreeGuidance(APGConfig(scale=3.0, norm_threshold=0.0, eta=1.0, momentum=-0.5))
+    first = [g.combine(u, c, k, N) for k in range(3)]
+    again = [g.combine(u, c, k, N) for k in range(3)]
+    for a, b in zip(first, again, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # step 1 sees diff + (-0.5) diff = 0.5 diff
+    torch.testing.assert_close(first[1], u + 3 * 0.5 * (c - u), rtol=1e-5, atol=1e-6)
+
+
+def test_cfg_zero_star_rescales_uncond_and_zero_inits():
+    u, c = preds()
+    g = ClassifierFreeGuidance(CFGZeroStarConfig(scale=4.0, zero_init_steps=1))
+    assert torch.equal(g.combine(u, c, 0, N), torch.zeros_like(c))
+    alpha = ((c * u).flatten(1).sum(1) / (u.flatten(1) ** 2).sum(1)).view(-1, 1, 1)
+    torch.testing.assert_close(g.combine(u, c, 1, N), alpha * u + 4 * (c - alpha * u), rtol=1e-5, atol=1e-6)
+    # identical branches: alpha = 1, the result is the conditional prediction
+    torch.testing.assert_close(g.combine(c, c, 2, N), c, rtol=1e-5, atol=1e-6)
+    assert g.branches(0, N) == (False, True) and g.branches(1, N) == (True, True)
+    g.config.scale = 0.0  # still both: the rescale needs pred_cond
+    assert g.branches(1, N) == (True, True)
+
+
+@pytest.mark.parametrize("make, field", [
+    (lambda: CFGConfig(scale=-1.0), "guidance.scale"),
+    (lambda: CFGConfig(scale=float("nan")), "guidance.scale"),
+    (lambda: CFGConfig(start=0.5, stop=0.5), "guidance.stop"),
+    (lambda: CFGConfig(start=1.0), "guidance.start"),
+    (lambda: CFGConfig(schedule="exponential"), "guidance.schedule"),
+    (lambda: APGConfig(norm_threshold=-1.0), "guidance.norm_threshold"),
+    (lambda: APGConfig(eta=-0.1), "guidance.eta"),
+    (lambda: APGConfig(momentum=1.5), "guidance.momentum"),
+    (lambda: CFGZeroStarConfig(zero_init_steps=-1), "guidance.zero_init_steps"),
+])
+def test_bad_values_name_the_field(make, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        make()
+
+
+def test_configs_choose_by_type_and_old_configs_load_as_cfg():
+    from dataclasses import dataclass, field
+
+    @dataclass
+    class Holder:
+        guidance: GuidanceConfig = field(default_factory=CFGConfig)
+
+    old = draccus.decode(Holder, {"guidance": {"scale": 2.0, "start": 0.0, "stop": 1.0, "enabled": True}})
+    assert type(old.guidance) is CFGConfig and old.guidance.scale == 2.0
+    parsed = draccus.parse(Holder, args=["--guidance.type=apg", "--guidance.norm_threshold=0.3", "--guidance.scale=8"])
+    assert isinstance(parsed.guidance, APGConfig) and parsed.guidance.norm_threshold == 0.3
+    encoded = draccus.encode(parsed)
+    assert encoded["guidance"]["type"] == "apg"
+    assert draccus.decode(Holder, encoded) == parsed
+    with pytest.raises(SystemExit):  # argparse: "invalid choice: .cgf. (choose from .cfg., .apg., .cfg_zero_star.)"
+        draccus.parse(Holder, args=["--guidance.type=cgf"])
