@@ -90,28 +90,38 @@ class Draw:
 class BranchMixSampler(torch.utils.data.Sampler):
     """Infinite stream of :class:`Draw`: branch by episode-level ratio, then episode, then frame.
 
-    P(uncond) = ratio / (1 + ratio) (ratio 0.4 → 0.2857). Within a branch the episode is uniform
-    over that branch's episodes, the frame uniform within the episode (so long and short
-    episodes weigh the same). A branch with no episodes is skipped (the other one is used).
+    ``mix="branch"``: P(uncond) = ratio / (1 + ratio) (ratio 0.4 → 0.2857) whatever the buffer
+    sizes. ``mix="episode"``: every D_acc episode has weight ``ratio`` and every D+ episode weight
+    1, so P(uncond) = ratio |D_acc| / (ratio |D_acc| + |D+|). Within a branch the episode is uniform
+    over that branch's episodes, the frame uniform within the episode (so long and short episodes
+    weigh the same). A branch with no episodes is skipped (the other one is used).
 
     Args:
         uncond: episodes of D_acc (trained with the original prompt).
         cond: episodes of D+ (trained with the ``[cfg]`` prompt).
         lengths: frames per episode.
         ratio: uncond : cond episode draw ratio (0.4 in the paper).
+        mix: ``"branch"`` or ``"episode"`` (above).
     """
 
     def __init__(self, uncond: Sequence[EpisodeRef], cond: Sequence[EpisodeRef], lengths: dict[EpisodeRef, int],
-                 ratio: float = 0.4, seed: int = 0):
+                 ratio: float = 0.4, seed: int = 0, mix: str = "branch"):
         if ratio < 0:
             raise ValueError(f"`uncond_ratio` must be >= 0, got {ratio}.")
+        if mix not in ("branch", "episode"):
+            raise ValueError(f"`mix` must be 'branch' or 'episode', got {mix!r}.")
         if not uncond and not cond:
             raise ValueError("BranchMixSampler needs at least one episode (D_acc and D+ are both empty).")
         missing = [r for r in [*uncond, *cond] if lengths.get(r, 0) < 1]
         if missing:
             raise ValueError(f"episodes without frames: {missing[:5]}")
         self.uncond, self.cond, self.lengths = list(uncond), list(cond), lengths
-        self.p_uncond = ratio / (1.0 + ratio) if (uncond and cond) else (1.0 if uncond else 0.0)
+        if not (uncond and cond):
+            self.p_uncond = 1.0 if uncond else 0.0
+        elif mix == "branch":
+            self.p_uncond = ratio / (1.0 + ratio)
+        else:
+            self.p_uncond = ratio * len(uncond) / (ratio * len(uncond) + len(cond))
         self.rng = np.random.default_rng(seed)
 
     def __iter__(self) -> Iterator[Draw]:

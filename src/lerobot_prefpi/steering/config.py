@@ -28,6 +28,7 @@ from lerobot_prefpi.steering.train import TrainSettings
 # buffer D+ only, unconditional, deployed without guidance: w = 0). dpo: iterative Diffusion-DPO
 # against the previous iteration (steering/dpo.py). The baselines share everything else.
 METHODS = ("prefpi", "ifbc", "dpo")
+MIXES = ("branch", "episode")
 
 
 @dataclass
@@ -101,6 +102,9 @@ class SteerConfig:
     top_fraction: float = 0.4  # D+_k = the top 40 percent of the successful rollouts
     buffer_size: int = 40  # FIFO capacity of D+
     uncond_ratio: float = 0.4  # episodes drawn uncond : cond = 0.4 : 1
+    # How the ratio weighs: "branch" = P(uncond) = ratio / (1 + ratio) whatever the buffer sizes;
+    # "episode" = every D_acc episode weighs `ratio`, every D+ episode 1 (P(uncond) grows with D_acc).
+    mix: str = "branch"
     guidance_scale: float = 5.0  # w of the policy each iteration deploys
     # After the last iteration, roll out the final policy pi_K this many times (no ranking, no
     # training) into iter_K/ so the summary ends with how the steered policy behaves; 0 = skip.
@@ -108,9 +112,19 @@ class SteerConfig:
     train: TrainSettings = field(default_factory=TrainSettings)
     dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only
 
+    # Diffusion policies sample inside the box their training actions spanned (LeRobot's
+    # clip_sample_range in normalised units). A number m lets pi_{k+1} go m beyond the furthest any
+    # successful rollout so far went, per action dimension (policy.action_bounds); None = the box
+    # stays as the starting policy had it.
+    action_margin: float | None = None
+
     # Rollouts
     n_envs: int = 4  # episodes rolled out in lockstep (batched policy calls)
     max_steps: int | None = None  # per-episode cap; default: the env's episode length
+    # Frames recorded past a rollout's first success (the release and the retreat, as the demos
+    # record them; success and metrics are still judged at the first success). Env configs with a
+    # `terminate_on_success` option (prefpi_widowx) get it turned off for this.
+    post_success_steps: int = 10
     seed: int = 1000
 
     # Outputs
@@ -153,6 +167,12 @@ class SteerConfig:
             raise ValueError(f"`eval_rollouts` must be >= 0, got {self.eval_rollouts}.")
         if self.uncond_ratio < 0:
             raise ValueError(f"`uncond_ratio` must be >= 0, got {self.uncond_ratio}.")
+        if self.mix not in MIXES:
+            raise ValueError(f"`mix` must be one of {MIXES}, got {self.mix!r}.")
+        if self.action_margin is not None and not (0.0 <= self.action_margin < 10.0):
+            raise ValueError(f"`action_margin` must be in [0, 10) normalised action units or null, got {self.action_margin}.")
+        if self.post_success_steps < 0:
+            raise ValueError(f"`post_success_steps` must be >= 0, got {self.post_success_steps}.")
         if self.guidance_scale < 0:
             raise ValueError(f"`guidance_scale` must be >= 0, got {self.guidance_scale}.")
         if self.max_steps is not None and self.max_steps < 1:

@@ -176,7 +176,8 @@ class SteeringRun:
         records = rollout_episodes(self.targets, runner, n or cfg.rollouts, self.iter_dir(k) / "rollouts",
                                    seed=cfg.seed + 100_000 * k, max_steps=max_steps, reset_act=runner.reset,
                                    progress=cfg.progress, desc=f"iter {k} rollouts",
-                                   render=bool(getattr(self.preference, "wants_video", False)))
+                                   render=bool(getattr(self.preference, "wants_video", False)),
+                                   post_success_steps=cfg.post_success_steps)
         if not self._done(k, "rollout"):
             self._mark(k, "rollout")
         return records
@@ -238,7 +239,7 @@ class SteeringRun:
         delta = resolve_delta_timestamps(policy.config, meta)
         datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=self.iter_dir(it) / "dataset", delta_timestamps=delta)
                     for it in iterations}
-        episodes = BranchedEpisodes(datasets, policy.config.condition_token)
+        episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb)
         if cfg.method == "dpo" and buffers.preferred and buffers.negative:
             from lerobot_prefpi.steering.dpo import dpo_finetune
 
@@ -251,13 +252,30 @@ class SteeringRun:
             else:  # ifbc (and dpo without pairs yet): behaviour cloning of D+, no condition, no guidance
                 uncond, cond, scale = list(buffers.preferred) or buffers.accumulated, [], 0.0
             result = finetune(policy, pre, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
-                              progress=cfg.progress, desc=f"iter {k} train")
+                              mix=cfg.mix, progress=cfg.progress, desc=f"iter {k} train")
         policy.config.guidance.scale = scale  # pi_{k+1} deploys guidance w (ifbc: the uncond branch)
+        if cfg.action_margin is not None:
+            self._widen_action_bounds(k, policy, pre, buffers)
         save_checkpoint(policy, pre, post, d / "pretrained_model")
         atomic_write_json(d / "train.json", {"steps": result.steps, "losses": result.losses,
                                              "cond_fraction": result.cond_fraction})
         self._mark(k, "train")
         return result
+
+    def _widen_action_bounds(self, k: int, policy, pre, buffers: Buffers) -> None:
+        """pi_{k+1} may sample ``action_margin`` beyond the furthest action of any successful rollout."""
+        from lerobot_prefpi.steering.action_range import normalized_actions, widened_bounds
+
+        backbone = policy.config.backbone
+        if policy.config.is_flow or not getattr(backbone, "clip_sample", False) or not buffers.accumulated:
+            logger.warning("iteration %d: --action_margin applies to diffusion policies that clip their samples "
+                           "and needs successful rollouts; bounds left as they are.", k)
+            return
+        dirs = {it: self.iter_dir(it) / "rollouts" for it in {r.iteration for r in buffers.accumulated}}
+        actions = normalized_actions(dirs, buffers.accumulated, pre)
+        policy.config.action_bounds = widened_bounds(actions, float(backbone.clip_sample_range), self.cfg.action_margin)
+        logger.info("iteration %d: pi_%d samples within action_bounds %s (normalised units)", k, k + 1,
+                    [[round(lo, 3), round(hi, 3)] for lo, hi in policy.config.action_bounds])
 
     def _check_output_dir(self) -> None:
         st = read_json(self.state_path)

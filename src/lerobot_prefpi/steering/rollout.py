@@ -4,6 +4,10 @@ Episodes run ``len(targets)`` at a time in lockstep (one batched policy call per
 Each finished episode is written atomically to ``rollouts/ep_XXXX.npz`` + ``.json`` as soon as
 its batch ends, so a killed run resumes without losing or duplicating episodes: episodes
 already on disk are skipped, and episode ``i`` always uses seed ``seed + i``.
+
+Past the first successful step (``info["is_success"]``) an episode goes on for
+``post_success_steps`` more frames (the release and the retreat, as the demonstrations record
+them), unless the target ends it first; its success and metrics are judged at the first success.
 """
 
 from __future__ import annotations
@@ -165,6 +169,7 @@ def rollout_episodes(
     progress: bool = True,
     desc: str = "rollouts",
     render: bool = False,
+    post_success_steps: int = 0,
 ) -> list[EpisodeRecord]:
     """Roll out episodes ``0..n_episodes-1`` (skipping those already on disk); returns all of them.
 
@@ -175,7 +180,11 @@ def rollout_episodes(
         reset_act: called before each batch (clears the policy's action queues).
         max_steps: cap on control steps per episode (the target may end earlier).
         render: also record ``target.render()`` each step to :func:`render_path` (for people).
+        post_success_steps: frames recorded past the first step whose info says ``is_success``
+            (within ``max_steps``); success and metrics use the infos up to that step.
     """
+    if post_success_steps < 0:
+        raise ValueError(f"`post_success_steps` must be >= 0, got {post_success_steps}.")
     rollout_dir.mkdir(parents=True, exist_ok=True)
     todo = [e for e in range(n_episodes) if e not in set(finished_episodes(rollout_dir))]
     bar = tqdm(total=n_episodes, initial=n_episodes - len(todo), desc=desc, disable=not progress, unit="ep")
@@ -193,6 +202,7 @@ def rollout_episodes(
         frames: list[list[dict[str, np.ndarray]]] = [[] for _ in chunk]
         rendered: list[list[np.ndarray]] = [[] for _ in chunk]
         done = [False] * len(chunk)
+        judged = [0] * len(chunk)  # infos[: judged] decide success and metrics (0 = all of them)
         failure = [""] * len(chunk)
         for _ in range(max_steps):
             actions = act(stack_observations(obs))
@@ -207,14 +217,19 @@ def rollout_episodes(
                 infos[j].append(info)
                 failure[j] = str(info.get("failure_reason", "") or failure[j])
                 done[j] = bool(terminated or truncated)
+                if not judged[j] and info.get("is_success"):
+                    judged[j] = len(infos[j])
+                if judged[j] and len(infos[j]) - judged[j] >= post_success_steps:
+                    done[j] = True
             if all(done):
                 break
         for j, (target, ep) in enumerate(zip(active_targets, chunk, strict=True)):
             stacked = {k: np.stack([f[k] for f in frames[j]]) for k in frames[j][0]}
+            scored = infos[j][: judged[j]] if judged[j] else infos[j]
             rec = EpisodeRecord(
-                episode=ep, seed=seed + ep, frames=stacked, success=target.episode_success(infos[j]),
-                metrics=target.episode_metrics(infos[j]), trajectory=_trajectory(infos[j]),
-                failure_reason=failure[j],
+                episode=ep, seed=seed + ep, frames=stacked, success=target.episode_success(scored),
+                metrics=target.episode_metrics(scored), trajectory=_trajectory(infos[j]),
+                failure_reason="" if judged[j] else failure[j],
             )
             if render and rendered[j]:
                 atomic_write_npz(render_path(rollout_dir, ep), {"frames": np.stack(rendered[j])})

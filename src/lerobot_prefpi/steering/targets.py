@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import logging
 from collections.abc import Iterator
 
 from lerobot_prefpi.robots.target import GymTarget, ObsMapping, make_target
 from lerobot_prefpi.steering.config import GymTargetConfig, SteerConfig
+
+logger = logging.getLogger(__name__)
 
 
 def obs_mapping_from(obs_map: dict[str, str]) -> ObsMapping | None:
@@ -31,7 +35,12 @@ def make_targets(cfg: SteerConfig) -> list:
             raise ValueError(f"`n_envs` must be 1 with a robot target (one robot), got {cfg.n_envs}.")
         return [make_target(robot=cfg.robot)]
     if cfg.env is not None:
-        return [make_target(cfg.env) for _ in range(cfg.n_envs)]
+        env = cfg.env
+        if cfg.post_success_steps and getattr(env, "terminate_on_success", False):
+            logger.info("env.terminate_on_success=false: rollouts record %d frames past their first success "
+                        "(--post_success_steps)", cfg.post_success_steps)
+            env = dataclasses.replace(env, terminate_on_success=False)
+        return [make_target(env) for _ in range(cfg.n_envs)]
     return make_gym_targets(cfg.gym, cfg.n_envs)
 
 

@@ -39,6 +39,10 @@ class TrainSettings:
     warmup_steps: int = 20
     grad_clip_norm: float = 1.0
     num_workers: int = 0
+    # Dataset items (observation history + action chunk of one frame) kept in memory once read,
+    # up to this many MiB: frames are drawn many times per fine-tune and LeRobot's reader costs
+    # milliseconds per item. 0 = read every draw from the dataset.
+    cache_mb: int = 2048
     seed: int = 0
     log_freq: int = 50
 
@@ -48,8 +52,9 @@ class TrainSettings:
                 raise ValueError(f"`train.{name}` must be >= 1, got {getattr(self, name)}.")
         if self.lr <= 0:
             raise ValueError(f"`train.lr` must be > 0, got {self.lr}.")
-        if self.warmup_steps < 0 or self.num_workers < 0:
-            raise ValueError("`train.warmup_steps` and `train.num_workers` must be >= 0.")
+        for name in ("warmup_steps", "num_workers", "cache_mb"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"`train.{name}` must be >= 0, got {getattr(self, name)}.")
 
 
 class BranchedEpisodes(torch.utils.data.Dataset):
@@ -59,24 +64,33 @@ class BranchedEpisodes(torch.utils.data.Dataset):
         datasets: iteration -> that iteration's ``LeRobotDataset`` (loaded with the policy's
             ``delta_timestamps``).
         token: the condition token (``"[cfg]"``).
+        cache_mb: keep items read from the datasets in memory up to this many MiB (items are not
+            modified: each draw gets a shallow copy with its own ``task``).
     """
 
-    def __init__(self, datasets: dict[int, object], token: str):
+    def __init__(self, datasets: dict[int, object], token: str, cache_mb: int = 0):
         self.datasets, self.token = datasets, token
         self._starts = {
             it: [int(v) for v in ds.meta.episodes["dataset_from_index"]] for it, ds in datasets.items()
         }
+        self._cache: dict[tuple[int, int], dict] = {}
+        self._cache_left = cache_mb * 2**20
 
     def episode_length(self, ref: EpisodeRef) -> int:
         eps = self.datasets[ref.iteration].meta.episodes
         return int(eps["length"][ref.episode])
 
     def __getitem__(self, draw: Draw) -> dict:
-        ds = self.datasets[draw.episode.iteration]
-        item = ds[self._starts[draw.episode.iteration][draw.episode.episode] + draw.frame]
+        it = draw.episode.iteration
+        key = (it, self._starts[it][draw.episode.episode] + draw.frame)
+        item = self._cache.get(key)
+        if item is None:
+            item = self.datasets[it][key[1]]
+            size = sum(v.nbytes for v in item.values() if isinstance(v, torch.Tensor))
+            if size <= self._cache_left:
+                self._cache[key], self._cache_left = item, self._cache_left - size
         task = strip_condition(item["task"], self.token)
-        item["task"] = add_condition(task, self.token) if draw.conditioned else task
-        return item
+        return {**item, "task": add_condition(task, self.token) if draw.conditioned else task}
 
     def __len__(self) -> int:
         return sum(len(ds) for ds in self.datasets.values())
@@ -96,14 +110,14 @@ class TrainResult:
 
 def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[EpisodeRef],
              cond: Sequence[EpisodeRef], settings: TrainSettings, *, uncond_ratio: float,
-             progress: bool = True, desc: str = "train") -> TrainResult:
+             mix: str = "branch", progress: bool = True, desc: str = "train") -> TrainResult:
     """Fine-tune ``policy`` in place on the two branches; returns the loss curve."""
     from accelerate import Accelerator
 
     device = str(policy.config.device or "cpu")
     accelerator = Accelerator(cpu=device == "cpu", step_scheduler_with_optimizer=False)
     lengths = {ref: episodes.episode_length(ref) for ref in {*uncond, *cond}}
-    sampler = BranchMixSampler(uncond, cond, lengths, ratio=uncond_ratio,
+    sampler = BranchMixSampler(uncond, cond, lengths, ratio=uncond_ratio, mix=mix,
                                seed=settings.seed + accelerator.process_index)
     loader = torch.utils.data.DataLoader(
         episodes, batch_size=settings.batch_size, sampler=sampler, num_workers=settings.num_workers,

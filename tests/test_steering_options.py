@@ -1,0 +1,159 @@
+"""The driver's options around the fine-tune: post-success frames in rollouts, the per-episode mix,
+the widened action bounds, the fine-tune's item cache."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from helpers import tiny_dataset
+
+from lerobot_prefpi.robots.target import GymTarget
+from lerobot_prefpi.steering.action_range import normalized_actions, widened_bounds
+from lerobot_prefpi.steering.buffers import BranchMixSampler, Draw, EpisodeRef
+from lerobot_prefpi.steering.rollout import load_episode, rollout_episodes
+from lerobot_prefpi.steering.train import BranchedEpisodes
+
+
+class SucceedsAt(gym.Env):
+    """Success is reported from step ``at`` on (never terminates on it); ``fail_after`` ends the
+    episode with a failure that many steps after the success."""
+
+    metadata = {"render_fps": 10}
+
+    def __init__(self, at=3, fail_after=None):
+        self.at, self.fail_after = at, fail_after
+        self.observation_space = spaces.Dict({"agent_pos": spaces.Box(-10, 10, (1,), np.float32)})
+        self.action_space = spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return {"agent_pos": np.zeros(1, np.float32)}, {}
+
+    def step(self, action):
+        self.t += 1
+        success = self.t >= self.at
+        failed = self.fail_after is not None and self.t >= self.at + self.fail_after
+        info = {"is_success": success and not failed, "height": float(self.t)}
+        return {"agent_pos": np.full(1, self.t, np.float32)}, 0.0, failed, False, info
+
+
+def _metrics(infos):
+    return {"max_height": max(i.get("height", 0.0) for i in infos), "steps": float(len(infos) - 1)}
+
+
+def _act(obs):
+    return np.zeros((obs["agent_pos"].shape[0], 1), np.float32)
+
+
+@pytest.mark.parametrize("post", [0, 2, 50])
+def test_post_success_frames_recorded_and_success_judged_at_the_first(tmp_path, post):
+    target = GymTarget(SucceedsAt(at=3), metrics_fn=_metrics)
+    recs = rollout_episodes([target], _act, 1, tmp_path / f"p{post}", seed=0, max_steps=20, progress=False,
+                            post_success_steps=post)
+    rec = recs[0]
+    assert rec.success is True
+    assert rec.length == min(3 + post, 20)  # frames 0..2 lead to success; then `post` more, within max_steps
+    assert rec.frames["observation.state"][-1, 0] == rec.length - 1
+    assert rec.metrics == {"max_height": 3.0, "steps": 3.0}  # judged at the first success
+    assert load_episode(tmp_path / f"p{post}", 0).length == rec.length
+
+
+def test_post_success_window_ends_early_when_the_target_ends_it(tmp_path):
+    target = GymTarget(SucceedsAt(at=2, fail_after=1), metrics_fn=_metrics)
+    rec = rollout_episodes([target], _act, 1, tmp_path, seed=0, max_steps=20, progress=False,
+                           post_success_steps=10)[0]
+    assert rec.length == 3 and rec.success is True and rec.metrics["steps"] == 2.0
+    with pytest.raises(ValueError, match="post_success_steps"):
+        rollout_episodes([target], _act, 1, tmp_path / "x", seed=0, max_steps=5, post_success_steps=-1)
+
+
+def test_driver_turns_the_widowx_terminate_on_success_off(tmp_path):
+    from lerobot.envs.configs import EnvConfig
+
+    from lerobot_prefpi.steering.targets import make_targets
+
+    env = EnvConfig.get_choice_class("prefpi_widowx")(obs_type="state", episode_length=20)
+
+    @dataclasses.dataclass
+    class Cfg:
+        env: object
+        post_success_steps: int
+        n_envs: int = 1
+        robot: object = None
+
+    for post, expected in ((10, False), (0, True)):
+        (target,) = make_targets(Cfg(env, post))
+        try:
+            assert target.env.unwrapped.terminate_on_success is expected
+        finally:
+            target.close()
+    assert env.terminate_on_success is True  # the user's config is not modified
+
+
+def test_episode_mix_weighs_every_episode():
+    uncond = [EpisodeRef(0, i) for i in range(30)]
+    cond = uncond[:6]
+    lengths = dict.fromkeys(uncond, 10)
+    branch = BranchMixSampler(uncond, cond, lengths, ratio=0.4, seed=0)
+    episode = BranchMixSampler(uncond, cond, lengths, ratio=0.4, seed=0, mix="episode")
+    assert branch.p_uncond == pytest.approx(0.4 / 1.4)
+    assert episode.p_uncond == pytest.approx(0.4 * 30 / (0.4 * 30 + 6))
+    draws = [d for d, _ in zip(episode, range(20000))]
+    assert np.mean([not d.conditioned for d in draws]) == pytest.approx(12 / 18, abs=0.015)
+    with pytest.raises(ValueError, match="mix"):
+        BranchMixSampler(uncond, cond, lengths, mix="frame")
+
+
+def test_widened_bounds_cover_what_succeeded_plus_the_margin():
+    actions = np.array([[0.5, -1.2, 0.0], [1.3, 0.2, -0.9]])
+    np.testing.assert_allclose(widened_bounds(actions, box=1.0, margin=0.1),
+                               [[-1.1, 1.4], [-1.3, 1.1], [-1.1, 1.1]])
+    assert widened_bounds(actions, box=1.0, margin=0.0)[2] == [-1.0, 1.0]  # never narrower than the box
+    with pytest.raises(ValueError, match="action_margin"):
+        widened_bounds(actions, box=1.0, margin=-0.1)
+
+
+def test_normalized_actions_use_the_policys_stats(tmp_path):
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
+
+    from lerobot_prefpi.steering.rollout import EpisodeRecord, _save_episode
+
+    rollouts = tmp_path / "iter_000" / "rollouts"
+    rollouts.mkdir(parents=True)
+    for ep, a in enumerate(([[0.0, 1.0], [2.0, 3.0]], [[4.0, 5.0]])):
+        _save_episode(rollouts, EpisodeRecord(ep, ep, {"action": np.array(a, np.float32)}, True, {}, {}))
+    step = NormalizerProcessorStep(features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
+                                   norm_map={FeatureType.ACTION: NormalizationMode.MIN_MAX},
+                                   stats={"action": {"min": np.array([0.0, 1.0]), "max": np.array([2.0, 5.0])}})
+    pre = PolicyProcessorPipeline(steps=[step])
+    got = normalized_actions({0: rollouts}, [EpisodeRef(0, 0), EpisodeRef(0, 1)], pre)
+    np.testing.assert_allclose(got, [[-1.0, -1.0], [1.0, 0.0], [3.0, 1.0]], atol=1e-6)
+
+
+def test_item_cache_returns_the_same_items_with_each_draws_prompt(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    tiny_dataset(tmp_path / "ds", n_episodes=2, episode_len=6, cond_episodes=())
+    ds = LeRobotDataset("local/tiny", root=tmp_path / "ds", delta_timestamps={"action": [0.0, 0.1, 0.2]})
+    plain = BranchedEpisodes({0: ds}, "[cfg]")
+    cached = BranchedEpisodes({0: ds}, "[cfg]", cache_mb=1)
+    for cond in (False, True, False):
+        draw = Draw(EpisodeRef(0, 1), 2, cond)
+        a, b = plain[draw], cached[draw]
+        assert a.keys() == b.keys() and a["task"] == b["task"]
+        assert b["task"].startswith("[cfg] ") is cond
+        for k, v in a.items():
+            if isinstance(v, torch.Tensor):
+                assert torch.equal(v, b[k])
+    assert len(cached._cache) == 1 and not plain._cache
+    tight = BranchedEpisodes({0: ds}, "[cfg]", cache_mb=0)
+    tight[Draw(EpisodeRef(0, 0), 0, False)]
+    assert not tight._cache  # over the budget: read every time
