@@ -38,7 +38,7 @@ def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
                f"--method={method}", f"--iterations={args.iterations}", f"--rollouts={args.rollouts}",
                f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
                f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={1000 + 7919 * seed}",
-               f"--guidance_scale={args.w}", f"--eval_rollouts={args.eval_rollouts or args.rollouts}",
+               f"--guidance.scale={args.w}", f"--eval_rollouts={args.eval_rollouts or args.rollouts}",
                f"--output_dir={out}", "--progress=false",
                f"--resume={str((out / 'state.json').is_file()).lower()}"]
         print(" ".join(cmd), flush=True)

@@ -48,7 +48,7 @@ RESUME=false; [ -f "$OUT/steer/state.json" ] && RESUME=true
 $BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
   --env.scene_randomization="$SCENE" --env.mirror_scene=false \
   --preference.type=height --iterations="$ITERATIONS" --rollouts="$ROLLOUTS" --n_envs=6 \
-  --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=3e-5 --guidance_scale=5 \
+  --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=3e-5 --guidance.scale=5 \
   --eval_rollouts="$ROLLOUTS" \
   --output_dir="$OUT/steer" --resume=$RESUME
 

@@ -289,3 +289,23 @@ def test_dpo_baseline(base, tmp_path):
     m = json.loads((out / "iter_001" / "metrics.json").read_text())
     assert m["train"]["steps"] == STEPS
     assert json.loads((out / "iter_001" / "pretrained_model" / "config.json").read_text())["guidance"]["scale"] == 0.0
+
+
+def test_guidance_condition_path_and_action_margin_reach_every_checkpoint(base, tmp_path):
+    from lerobot_prefpi.policy.guidance import APGConfig
+    from lerobot_prefpi.steering.checkpoints import load_policy
+
+    src = FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+    cfg = make_cfg(base, out, guidance=APGConfig(scale=3.0, stop=0.5), condition_path="mlp", action_margin=0.25)
+    cfg.iterations = 1
+    run(cfg, src)
+    saved = json.loads((out / "iter_000" / "pretrained_model" / "config.json").read_text())
+    assert saved["guidance"]["type"] == "apg" and saved["guidance"]["stop"] == 0.5
+    assert saved["condition_path"] == "mlp"
+    bounds = saved["action_bounds"]
+    assert len(bounds) == 7 and all(lo <= -1.25 and hi >= 1.25 for lo, hi in bounds)
+    policy, _, _ = load_policy(out / "iter_000" / "pretrained_model")
+    assert isinstance(policy.config.guidance, APGConfig) and policy.backbone.diffusion.condition_mlp is not None
+    torch_bounds = policy.backbone.diffusion.action_bounds
+    assert torch_bounds.shape == (7, 2) and float(torch_bounds[0, 0]) == bounds[0][0]

@@ -9,7 +9,7 @@ Examples:
 
     # faster completion preferred, fewer training steps, guidance w = 3
     lerobot-prefpi-steer --policy.path=... --env.type=prefpi_widowx --env.obs_type=state \
-        --preference.type=time --train.steps=1000 --guidance_scale=3 --output_dir=outputs/steer_time
+        --preference.type=time --train.steps=1000 --guidance.scale=3 --output_dir=outputs/steer_time
 
     # rankings produced elsewhere (one JSON per iteration), datasets pushed to the Hub
     lerobot-prefpi-steer --policy.path=... --env.type=prefpi_widowx \

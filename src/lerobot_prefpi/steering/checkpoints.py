@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 import shutil
 from pathlib import Path
@@ -9,17 +10,20 @@ from pathlib import Path
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 
+from lerobot_prefpi.policy.guidance import GuidanceConfig
 from lerobot_prefpi.steering.io import atomic_replace_dir
 
 logger = logging.getLogger(__name__)
 
 
-def load_policy(path: str | Path, *, device: str | None = None, guidance_scale: float | None = None):
+def load_policy(path: str | Path, *, device: str | None = None, guidance: GuidanceConfig | None = None,
+                condition_path: str = "embedding"):
     """A ``PrefPIPolicy`` and its processors from a checkpoint dir.
 
     ``path`` may hold a ``prefpi`` checkpoint or a plain LeRobot one of a backbone type
-    (``diffusion``, ``pi05``...): the latter is wrapped (same weights, new condition embedding).
-    The processors (normalisation stats) are the checkpoint's own.
+    (``diffusion``, ``pi05``...): the latter is wrapped (same weights, new condition embedding,
+    ``condition_path``). The processors (normalisation stats) are the checkpoint's own.
+    ``guidance`` (a copy of it) replaces the checkpoint's guidance.
     """
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
@@ -33,14 +37,19 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance_scale: 
         policy = PrefPIPolicy.from_pretrained(path, config=cfg)
     else:
         kw = {"device": device} if device else {}
-        policy = PrefPIPolicy.from_backbone_pretrained(path, **kw)
-    if guidance_scale is not None:
-        policy.config.guidance.scale = float(guidance_scale)  # read at every sampling step
+        policy = PrefPIPolicy.from_backbone_pretrained(path, condition_path=condition_path, **kw)
+    if guidance is not None:
+        set_guidance(policy, guidance)
     pre, post = make_pre_post_processors(
         policy.config, pretrained_path=str(path),
         preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}},
     )
     return policy.eval(), pre, post
+
+
+def set_guidance(policy, guidance: GuidanceConfig) -> None:
+    """Sample with (a copy of) ``guidance`` from the next action chunk on."""
+    policy.config.guidance = policy.guidance.config = copy.deepcopy(guidance)
 
 
 def save_checkpoint(policy, preprocessor, postprocessor, final_dir: Path) -> None:

@@ -20,6 +20,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig
 
+from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
 from lerobot_prefpi.steering.dpo import DPOSettings
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.train import TrainSettings
@@ -29,6 +30,7 @@ from lerobot_prefpi.steering.train import TrainSettings
 # against the previous iteration (steering/dpo.py). The baselines share everything else.
 METHODS = ("prefpi", "ifbc", "dpo")
 MIXES = ("branch", "episode")
+CONDITION_PATHS = ("embedding", "mlp")
 
 
 @dataclass
@@ -105,7 +107,12 @@ class SteerConfig:
     # How the ratio weighs: "branch" = P(uncond) = ratio / (1 + ratio) whatever the buffer sizes;
     # "episode" = every D_acc episode weighs `ratio`, every D+ episode 1 (P(uncond) grows with D_acc).
     mix: str = "branch"
-    guidance_scale: float = 5.0  # w of the policy each iteration deploys
+    # The guidance every deployed PrefPI policy pi_k samples with (--guidance.type=cfg|apg|cfg_zero_star,
+    # --guidance.scale=w, --guidance.start/stop/schedule...; policy/guidance.py). The baselines deploy w = 0.
+    guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))  # type: ignore[assignment]
+    # Condition path when the starting policy is a plain LeRobot checkpoint (a prefpi one keeps its own):
+    # "embedding" or "mlp" (PrefPIConfig.condition_path).
+    condition_path: str = "embedding"
     # After the last iteration, roll out the final policy pi_K this many times (no ranking, no
     # training) into iter_K/ so the summary ends with how the steered policy behaves; 0 = skip.
     eval_rollouts: int = 0
@@ -173,8 +180,8 @@ class SteerConfig:
             raise ValueError(f"`action_margin` must be in [0, 10) normalised action units or null, got {self.action_margin}.")
         if self.post_success_steps < 0:
             raise ValueError(f"`post_success_steps` must be >= 0, got {self.post_success_steps}.")
-        if self.guidance_scale < 0:
-            raise ValueError(f"`guidance_scale` must be >= 0, got {self.guidance_scale}.")
+        if self.condition_path not in CONDITION_PATHS:
+            raise ValueError(f"`condition_path` must be one of {CONDITION_PATHS}, got {self.condition_path!r}.")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"`max_steps` must be >= 1, got {self.max_steps}.")
         if self.dataset.push_to_hub and self.dataset.repo_id.startswith("local/"):

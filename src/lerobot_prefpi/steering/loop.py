@@ -31,7 +31,8 @@ import numpy as np
 
 from lerobot_prefpi.steering import report
 from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
-from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint
+from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
+from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, set_guidance
 from lerobot_prefpi.steering.config import SteerConfig
 from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
 from lerobot_prefpi.steering.io import atomic_write_json, read_json
@@ -113,8 +114,9 @@ class SteeringRun:
         logger.info("=== iteration %d/%d: %s", k + 1, cfg.iterations, d)
         clock = _PhaseClock()
         with clock("load"):
-            start_scale = (cfg.guidance_scale if cfg.method == "prefpi" else 0.0) if k == 0 else None
-            policy, pre, post = load_policy(self._policy_path(k), device=cfg.device, guidance_scale=start_scale)
+            policy, pre, post = load_policy(self._policy_path(k), device=cfg.device,
+                                            guidance=self._deployed_guidance() if k == 0 else None,
+                                            condition_path=cfg.condition_path)
         task = self.targets[0].task
 
         with clock("rollout"):
@@ -245,15 +247,14 @@ class SteeringRun:
 
             result = dpo_finetune(policy, pre, episodes, list(buffers.preferred), list(buffers.negative),
                                   cfg.train, cfg.dpo, progress=cfg.progress, desc=f"iter {k} dpo")
-            scale = 0.0
         else:
             if cfg.method == "prefpi":
-                uncond, cond, scale = buffers.accumulated, list(buffers.preferred), cfg.guidance_scale
+                uncond, cond = buffers.accumulated, list(buffers.preferred)
             else:  # ifbc (and dpo without pairs yet): behaviour cloning of D+, no condition, no guidance
-                uncond, cond, scale = list(buffers.preferred) or buffers.accumulated, [], 0.0
+                uncond, cond = list(buffers.preferred) or buffers.accumulated, []
             result = finetune(policy, pre, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
                               mix=cfg.mix, progress=cfg.progress, desc=f"iter {k} train")
-        policy.config.guidance.scale = scale  # pi_{k+1} deploys guidance w (ifbc: the uncond branch)
+        set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s guidance (baselines: the uncond branch)
         if cfg.action_margin is not None:
             self._widen_action_bounds(k, policy, pre, buffers)
         save_checkpoint(policy, pre, post, d / "pretrained_model")
@@ -276,6 +277,10 @@ class SteeringRun:
         policy.config.action_bounds = widened_bounds(actions, float(backbone.clip_sample_range), self.cfg.action_margin)
         logger.info("iteration %d: pi_%d samples within action_bounds %s (normalised units)", k, k + 1,
                     [[round(lo, 3), round(hi, 3)] for lo, hi in policy.config.action_bounds])
+
+    def _deployed_guidance(self) -> GuidanceConfig:
+        """PrefPI deploys --guidance; the baselines their unconditional branch (w = 0)."""
+        return self.cfg.guidance if self.cfg.method == "prefpi" else CFGConfig(scale=0.0)
 
     def _check_output_dir(self) -> None:
         st = read_json(self.state_path)

@@ -1,0 +1,127 @@
+"""Issue 13's ablation: each change to the steering recipe alone, and combined, on fixed seeds.
+
+Every arm is one `lerobot-prefpi-steer` run of the README main job's steering stage (the main
+job's base policy, 3 iterations x 30 rollouts ranked by the height scorer, then 30 rollouts of the
+final policy) with the same env seeds and training seed; an arm only adds its own driver options
+to the "before" arm (the recipe as it was: rollouts cut at their first success, plain CFG at
+w = 5, the box of the demos' actions, the embedding condition path, 300 fine-tune steps at batch 64
+and lr 3e-5, the per-branch 0.4 : 1 mix).
+
+    .venv/bin/python benchmarks/ablate_steering.py                      # every arm
+    .venv/bin/python benchmarks/ablate_steering.py --arms before post_success
+    .venv/bin/python benchmarks/ablate_steering.py --list
+
+Each arm runs in `--out/<arm>/` and resumes where it stopped (the driver's own --resume); finished
+arms are read back, so a rerun only runs what is missing. `ablation.json` and the printed table
+hold, per arm, success and the carry height over successful and over all rollouts (a failure counts
+its own height: 0 if the cube was never grasped), for every iteration and for the final policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BEFORE = ["--post_success_steps=0", "--guidance.type=cfg", "--guidance.scale=5"]
+# name -> the driver options that replace / extend BEFORE's
+ARMS: dict[str, list[str]] = {
+    "before": [],
+    "post_success": ["--post_success_steps=10"],
+    "guidance_stop05": ["--guidance.stop=0.5"],
+    "guidance_w8_stop05": ["--guidance.scale=8", "--guidance.stop=0.5"],
+    "guidance_apg": ["--guidance.type=apg", "--guidance.norm_threshold=1.0", "--guidance.eta=0.0"],
+    "action_margin": ["--action_margin=0.1"],
+    "condition_mlp": ["--condition_path=mlp"],
+    "mix_episode": ["--mix=episode"],
+    "paper_budget": ["--train.steps=3000", "--train.batch_size=12", "--train.lr=5e-5"],
+}
+
+
+def steer_cmd(policy: str, out: Path, extra: list[str], args) -> list[str]:
+    base = [f"--policy.path={policy}", "--env.type=prefpi_widowx", "--env.obs_type=state",
+            f"--env.scene_randomization={args.scene}", "--env.mirror_scene=false", "--preference.type=height",
+            f"--iterations={args.iterations}", f"--rollouts={args.rollouts}", f"--n_envs={args.n_envs}",
+            "--train.steps=300", "--train.batch_size=64", "--train.lr=3e-5", f"--train.seed={args.seed}",
+            f"--seed={1000 + 7919 * args.seed}", f"--eval_rollouts={args.rollouts}", "--progress=false",
+            *BEFORE]
+    # later options win: draccus keeps the last value of a repeated flag
+    return [str(Path(sys.executable).parent / "lerobot-prefpi-steer"), *base, *extra, f"--output_dir={out}",
+            f"--resume={str((out / 'state.json').is_file()).lower()}"]
+
+
+def bench_env() -> dict:
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1",
+           "WANDB_MODE": "disabled"}
+    menagerie = ROOT.parent / "shared" / "menagerie"
+    if "MENAGERIE_ROOT" not in env and (menagerie / "trossen_wx250s").is_dir():
+        env["MENAGERIE_ROOT"] = str(menagerie)
+    return env
+
+
+def row(history: list[dict], metric: str) -> dict:
+    per = [{"success": h["success_rate"], "all": h["metrics"][metric]["mean"],
+            "successful": h["metrics_successful"][metric]["mean"]} for h in history]
+    return {"iterations": per, "final": per[-1], "base": per[0]}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", default=str(ROOT / "outputs/widowx_height/base/checkpoints/last/pretrained_model"))
+    p.add_argument("--arms", nargs="+", default=list(ARMS))
+    p.add_argument("--arm", action="append", default=[], metavar="NAME=OPTIONS",
+                   help="an extra arm: a name and its driver options, e.g. 'combined=--post_success_steps=10 ...'")
+    p.add_argument("--list", action="store_true", help="print the arms and exit")
+    p.add_argument("--iterations", type=int, default=3)
+    p.add_argument("--rollouts", type=int, default=30)
+    p.add_argument("--n-envs", type=int, default=6)
+    p.add_argument("--scene", type=float, default=0.2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--metric", default="max_height_grasped")
+    p.add_argument("--out", type=Path, default=ROOT / "outputs/ablation")
+    args = p.parse_args()
+    arms = {name: ARMS[name] for name in args.arms}
+    for spec in args.arm:
+        name, _, options = spec.partition("=")
+        arms[name] = options.split()
+    if args.list:
+        for name, extra in arms.items():
+            print(f"{name:22s} {' '.join(BEFORE)} {' '.join(extra)}")
+        return
+    if not Path(args.policy, "model.safetensors").is_file():
+        sys.exit(f"no base policy at {args.policy}: run `bash examples/widowx_height.sh` first, or pass --policy")
+    results_path = args.out / "ablation.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    for name, extra in arms.items():
+        out = args.out / name
+        if not (out / "summary.json").is_file():
+            cmd = steer_cmd(args.policy, out, extra, args)
+            print(" ".join(cmd), flush=True)
+            out.mkdir(parents=True, exist_ok=True)
+            with open(out / "driver.log", "a") as log:
+                subprocess.run(cmd, check=True, env=bench_env(), stdout=log, stderr=subprocess.STDOUT)
+        history = json.loads((out / "summary.json").read_text())["history"]
+        results[name] = {"options": extra, **row(history, args.metric)}
+        args.out.mkdir(parents=True, exist_ok=True)
+        results_path.write_text(json.dumps(results, indent=2))
+        print(table(results), flush=True)
+
+
+def table(results: dict) -> str:
+    lines = ["| arm | base success | base carry (succ. / all) | final success | final carry, successful | "
+             "final carry, all | per iteration: success, carry succ. |", "|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        b, f = r["base"], r["final"]
+        its = "; ".join(f"{100 * it['success']:.0f}% {100 * it['successful']:.1f}" for it in r["iterations"])
+        lines.append(f"| {name} | {100 * b['success']:.0f}% | {100 * b['successful']:.1f} / {100 * b['all']:.1f} cm | "
+                     f"{100 * f['success']:.0f}% | {100 * f['successful']:.1f} cm | {100 * f['all']:.1f} cm | {its} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
