@@ -13,8 +13,13 @@ This example, end to end on a CPU:
      return (Fetch's sparse reward is -1 per step away from the goal, so higher return = the
      object reaches the goal sooner).
 
-    pip install -e '.[robotics]'     # gymnasium-robotics (it needs MuJoCo < 3.12: the extra pins it)
-    MUJOCO_GL=egl python examples/steer_fetch.py --out outputs/fetch [--demos 60 --base-steps 2000]
+    bash scripts/setup.sh            # the default install has gymnasium-robotics
+    MUJOCO_GL=egl .venv/bin/python examples/steer_fetch.py --out outputs/fetch [--demos 60 --base-steps 2000]
+    # tiny, to see it run (~2 min on 2 CPU cores):
+    MUJOCO_GL=egl .venv/bin/python examples/steer_fetch.py --out outputs/fetch_tiny --demos 20 --base-steps 200 \
+        --iterations 1 --rollouts 10 --ft-steps 30
+
+Re-running skips the stages that finished (demos, base); a killed steering run resumes.
 """
 
 from __future__ import annotations

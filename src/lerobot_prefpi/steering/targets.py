@@ -46,14 +46,14 @@ def make_targets(cfg: SteerConfig) -> list:
 
 def make_gym_targets(g: GymTargetConfig, n: int) -> list[GymTarget]:
     """``n`` targets over gymnasium id ``g.id`` with ``g.obs_map`` applied."""
-    if g.package:
+    if g.package == "gymnasium_robotics":  # registers its ids only when asked; see envs/gym_robotics.py
+        from lerobot_prefpi.envs.gym_robotics import import_gymnasium_robotics
+
+        import_gymnasium_robotics()
+    elif g.package:
         import importlib
 
-        module = importlib.import_module(g.package)
-        if g.package == "gymnasium_robotics":  # registers its ids only when asked
-            import gymnasium as gym
-
-            gym.register_envs(module)
+        importlib.import_module(g.package)
     return [GymTarget(g.id, task=g.task or None, fps=g.fps, obs_mapping=obs_mapping_from(g.obs_map),
                       gym_kwargs=g.kwargs) for _ in range(n)]
 
