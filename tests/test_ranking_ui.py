@@ -30,15 +30,9 @@ from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.episodes import read_rollouts
 from lerobot_prefpi.ranking_ui.server import RankingServer, RankingSession
 from lerobot_prefpi.ranking_ui.video import encode_mp4, video_path, views_in
-from lerobot_prefpi.steering.io import atomic_write_json, atomic_write_npz
-from lerobot_prefpi.steering.preferences import (
-    FileSource,
-    HeightPreference,
-    PreferenceConfig,
-    Ranking,
-    RolloutSummary,
-    select_top_successful,
-)
+from lerobot_prefpi.io import atomic_write_json, atomic_write_npz
+from lerobot_prefpi.ranking import Ranking, RolloutSummary, select_top_successful
+from lerobot_prefpi.steering.preferences import FileSource, HeightPreference, PreferenceConfig
 
 CHROMIUM = os.environ.get("PREFPI_CHROMIUM", "/usr/bin/chromium")
 CHROMEDRIVER = os.environ.get("PREFPI_CHROMEDRIVER", "/usr/bin/chromedriver")
@@ -148,13 +142,9 @@ def test_pending_file_round_trip_and_file_source_reads_it(tmp_path):
     assert path.name == "ranking.pending.json"
 
 
-def test_file_names_agree_with_the_rollout_module(tmp_path):
-    from lerobot_prefpi.ranking_ui import episodes
+def test_read_rollouts_reads_the_drivers_verdicts(tmp_path):
     from lerobot_prefpi.steering import rollout
 
-    assert episodes.render_npz(tmp_path, 7) == rollout.render_path(tmp_path, 7)
-    ours = (episodes.episode_npz(tmp_path, 7), episodes.episode_json(tmp_path, 7))
-    assert ours == rollout._episode_paths(tmp_path, 7)
     fake_iteration(tmp_path, success=(True, None))
     infos = read_rollouts(tmp_path)
     assert [(i.episode, i.detected, i.success) for i in infos] == [(0, True, True), (1, None, False)]

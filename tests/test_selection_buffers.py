@@ -8,15 +8,8 @@ import numpy as np
 import pytest
 
 from lerobot_prefpi.steering.buffers import BranchMixSampler, Buffers, EpisodeRef
-from lerobot_prefpi.steering.preferences import (
-    FileSource,
-    HeightPreference,
-    Ranking,
-    RolloutSummary,
-    TimePreference,
-    select_top_successful,
-    validate_ranking,
-)
+from lerobot_prefpi.ranking import Ranking, RolloutSummary, select_top_successful, top_m, validate_ranking
+from lerobot_prefpi.steering.preferences import FileSource, HeightPreference, TimePreference
 
 
 def summaries(heights, success):
@@ -39,6 +32,17 @@ def test_top_fraction_of_successful_only():
         select_top_successful(r, dict(enumerate(success)), 1.5)
     with pytest.raises(ValueError, match="top_fraction"):
         select_top_successful(r, dict(enumerate(success)), 0.0)
+
+
+def test_top_m_is_the_one_count_the_driver_and_the_page_use(tmp_path):
+    assert [top_m(n, 0.4) for n in range(8)] == [0, 1, 1, 2, 2, 2, 3, 3]  # 0.4 * 5 = 2, not 3
+    from lerobot_prefpi.ranking_ui.server import RankingSession
+
+    session = RankingSession(iteration=0, iteration_dir=tmp_path, rollouts=[], success={}, top_fraction=0.4)
+    session.rollouts = [type("R", (), {"episode": e, "detected": True, "metrics": {}, "length": 1, "failure_reason": "",
+                                       "videos": {}})() for e in range(7)]
+    session.success = dict.fromkeys(range(7), True)
+    assert session.state()["top_m"] == [top_m(n, 0.4) for n in range(8)]
 
 
 def test_success_overrides_from_a_person():

@@ -13,7 +13,7 @@ from test_ranking_ui import fake_iteration
 import lerobot_prefpi  # noqa: F401
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.terminal import TerminalSource
-from lerobot_prefpi.steering.preferences import RolloutSummary, select_top_successful
+from lerobot_prefpi.ranking import RolloutSummary, select_top_successful
 
 
 def summaries(d: Path) -> list[RolloutSummary]:

@@ -83,7 +83,7 @@ def test_formula_matches_literal_sort_and_select():
 
 def test_the_drivers_selection_is_the_selection_the_theory_describes():
     """preferences.select_top_successful (all successful, top 40 %) realises g for m = ceil(0.4 N)."""
-    from lerobot_prefpi.steering.preferences import Ranking, select_top_successful
+    from lerobot_prefpi.ranking import Ranking, select_top_successful
 
     n, fraction = 10, 0.4
     m = math.ceil(fraction * n)

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from lerobot_prefpi.ranking_ui.episodes import RolloutInfo, read_rollouts
-from lerobot_prefpi.steering.preferences import RolloutSummary
+from lerobot_prefpi.ranking import RolloutSummary
 
 logger = logging.getLogger(__name__)
 
@@ -30,7 +30,7 @@ def rollout_infos(rollouts: Sequence[RolloutSummary], iteration_dir: Path) -> li
 
 def resolve_top_fraction(source) -> float:
     """The driver's ``top_fraction`` (it sets ``source.top_fraction``), else SteerConfig's default."""
-    fraction = getattr(source, "top_fraction", None)
+    fraction = source.top_fraction
     if fraction is None:
         logger.warning("preference source %r: the driver did not pass its top_fraction; showing the count for "
                        "the default %.2f.", source.name, DEFAULT_TOP_FRACTION)

@@ -13,14 +13,13 @@ is accepted; a source asked again for that iteration (the driver crashed before 
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from lerobot_prefpi.steering.io import atomic_write_json, read_json
-from lerobot_prefpi.steering.preferences import Ranking, select_top_successful, validate_ranking
+from lerobot_prefpi.io import atomic_write_json, read_json
+from lerobot_prefpi.ranking import Ranking, effective_success, select_top_successful, top_m, validate_ranking
 
 PENDING_NAME = "ranking.pending.json"
 DRAFT_NAME = "ranking.draft.json"
@@ -39,15 +38,9 @@ def draft_path(iteration_dir: Path) -> Path:
     return Path(iteration_dir) / DRAFT_NAME
 
 
-def effective_success(success: Mapping[int, bool], overrides: Mapping[int, bool]) -> dict[int, bool]:
-    return {ep: bool(overrides.get(ep, ok)) for ep, ok in success.items()}
-
-
 def needed_count(success: Mapping[int, bool], overrides: Mapping[int, bool], fraction: float) -> int:
-    """How many rollouts the driver will select: ``ceil(fraction * n_successful)`` (>= 1 if any), as
-    :func:`select_top_successful` computes it."""
-    n = sum(effective_success(success, overrides).values())
-    return 0 if n == 0 else max(1, math.ceil(fraction * n - 1e-9))
+    """How many rollouts the driver will select with these success marks (:func:`top_m`)."""
+    return top_m(sum(effective_success(success, overrides).values()), fraction)
 
 
 def _episode_list(values: Any, what: str) -> list[int]:

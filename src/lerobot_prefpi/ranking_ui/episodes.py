@@ -1,8 +1,8 @@
 """Read an iteration's rollouts from disk without importing torch or LeRobot.
 
-File names follow :mod:`lerobot_prefpi.steering.rollout` (tests check they agree):
-``iter_KKK/rollouts/ep_XXXX.json`` (episode, success, metrics, length; written last, so it marks
-an episode complete), ``ep_XXXX.npz`` (feature arrays), ``ep_XXXX.render.npz`` (render frames).
+The files are the driver's (:mod:`lerobot_prefpi.io` names them): ``iter_KKK/rollouts/ep_XXXX.json``
+(episode, success, metrics, length; written last, so it marks an episode complete),
+``ep_XXXX.npz`` (feature arrays), ``ep_XXXX.render.npz`` (render frames).
 """
 
 from __future__ import annotations
@@ -11,17 +11,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
-def episode_npz(rollout_dir: Path, episode: int) -> Path:
-    return Path(rollout_dir) / f"ep_{episode:04d}.npz"
-
-
-def episode_json(rollout_dir: Path, episode: int) -> Path:
-    return Path(rollout_dir) / f"ep_{episode:04d}.json"
-
-
-def render_npz(rollout_dir: Path, episode: int) -> Path:
-    return Path(rollout_dir) / f"ep_{episode:04d}.render.npz"
+from lerobot_prefpi.io import episode_npz
 
 
 @dataclass
@@ -65,11 +55,3 @@ def read_rollouts(iteration_dir: Path) -> list[RolloutInfo]:
             length=int(meta.get("length", 0)), failure_reason=str(meta.get("failure_reason", "") or ""),
         ))
     return out
-
-
-def detected_success(iteration_dir: Path, episode: int) -> bool | None:
-    """The target's own verdict for one episode (None when it has no detector or no record)."""
-    p = episode_json(Path(iteration_dir) / "rollouts", episode)
-    if not p.is_file():
-        return None
-    return json.loads(p.read_text()).get("success")

@@ -33,8 +33,8 @@ from typing import Any
 
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.episodes import RolloutInfo
-from lerobot_prefpi.steering.io import atomic_write_json, read_json
-from lerobot_prefpi.steering.preferences import Ranking, select_top_successful
+from lerobot_prefpi.io import atomic_write_json, read_json
+from lerobot_prefpi.ranking import Ranking, select_top_successful, top_m
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +69,9 @@ class RankingSession:
         out = {
             "status": self.status, "iteration": self.iteration, "token": self.token,
             "iteration_dir": str(self.iteration_dir), "top_fraction": self.top_fraction,
+            # how many the driver selects for each possible number of successful rollouts (the page
+            # recounts as a person marks success; the rule is the driver's, lerobot_prefpi.ranking.top_m)
+            "top_m": [top_m(n, self.top_fraction) for n in range(len(self.rollouts) + 1)],
             "progress": {"done": self.encoded, "total": len(self.rollouts)}, "video_error": self.video_error,
             "rollouts": [{
                 "episode": r.episode, "success": self.success[r.episode], "detected": r.detected,

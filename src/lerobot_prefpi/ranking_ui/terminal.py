@@ -23,7 +23,7 @@ from typing import TextIO
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.common import resolve_top_fraction, rollout_infos
 from lerobot_prefpi.ranking_ui.episodes import RolloutInfo
-from lerobot_prefpi.steering.preferences import Ranking, RolloutSummary, select_top_successful
+from lerobot_prefpi.ranking import Ranking, RolloutSummary, effective_success, select_top_successful
 
 HELP = """commands (several on one line: separate with ';'):
   pick 3 1       the preferred rollouts, most preferred first (exactly {need} now)
@@ -129,7 +129,7 @@ class TerminalSource:
                     else:
                         marks[e] = word != "fail"
                 need = core.needed_count(success, marks, fraction)
-                n_ok = sum(core.effective_success(success, marks).values())
+                n_ok = sum(effective_success(success, marks).values())
                 self._print(f"  {n_ok} successful now: pick {need}.")
             elif word == "pick":
                 ranking_cmd = ("pick", _numbers(rest, "pick"))
@@ -169,7 +169,7 @@ class TerminalSource:
     def _table(self, iteration: int, infos: list[RolloutInfo], success: dict[int, bool], marks: dict[int, bool],
                fraction: float) -> None:
         need = core.needed_count(success, marks, fraction)
-        n_ok = sum(core.effective_success(success, marks).values())
+        n_ok = sum(effective_success(success, marks).values())
         keys = sorted({k for r in infos for k in r.metrics}) if self.show_metrics else []
         self._print(f"iteration {iteration}: {len(infos)} rollouts, {n_ok} successful; the driver uses the top "
                     f"{fraction:g} of the successful = {need}.")

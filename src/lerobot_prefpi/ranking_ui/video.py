@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_prefpi.ranking_ui.episodes import episode_npz, render_npz
+from lerobot_prefpi.io import episode_npz, render_npz
 
 logger = logging.getLogger(__name__)
 

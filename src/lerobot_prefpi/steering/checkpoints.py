@@ -11,7 +11,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_prefpi.policy.guidance import GuidanceConfig
-from lerobot_prefpi.steering.io import atomic_replace_dir
+from lerobot_prefpi.io import atomic_replace_dir
 
 logger = logging.getLogger(__name__)
 

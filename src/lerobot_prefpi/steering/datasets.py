@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_prefpi.steering.io import atomic_replace_dir
+from lerobot_prefpi.io import atomic_replace_dir
 from lerobot_prefpi.steering.rollout import EpisodeRecord
 
 logger = logging.getLogger(__name__)

@@ -32,17 +32,18 @@ import numpy as np
 from lerobot_prefpi.steering import report
 from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
-from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, set_guidance
-from lerobot_prefpi.steering.config import SteerConfig
-from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
-from lerobot_prefpi.steering.io import atomic_write_json, read_json
-from lerobot_prefpi.steering.preferences import (
+from lerobot_prefpi.ranking import (
     PreferenceSource,
     Ranking,
     RolloutSummary,
+    effective_success,
     select_top_successful,
     validate_ranking,
 )
+from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, set_guidance
+from lerobot_prefpi.steering.config import SteerConfig
+from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
+from lerobot_prefpi.io import atomic_write_json, read_json
 from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
 from lerobot_prefpi.steering.targets import max_episode_steps
 from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, finetune
@@ -57,8 +58,7 @@ class SteeringRun:
 
     def __init__(self, cfg: SteerConfig, targets: list, preference: PreferenceSource):
         self.cfg, self.targets, self.preference = cfg, targets, preference
-        if hasattr(preference, "top_fraction"):  # a person's page shows how many the driver will use
-            preference.top_fraction = cfg.top_fraction
+        preference.top_fraction = cfg.top_fraction  # a person's page shows how many the driver will use
         self.out = Path(cfg.output_dir)
         self.state_path = self.out / "state.json"
 
@@ -178,7 +178,7 @@ class SteeringRun:
         records = rollout_episodes(self.targets, runner, n or cfg.rollouts, self.iter_dir(k) / "rollouts",
                                    seed=cfg.seed + 100_000 * k, max_steps=max_steps, reset_act=runner.reset,
                                    progress=cfg.progress, desc=f"iter {k} rollouts",
-                                   render=bool(getattr(self.preference, "wants_video", False)),
+                                   render=self.preference.wants_video,
                                    post_success_steps=cfg.post_success_steps)
         if not self._done(k, "rollout"):
             self._mark(k, "rollout")
@@ -208,8 +208,8 @@ class SteeringRun:
         prev = self.iter_dir(k - 1) / "buffers.json"
         buffers = Buffers.from_json(read_json(prev)) if k > 0 else Buffers(
             preferred_size=self.cfg.buffer_size, negative_size=self.cfg.dpo.negative_buffer_size)
-        ok = {**success, **ranking.success_overrides}
-        preferred = select_top_successful(ranking, ok, self.cfg.top_fraction)
+        ok = effective_success(success, ranking.success_overrides)
+        preferred = select_top_successful(ranking, success, self.cfg.top_fraction)
         if not preferred:
             logger.warning("iteration %d: no successful rollout; D+ and D_acc stay as they were "
                            "(training continues on the existing buffers, or is skipped if both are empty).", k)

@@ -1,127 +1,28 @@
-"""Preference sources, rankings, and top-m-of-successful selection.
+"""Preference sources and their configs (``--preference.type=...``).
 
 A *preference source* orders an iteration's rollouts, best first. Only the order is used,
 never a score's value (a person's ranking and a scorer's are interchangeable). Sources:
 
 - scripted scorers for benchmarks (``height``, ``time``, ``direction``, ``throw``, ``success``);
 - ``file``: a ranking produced elsewhere (another machine, a labelling tool);
-- sources that wait for a person (``web``, ``terminal``) implement the same protocol.
+- ``web`` and ``terminal``: a person ranks (the sources live in ``ranking_ui/``, loaded by ``build()``).
 
-Selection (PrefPI step 3): the top ``fraction`` of the *successful* rollouts, in ranking order.
+The ranking types and PrefPI's selection (the top ``fraction`` of the *successful* rollouts) are
+in :mod:`lerobot_prefpi.ranking`.
 """
 
 from __future__ import annotations
 
 import abc
 import json
-import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
 
 import draccus
 
-
-@dataclass(frozen=True)
-class RolloutSummary:
-    """What a preference source sees of one rollout."""
-
-    episode: int  # index within the iteration, 0..N-1
-    success: bool
-    metrics: dict[str, float]
-    length: int  # frames
-    videos: dict[str, str] = field(default_factory=dict)  # camera -> path (for people)
-
-
-@dataclass
-class Ranking:
-    """An iteration's rollouts ordered best first, plus optional success overrides.
-
-    Attributes:
-        order: every episode index of the iteration exactly once, best first.
-        scores: optional per-episode score (provenance only; selection uses ``order``).
-        success_overrides: episode -> success judged by a person (hardware without a detector).
-        source: the preference source's name.
-    """
-
-    order: list[int]
-    scores: dict[int, float] = field(default_factory=dict)
-    success_overrides: dict[int, bool] = field(default_factory=dict)
-    source: str = ""
-
-    def rank_of(self) -> dict[int, int]:
-        """episode -> rank (0 = most preferred)."""
-        return {ep: r for r, ep in enumerate(self.order)}
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "order": self.order,
-            "scores": {str(k): v for k, v in self.scores.items()},
-            "success_overrides": {str(k): v for k, v in self.success_overrides.items()},
-            "source": self.source,
-        }
-
-    @classmethod
-    def from_json(cls, data: dict[str, Any]) -> Ranking:
-        return cls(
-            order=[int(e) for e in data["order"]],
-            scores={int(k): float(v) for k, v in data.get("scores", {}).items()},
-            success_overrides={int(k): bool(v) for k, v in data.get("success_overrides", {}).items()},
-            source=str(data.get("source", "")),
-        )
-
-
-def validate_ranking(order: Sequence[Any], episodes: Sequence[int], *, what: str = "ranking") -> list[int]:
-    """Check that ``order`` lists every episode exactly once; returns it as ints.
-
-    Raises ValueError naming duplicates, unknown ids and missing ids.
-    """
-    try:
-        ints = [int(e) for e in order]
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{what}: episode ids must be integers, got {list(order)[:10]}") from e
-    known = set(episodes)
-    seen: set[int] = set()
-    dupes = sorted({e for e in ints if e in seen or seen.add(e)})  # type: ignore[func-returns-value]
-    unknown = sorted(set(ints) - known)
-    missing = sorted(known - set(ints))
-    if dupes or unknown or missing:
-        raise ValueError(
-            f"{what} must list each of the {len(known)} rollouts {sorted(known)[:3]}...{sorted(known)[-1:]} "
-            f"exactly once: duplicates {dupes}, unknown ids {unknown}, missing ids {missing}."
-        )
-    return ints
-
-
-def select_top_successful(ranking: Ranking, success: dict[int, bool], fraction: float) -> list[int]:
-    """PrefPI's D+_k: the top ``fraction`` of the successful rollouts, in ranking order.
-
-    ``m = ceil(fraction * n_successful)`` (at least 1 when any rollout succeeded). Returns [] when
-    none succeeded.
-    """
-    if not (0.0 < fraction <= 1.0):
-        raise ValueError(f"`top_fraction` must be in (0, 1], got {fraction}.")
-    ok = {**success, **ranking.success_overrides}
-    successful = [ep for ep in ranking.order if ok.get(ep, False)]
-    if not successful:
-        return []
-    m = max(1, math.ceil(fraction * len(successful) - 1e-9))
-    return successful[:m]
-
-
-class PreferenceSource(Protocol):
-    """Orders an iteration's rollouts. May block (a person ranking them).
-
-    A source for people may set ``wants_video = True``: the driver then also records each
-    step's ``target.render()`` frame (``rollouts/ep_XXXX.render.npz``) so there is something to
-    watch even when the policy sees no cameras. ``RolloutSummary.videos`` lists what exists.
-    """
-
-    name: str
-
-    def rank(self, iteration: int, rollouts: Sequence[RolloutSummary], iteration_dir: Path) -> Ranking: ...
+from lerobot_prefpi.ranking import PreferenceSource, Ranking, RolloutSummary, validate_ranking
 
 
 # ---- configs (draccus choices: --preference.type=...) ----------------------------------------
@@ -149,6 +50,8 @@ class ScriptedScorer:
     def __init__(self, name: str, score_fn):
         self.name = name
         self.score_fn = score_fn
+        self.top_fraction: float | None = None
+        self.wants_video = False
 
     def rank(self, iteration: int, rollouts: Sequence[RolloutSummary], iteration_dir: Path) -> Ranking:
         scores = {r.episode: float(self.score_fn(r)) for r in rollouts}
@@ -257,6 +160,8 @@ class FileSource:
 
     def __init__(self, path: str, wait_s: float = 0.0, poll_s: float = 1.0):
         self.path, self.wait_s, self.poll_s = path, wait_s, poll_s
+        self.top_fraction: float | None = None
+        self.wants_video = False
 
     def rank(self, iteration: int, rollouts: Sequence[RolloutSummary], iteration_dir: Path) -> Ranking:
         path = Path(self.path.format(iteration=iteration, iteration_dir=iteration_dir))
@@ -295,4 +200,72 @@ class FilePreference(PreferenceConfig):
         return FileSource(self.path, self.wait_s)
 
 
-from lerobot_prefpi.ranking_ui import sources as _human_sources  # noqa: E402, F401  (registers web, terminal)
+# ---- a person ranks (the sources load the server / video encoding in build()) ----------------
+#
+#     lerobot-prefpi-steer ... --preference.type=web                      # http://127.0.0.1:8765/
+#     lerobot-prefpi-steer ... --preference.type=web --preference.host=0.0.0.0 --preference.port=0
+#     lerobot-prefpi-steer ... --preference.type=terminal
+
+
+@PreferenceConfig.register_subclass("web")
+@dataclass
+class WebPreference(PreferenceConfig):
+    """A local web page: watch every rollout, pick the preferred ones (or order them), submit.
+
+    Attributes:
+        host: interface to listen on. ``127.0.0.1`` is this machine only; ``0.0.0.0`` every
+            interface (anyone who can reach the machine can then rank).
+        port: TCP port (0: a free one; the URL is printed either way).
+        timeout_s: how long the driver waits for a submission per iteration (0: no limit).
+        fps: video playback rate (the target's control rate).
+        open_browser: open the page in this machine's default browser.
+    """
+
+    host: str = "127.0.0.1"  # 0.0.0.0: listen on every interface
+    port: int = 8765  # 0: a free port (the URL is printed)
+    timeout_s: float = 0.0  # per iteration; 0: wait forever
+    fps: int = 10  # video playback rate
+    open_browser: bool = False  # open the page in this machine's browser
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.port <= 65535):
+            raise ValueError(f"`preference.port` must be in 0..65535 (0: a free port), got {self.port}.")
+        if self.timeout_s < 0:
+            raise ValueError(f"`preference.timeout_s` must be >= 0 (0: wait forever), got {self.timeout_s}.")
+        if self.fps < 1:
+            raise ValueError(f"`preference.fps` must be >= 1, got {self.fps}.")
+        if not self.host:
+            raise ValueError("`preference.host` must name an interface, e.g. 127.0.0.1 or 0.0.0.0.")
+
+    def build(self) -> PreferenceSource:
+        from lerobot_prefpi.ranking_ui.web import WebSource
+
+        return WebSource(host=self.host, port=self.port, timeout_s=self.timeout_s, fps=self.fps,
+                         open_browser=self.open_browser)
+
+
+@PreferenceConfig.register_subclass("terminal")
+@dataclass
+class TerminalPreference(PreferenceConfig):
+    """Keyboard ranking: lists rollouts (video file paths, metrics), reads ``pick 3 1`` or ``3 1 0 2``.
+
+    Attributes:
+        fps: frame rate of the MP4s it writes (``iter_KKK/videos/``).
+        videos: encode MP4s of every view (off: list the metrics only).
+        show_metrics: list the scripted metrics (off: rank by watching only).
+        confirm: ask before accepting a ranking.
+    """
+
+    fps: int = 10  # frame rate of the MP4s
+    videos: bool = True  # encode MP4s of every view and list their paths
+    show_metrics: bool = True  # list the scripted metrics
+    confirm: bool = True  # ask before accepting a ranking
+
+    def __post_init__(self) -> None:
+        if self.fps < 1:
+            raise ValueError(f"`preference.fps` must be >= 1, got {self.fps}.")
+
+    def build(self) -> PreferenceSource:
+        from lerobot_prefpi.ranking_ui.terminal import TerminalSource
+
+        return TerminalSource(fps=self.fps, videos=self.videos, show_metrics=self.show_metrics, confirm=self.confirm)

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_prefpi.steering.io import atomic_write_json, read_json
+from lerobot_prefpi.io import atomic_write_json, read_json
 
 logger = logging.getLogger(__name__)
 

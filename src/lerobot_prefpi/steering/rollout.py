@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from lerobot.envs.utils import preprocess_observation
 
-from lerobot_prefpi.steering.io import atomic_write_json, atomic_write_npz
+from lerobot_prefpi.io import atomic_write_json, atomic_write_npz, episode_json, episode_npz, render_npz
 
 logger = logging.getLogger(__name__)
 
@@ -108,18 +108,8 @@ class PolicyRunner:
         return action.detach().to("cpu").numpy().astype(np.float32)  # (B, A)
 
 
-def _episode_paths(rollout_dir: Path, episode: int) -> tuple[Path, Path]:
-    return rollout_dir / f"ep_{episode:04d}.npz", rollout_dir / f"ep_{episode:04d}.json"
-
-
-def render_path(rollout_dir: Path, episode: int) -> Path:
-    """``ep_XXXX.render.npz``: frames of ``target.render()`` (key ``frames``, (T, H, W, 3) uint8),
-    recorded for people to watch when the observations have no cameras."""
-    return rollout_dir / f"ep_{episode:04d}.render.npz"
-
-
 def load_episode(rollout_dir: Path, episode: int) -> EpisodeRecord:
-    npz_path, json_path = _episode_paths(rollout_dir, episode)
+    npz_path, json_path = (episode_npz(rollout_dir, episode), episode_json(rollout_dir, episode))
     meta = json.loads(json_path.read_text())
     with np.load(npz_path) as data:
         frames = {k: data[k] for k in data.files}
@@ -135,13 +125,13 @@ def finished_episodes(rollout_dir: Path) -> list[int]:
     done = []
     for p in sorted(rollout_dir.glob("ep_*.json")):
         ep = int(p.stem.split("_")[1])
-        if _episode_paths(rollout_dir, ep)[0].is_file():
+        if episode_npz(rollout_dir, ep).is_file():
             done.append(ep)
     return done
 
 
 def _save_episode(rollout_dir: Path, rec: EpisodeRecord) -> None:
-    npz_path, json_path = _episode_paths(rollout_dir, rec.episode)
+    npz_path, json_path = (episode_npz(rollout_dir, rec.episode), episode_json(rollout_dir, rec.episode))
     atomic_write_npz(npz_path, rec.frames)
     atomic_write_json(json_path, {
         "episode": rec.episode, "seed": rec.seed, "success": rec.success, "metrics": rec.metrics,
@@ -179,7 +169,7 @@ def rollout_episodes(
         act: batched raw observation -> actions (B, A) (e.g. a :class:`PolicyRunner`).
         reset_act: called before each batch (clears the policy's action queues).
         max_steps: cap on control steps per episode (the target may end earlier).
-        render: also record ``target.render()`` each step to :func:`render_path` (for people).
+        render: also record ``target.render()`` each step to :func:`~lerobot_prefpi.io.render_npz` (for people).
         post_success_steps: frames recorded past the first step whose info says ``is_success``
             (within ``max_steps``); success and metrics use the infos up to that step.
     """
@@ -232,7 +222,7 @@ def rollout_episodes(
                 failure_reason="" if judged[j] else failure[j],
             )
             if render and rendered[j]:
-                atomic_write_npz(render_path(rollout_dir, ep), {"frames": np.stack(rendered[j])})
+                atomic_write_npz(render_npz(rollout_dir, ep), {"frames": np.stack(rendered[j])})
             _save_episode(rollout_dir, rec)  # the .json last: it marks the episode complete
             bar.update(1)
     bar.close()

@@ -229,7 +229,7 @@ def widen_quaternion_stats(root: Path) -> None:
     the few degrees of tilt of its own less precise grasp to |x| >> 1 (measured: 10.8) and fails
     after every grasp. Mean, std and quantiles stay as measured.
     """
-    from lerobot_prefpi.steering.io import atomic_write_json, read_json
+    from lerobot_prefpi.io import atomic_write_json, read_json
 
     path = root / "meta" / "stats.json"
     stats = read_json(path)

@@ -24,10 +24,7 @@ function rollout(ep) { return S.server.rollouts.find(r => r.episode === ep); }
 function episodes() { return S.server.rollouts.map(r => r.episode); }
 function ok(ep) { return ep in S.marks ? S.marks[ep] : rollout(ep).success; }
 function nSuccessful() { return episodes().filter(ok).length; }
-function needed() {  // select_top_successful's m = ceil(fraction * n_successful), >= 1 if any
-  const n = nSuccessful();
-  return n === 0 ? 0 : Math.max(1, Math.ceil(S.server.top_fraction * n - 1e-9));
-}
+function needed() { return S.server.top_m[nSuccessful()]; }  // the driver's count, served by the page
 
 // ---- server -------------------------------------------------------------------------------
 

@@ -1,4 +1,11 @@
-"""Atomic writes: a crash leaves either the old file or the new one, never a torn one."""
+"""Files on disk: atomic writes (a crash leaves either the old file or the new one, never a torn
+one) and where a steering run's rollouts lie. A torch-free leaf: the driver, the ranking page and
+the demo recorder all use it.
+
+Rollouts: ``iter_KKK/rollouts/ep_XXXX.npz`` (feature arrays), ``ep_XXXX.json`` (episode, seed,
+success, metrics, length; written last, so it marks the episode complete), ``ep_XXXX.render.npz``
+(``target.render()`` frames, key ``frames``, for people to watch).
+"""
 
 from __future__ import annotations
 
@@ -53,3 +60,15 @@ def atomic_replace_dir(tmp_dir: Path, final_dir: Path) -> None:
         shutil.rmtree(trash, ignore_errors=True)
     else:
         os.replace(tmp_dir, final_dir)
+
+
+def episode_npz(rollout_dir: Path, episode: int) -> Path:
+    return Path(rollout_dir) / f"ep_{episode:04d}.npz"
+
+
+def episode_json(rollout_dir: Path, episode: int) -> Path:
+    return Path(rollout_dir) / f"ep_{episode:04d}.json"
+
+
+def render_npz(rollout_dir: Path, episode: int) -> Path:
+    return Path(rollout_dir) / f"ep_{episode:04d}.render.npz"
