@@ -47,10 +47,9 @@ def evaluate(checkpoint: Path, rollouts: int, n_envs: int, seed: int, scene: flo
     import lerobot_prefpi  # noqa: F401
     from lerobot_prefpi.envs.widowx.env_config import WidowXEnvConfig
     from lerobot_prefpi.policy.guidance import CFGConfig
-    from lerobot_prefpi.robots.target import make_target
     from lerobot_prefpi.steering.checkpoints import load_policy
     from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
-    from lerobot_prefpi.steering.targets import closing_all
+    from lerobot_prefpi.steering.targets import closing_all, make_target
 
     policy, pre, post = load_policy(checkpoint, device="cpu", guidance=CFGConfig(scale=1.0))  # one branch = plain
     cfg = WidowXEnvConfig(obs_type="state", scene_randomization=scene, mirror_scene=False)

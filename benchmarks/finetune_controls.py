@@ -90,7 +90,7 @@ def main() -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_prefpi.envs.widowx.env_config import WidowXEnvConfig
-    from lerobot_prefpi.robots.target import make_target
+    from lerobot_prefpi.steering.targets import make_target
     from lerobot_prefpi.steering.buffers import EpisodeRef
     from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint
     from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes

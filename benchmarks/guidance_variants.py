@@ -59,10 +59,9 @@ def main() -> None:
 
     import lerobot_prefpi  # noqa: F401
     from lerobot_prefpi.envs.widowx.env_config import WidowXEnvConfig
-    from lerobot_prefpi.robots.target import make_target
     from lerobot_prefpi.steering.checkpoints import load_policy, set_guidance
     from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
-    from lerobot_prefpi.steering.targets import closing_all
+    from lerobot_prefpi.steering.targets import closing_all, make_target
 
     out = args.out or args.policy.parent / "guidance_variants"
     results_path = out / "variants.json"

@@ -13,7 +13,7 @@ from widowx_helpers import GYM_ID
 from lerobot_prefpi.envs.widowx import constants as C
 from lerobot_prefpi.envs.widowx.expert import ExpertConfig, ScriptedExpert
 from lerobot_prefpi.envs.widowx.metrics import episode_metrics
-from lerobot_prefpi.robots.target import (
+from lerobot_prefpi.steering.targets import (
     GymTarget,
     ObsMapping,
     RobotTarget,
@@ -121,6 +121,17 @@ def test_make_target_from_lerobot_env_config():
     target.close()
     with pytest.raises(ValueError, match="exactly one"):
         make_target()
+
+
+def test_widowx_id_with_a_task_keeps_the_widowx_metrics():
+    target = make_target(GYM_ID, task="carry it high", gym_kwargs={"obs_type": "state"})
+    try:
+        assert isinstance(target, WidowXSimTarget) and target.task == "carry it high"
+        _, info = target.reset(seed=0)
+        _, _, _, _, step = target.step(np.zeros(7, np.float32))
+        assert "max_height_grasped" in target.episode_metrics([info, step])
+    finally:
+        target.close()
 
 
 def test_robot_bridge_drives_the_sim_end_to_end(tmp_path):

@@ -313,7 +313,7 @@ def test_missing_servo_fails_connect_with_its_id(robot, sim_bus):
 
 
 def test_robot_target_drives_the_hardware_robot_over_the_bus(robot, sim_bus):
-    from lerobot_prefpi.robots.target import RobotTarget
+    from lerobot_prefpi.steering.targets import RobotTarget
 
     resets, marks = [], []
     target = RobotTarget(robot, task=C.TASK, fps=10, max_steps=3, realtime=False,

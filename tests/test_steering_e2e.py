@@ -249,7 +249,7 @@ def test_ifbc_baseline_trains_on_preferred_only(base, tmp_path):
 
 def test_guidance_sweep(base, tmp_path):
     from lerobot.envs.configs import EnvConfig
-    from lerobot_prefpi.robots.target import make_target
+    from lerobot_prefpi.steering.targets import make_target
     from lerobot_prefpi.steering.sweep import guidance_sweep
 
     env = EnvConfig.get_choice_class("prefpi_widowx")(obs_type="state", episode_length=8)

@@ -13,7 +13,7 @@ from gymnasium import spaces
 
 from helpers import tiny_dataset
 
-from lerobot_prefpi.robots.target import GymTarget
+from lerobot_prefpi.steering.targets import GymTarget
 from lerobot_prefpi.steering.action_range import normalized_actions, widened_bounds
 from lerobot_prefpi.steering.buffers import BranchMixSampler, Draw, EpisodeRef
 from lerobot_prefpi.steering.rollout import load_episode, rollout_episodes

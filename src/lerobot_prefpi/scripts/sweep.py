@@ -52,9 +52,8 @@ class SweepConfig:
 
 @parser.wrap()
 def sweep(cfg: SweepConfig):
-    from lerobot_prefpi.robots.target import make_target
     from lerobot_prefpi.steering.sweep import guidance_sweep
-    from lerobot_prefpi.steering.targets import closing_all
+    from lerobot_prefpi.steering.targets import closing_all, make_target
 
     with closing_all([make_target(cfg.env) for _ in range(cfg.n_envs)]) as targets:
         return guidance_sweep(cfg.policy.pretrained_path, targets, cfg.scales, cfg.rollouts, cfg.output_dir,

@@ -1,0 +1,31 @@
+"""The WidowX 250 sim as a rollout target: the gym env with the WidowX scorer metrics and detector."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from lerobot_prefpi.steering.targets.gym import GymTarget, any_is_success
+from lerobot_prefpi.steering.targets.protocol import MetricsFn, SuccessFn
+
+
+class WidowXSimTarget(GymTarget):
+    """The WidowX 250 sim (``lerobot_prefpi/WidowXCubePickPlace-v0``) with the WidowX scorer metrics
+    (``lerobot_prefpi.envs.widowx.metrics.episode_metrics``) and its success detector.
+
+    ``env_kwargs`` (and ``gym_kwargs``) go to ``gym.make`` (obs_type, observation_height/width,
+    control_mode, max_episode_steps, ...); or pass a ready ``env``. ``task``, ``fps`` and the metric
+    / success functions may be replaced as on any :class:`GymTarget`.
+    """
+
+    def __init__(self, env: gym.Env | None = None, *, gym_kwargs: dict[str, Any] | None = None,
+                 metrics_fn: MetricsFn | None = None, success_fn: SuccessFn | None = None, **kwargs):
+        import lerobot_prefpi.envs  # noqa: F401  (registers the gym id)
+        from lerobot_prefpi.envs import WIDOWX_GYM_ID
+        from lerobot_prefpi.envs.widowx.metrics import episode_metrics
+
+        target_kw = {k: kwargs.pop(k) for k in ("task", "fps", "obs_mapping") if k in kwargs}
+        super().__init__(env if env is not None else WIDOWX_GYM_ID, metrics_fn=metrics_fn or episode_metrics,
+                         success_fn=success_fn or any_is_success,
+                         gym_kwargs=None if env is not None else {**(gym_kwargs or {}), **kwargs}, **target_kw)
