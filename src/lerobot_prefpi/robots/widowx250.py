@@ -28,7 +28,7 @@ from lerobot.motors.dynamixel import DynamixelMotorsBus, OperatingMode
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
-from lerobot_prefpi.envs.widowx import constants as C
+from lerobot_prefpi import widowx_spec as spec
 from lerobot_prefpi.robots.config_widowx250 import WidowX250Config
 
 logger = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ MOTORS: dict[str, tuple[int, str]] = {
     "gripper": (9, "xl430-w250"),
 }
 SHADOWS: dict[str, str] = {"shoulder_shadow": "shoulder", "elbow_shadow": "elbow"}
-PRIMARY: tuple[str, ...] = C.JOINT_NAMES  # the 7 servos we command and read
+PRIMARY: tuple[str, ...] = spec.JOINT_NAMES  # the 7 servos we command and read
 
 
 def rad_to_ticks(rad: float) -> int:
@@ -69,7 +69,7 @@ def arm_calibration() -> dict[str, MotorCalibration]:
         if name == "gripper":
             continue
         joint = SHADOWS.get(name, name)
-        lo, hi = C.ARM_JOINT_LIMITS[joint]
+        lo, hi = spec.ARM_JOINT_LIMITS[joint]
         cal[name] = MotorCalibration(id=id_, drive_mode=int(name in SHADOWS), homing_offset=0,
                                      range_min=max(0, rad_to_ticks(lo)),
                                      range_max=min(TICKS_PER_REV - 1, rad_to_ticks(hi)))
@@ -178,7 +178,7 @@ class WidowX250(Robot):
         return cal.range_min, cal.range_max, bool(cal.drive_mode)  # drive_mode 1: open = range_min
 
     def _from_ticks(self, ticks: dict[str, float]) -> dict[str, float]:
-        out = {f"{j}.pos": ticks_to_rad(ticks[j]) for j in C.ARM_JOINTS}
+        out = {f"{j}.pos": ticks_to_rad(ticks[j]) for j in spec.ARM_JOINTS}
         lo, hi, open_is_min = self._gripper_range()
         g = (ticks["gripper"] - lo) / (hi - lo)
         out["gripper.pos"] = float(1.0 - g if open_is_min else g)
@@ -207,21 +207,21 @@ class WidowX250(Robot):
         bad = [k for k, v in goal.items() if not math.isfinite(v)]
         if bad:
             raise ValueError(f"non-finite goal for {bad}; nothing was sent")
-        for j in C.ARM_JOINTS:
-            lo, hi = C.ARM_JOINT_LIMITS[j]
+        for j in spec.ARM_JOINTS:
+            lo, hi = spec.ARM_JOINT_LIMITS[j]
             goal[f"{j}.pos"] = float(np.clip(goal[f"{j}.pos"], lo, hi))
         goal["gripper.pos"] = float(np.clip(goal["gripper.pos"], 0.0, 1.0))
         if self.config.binary_gripper:
-            goal["gripper.pos"] = float(goal["gripper.pos"] >= C.GRIPPER_BINARY_THRESHOLD)
+            goal["gripper.pos"] = float(goal["gripper.pos"] >= spec.GRIPPER_BINARY_THRESHOLD)
         if self.config.max_relative_target is not None:
             present = self._from_ticks(self.bus.sync_read("Present_Position", list(PRIMARY), normalize=False))
             cap = self.config.max_relative_target
-            for j in C.ARM_JOINTS:
+            for j in spec.ARM_JOINTS:
                 k = f"{j}.pos"
                 goal[k] = float(np.clip(goal[k], present[k] - cap, present[k] + cap))
         lo, hi, open_is_min = self._gripper_range()
         g = goal["gripper.pos"]
-        ticks = {j: rad_to_ticks(goal[f"{j}.pos"]) for j in C.ARM_JOINTS}
+        ticks = {j: rad_to_ticks(goal[f"{j}.pos"]) for j in spec.ARM_JOINTS}
         ticks["gripper"] = int(round(lo + (1.0 - g if open_is_min else g) * (hi - lo)))
         self.bus.sync_write("Goal_Position", ticks, normalize=False)
         return goal
