@@ -26,7 +26,7 @@ class SweepConfig:
     scales: list[float] = field(default_factory=lambda: [0.0, 1.0, 2.0, 5.0, 8.0])
     rollouts: int = 20
     n_envs: int = 4
-    metric: str = "max_height_grasped"
+    metric: str | None = None  # the episode metric to report; default: the target's (WidowX: max_height_grasped)
     seed: int = 5000
     max_steps: int | None = None
     output_dir: Path = Path("outputs/sweep")
@@ -57,7 +57,7 @@ def sweep(cfg: SweepConfig):
 
     with closing_all([make_target(cfg.env) for _ in range(cfg.n_envs)]) as targets:
         return guidance_sweep(cfg.policy.pretrained_path, targets, cfg.scales, cfg.rollouts, cfg.output_dir,
-                              metric=cfg.metric, seed=cfg.seed, max_steps=cfg.max_steps, device=cfg.device,
+                              metric=cfg.metric or targets[0].default_metric, seed=cfg.seed, max_steps=cfg.max_steps, device=cfg.device,
                               progress=cfg.progress)
 
 

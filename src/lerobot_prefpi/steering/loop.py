@@ -106,7 +106,8 @@ class SteeringRun:
             k = cfg.iterations
             done = self._done(k, "done")
             history.append(read_json(self.iter_dir(k) / "metrics.json") if done else self.evaluate(k))
-        report.summarize(self.out, history, metric=getattr(cfg.preference, "metric", None))
+        report.summarize(self.out, history, metric=getattr(cfg.preference, "metric", None),
+                         path_plot=self.targets[0].path_plot)
         return history
 
     def iteration(self, k: int) -> dict[str, Any]:

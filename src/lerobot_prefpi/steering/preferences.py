@@ -71,71 +71,58 @@ def _metric(r: RolloutSummary, key: str) -> float:
 @PreferenceConfig.register_subclass("metric")
 @dataclass
 class MetricPreference(PreferenceConfig):
-    """Any episode metric the target reports, higher (or ``lower=true``) preferred."""
+    """Any episode metric the target reports: higher preferred, or lower with ``lower=true``.
 
-    metric: str = "max_height_grasped"
-    lower: bool = False
+    ``height``, ``time``, ``direction`` and ``throw`` are this with the WidowX env's metrics as
+    defaults (``time`` prefers lower values, i.e. faster).
+    """
+
+    metric: str = ""  # an episode metric of the target: return, episode_time, max_height_grasped, ...
+    lower: bool = False  # true: lower values preferred
+
+    def __post_init__(self) -> None:
+        if not self.metric:
+            raise ValueError("`preference.metric` must name an episode metric the target reports (e.g. return, "
+                             "episode_time, max_height_grasped), got ''.")
 
     def build(self) -> PreferenceSource:
         sign = -1.0 if self.lower else 1.0
-        return ScriptedScorer(f"metric:{self.metric}", lambda r: sign * _metric(r, self.metric))
+        name = f"metric:{self.metric}" if self.type == "metric" else self.type
+        return ScriptedScorer(name, lambda r: sign * _metric(r, self.metric))
 
 
 @PreferenceConfig.register_subclass("height")
 @dataclass
 class HeightPreference(MetricPreference):
-    """Higher transport (max cube height while grasped) preferred. ``lower=true`` inverts it."""
+    """Higher transport (max cube height while grasped) preferred."""
 
     metric: str = "max_height_grasped"
-
-    def build(self) -> PreferenceSource:
-        source = super().build()
-        source.name = self.type
-        return source
 
 
 @PreferenceConfig.register_subclass("time")
 @dataclass
-class TimePreference(PreferenceConfig):
-    """Faster completion preferred (``slower=true`` inverts it)."""
+class TimePreference(MetricPreference):
+    """Faster completion preferred (``lower=false``: slower)."""
 
     metric: str = "completion_time"
-    slower: bool = False
-
-    def build(self) -> PreferenceSource:
-        sign = 1.0 if self.slower else -1.0
-        return ScriptedScorer(self.type, lambda r: sign * _metric(r, self.metric))
+    lower: bool = True
 
 
 @PreferenceConfig.register_subclass("direction")
 @dataclass
-class DirectionPreference(PreferenceConfig):
-    """Larger displacement of the transport path along a direction preferred.
-
-    ``metric`` must be a signed per-episode displacement (default: the WidowX env's signed
-    lateral displacement of the grasped cube path; negative direction: ``sign=-1``).
-    """
+class DirectionPreference(MetricPreference):
+    """Larger signed displacement of the transport path preferred (the WidowX env's signed lateral
+    displacement of the grasped cube path, > 0 to the left of travel; ``lower=true``: to the right)."""
 
     metric: str = "lateral_displacement_signed"
-    sign: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.sign not in (1.0, -1.0):
-            raise ValueError(f"`preference.sign` must be 1 or -1, got {self.sign}.")
-
-    def build(self) -> PreferenceSource:
-        return ScriptedScorer(self.type, lambda r: self.sign * _metric(r, self.metric))
 
 
 @PreferenceConfig.register_subclass("throw")
 @dataclass
-class ThrowPreference(PreferenceConfig):
+class ThrowPreference(MetricPreference):
     """Farther throw (cube travel after release) preferred."""
 
     metric: str = "throw_distance"
-
-    def build(self) -> PreferenceSource:
-        return ScriptedScorer(self.type, lambda r: _metric(r, self.metric))
 
 
 @PreferenceConfig.register_subclass("success")

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_prefpi.io import atomic_write_json, read_json
+from lerobot_prefpi.steering.targets.protocol import PathPlot
 
 logger = logging.getLogger(__name__)
 
@@ -64,15 +65,18 @@ def summary_table(history: list[dict[str, Any]], metric: str | None) -> str:
     return "\n".join(lines)
 
 
-def summarize(out: Path, history: list[dict[str, Any]], metric: str | None = None) -> None:
-    """Print the table; write ``summary.json``, ``learning_curve.png`` and ``trajectories.png``."""
+def summarize(out: Path, history: list[dict[str, Any]], metric: str | None = None,
+              path_plot: PathPlot | None = None) -> None:
+    """Print the table; write ``summary.json``, ``learning_curve.png`` and (when the target says how
+    to draw its rollouts) ``trajectories.png``."""
     out = Path(out)
     table = summary_table(history, metric)
     print("\n" + table + "\n", flush=True)
     atomic_write_json(out / "summary.json", {"metric": metric, "history": history})
     try:
         plot_learning_curve(history, metric or "success", out / "learning_curve.png")
-        plot_trajectories(out, len(history), out / "trajectories.png")
+        if path_plot is not None:
+            plot_trajectories(out, len(history), out / "trajectories.png", path_plot)
     except ImportError:  # pragma: no cover - matplotlib is a dependency; keep the run alive anyway
         logger.warning("matplotlib missing: no plots written")
     logger.info("summary written to %s", out)
@@ -104,8 +108,8 @@ def plot_learning_curve(history, metric: str, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_trajectories(out: Path, n_iterations: int, path: Path) -> None:
-    """Cube paths (side view: distance travelled vs height) of the first and last iteration."""
+def plot_trajectories(out: Path, n_iterations: int, path: Path, plot: PathPlot) -> None:
+    """The target's paths (side view: distance travelled vs height) of the first and last iteration."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,15 +121,15 @@ def plot_trajectories(out: Path, n_iterations: int, path: Path) -> None:
         rdir = out / f"iter_{k:03d}" / "rollouts"
         for p in sorted(rdir.glob("ep_*.json")):
             meta = read_json(p)
-            pos = np.asarray(meta["trajectory"].get("cube_pos", []), dtype=float)
+            pos = np.asarray(meta["trajectory"].get(plot.key, []), dtype=float)
             if pos.ndim != 2 or len(pos) < 2:
                 continue
             dist = np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)
             ax.plot(dist, pos[:, 2], color="tab:blue" if meta["success"] else "tab:red", alpha=0.5, lw=1)
         final = read_json(out / f"iter_{k:03d}" / "metrics.json", {}).get("evaluation")
         label = f"final policy pi_{k} (evaluation)" if final else f"iteration {k}"
-        ax.set(title=f"{label}: cube paths (blue = success)", xlabel="horizontal distance from start [m]",
-               ylabel="cube z [m]")
+        ax.set(title=f"{label}: {plot.title} (blue = success)", xlabel="horizontal distance from start [m]",
+               ylabel=plot.ylabel)
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

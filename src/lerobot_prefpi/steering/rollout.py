@@ -29,8 +29,6 @@ from lerobot_prefpi.io import atomic_write_json, atomic_write_npz, episode_json,
 
 logger = logging.getLogger(__name__)
 
-TRAJECTORY_INFO_KEYS = ("cube_pos", "ee_pos", "cube_height", "grasped", "time")
-
 
 @dataclass
 class EpisodeRecord:
@@ -47,7 +45,7 @@ class EpisodeRecord:
     frames: dict[str, np.ndarray]
     success: bool | None  # None: the target has no detector (a person marks it)
     metrics: dict[str, float]
-    trajectory: dict[str, list]  # per-step info quantities for plots (cube_pos, ee_pos, ...)
+    trajectory: dict[str, list]  # per-step info quantities for plots (the target's trajectory_keys)
     failure_reason: str = ""
 
     @property
@@ -139,9 +137,9 @@ def _save_episode(rollout_dir: Path, rec: EpisodeRecord) -> None:
     })
 
 
-def _trajectory(infos: Sequence[dict[str, Any]]) -> dict[str, list]:
+def _trajectory(infos: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, list]:
     out: dict[str, list] = {}
-    for key in TRAJECTORY_INFO_KEYS:
+    for key in keys:
         if all(key in i for i in infos):
             out[key] = [np.asarray(i[key]).tolist() for i in infos]
     return out
@@ -218,7 +216,7 @@ def rollout_episodes(
             scored = infos[j][: judged[j]] if judged[j] else infos[j]
             rec = EpisodeRecord(
                 episode=ep, seed=seed + ep, frames=stacked, success=target.episode_success(scored),
-                metrics=target.episode_metrics(scored), trajectory=_trajectory(infos[j]),
+                metrics=target.episode_metrics(scored), trajectory=_trajectory(infos[j], target.trajectory_keys),
                 failure_reason="" if judged[j] else failure[j],
             )
             if render and rendered[j]:

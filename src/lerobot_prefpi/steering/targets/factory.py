@@ -15,7 +15,12 @@ import gymnasium as gym
 from lerobot_prefpi.steering.targets.gym import GymTarget, ObsMapping, any_is_success
 from lerobot_prefpi.steering.targets.protocol import RolloutTarget
 from lerobot_prefpi.steering.targets.robot import RobotTarget
-from lerobot_prefpi.steering.targets.widowx import WidowXSimTarget
+from lerobot_prefpi.steering.targets.widowx import (
+    WIDOWX_DEFAULT_METRIC,
+    WIDOWX_PATH_PLOT,
+    WIDOWX_TRAJECTORY_KEYS,
+    WidowXSimTarget,
+)
 
 if TYPE_CHECKING:
     from lerobot_prefpi.steering.config import GymTargetConfig, SteerConfig
@@ -78,7 +83,11 @@ def _make_robot_target(robot: Any, **kwargs) -> RobotTarget:
     missing = [k for k in ("task", "fps") if k not in kwargs]
     if missing:
         raise ValueError(f"make_target(robot=...) needs {missing} (the language task and the control rate [Hz])")
-    return RobotTarget(robot, **kwargs)
+    target = RobotTarget(robot, **kwargs)
+    if isinstance(robot, WidowXSimRobot):  # its infos are the sim's
+        target.default_metric, target.trajectory_keys, target.path_plot = (
+            WIDOWX_DEFAULT_METRIC, WIDOWX_TRAJECTORY_KEYS, WIDOWX_PATH_PLOT)
+    return target
 
 
 def obs_mapping_from(obs_map: dict[str, str]) -> ObsMapping | None:

@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lerobot_prefpi.steering.targets.protocol import Info, MetricsFn, Obs, SuccessFn
+from lerobot_prefpi.steering.targets.protocol import Info, MetricsFn, Obs, PathPlot, SuccessFn
 
 
 @dataclass
@@ -85,6 +85,9 @@ def any_is_success(infos: Sequence[Info]) -> bool | None:
 
 
 class GymTarget:
+    default_metric = "return"
+    trajectory_keys: tuple[str, ...] = ()
+    path_plot: PathPlot | None = None
     """A ``RolloutTarget`` over a gymnasium env.
 
     Args:

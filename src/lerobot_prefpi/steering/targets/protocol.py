@@ -8,6 +8,7 @@ reset/step in LeRobot's raw gym observation convention (``pixels`` dict, ``agent
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
@@ -19,14 +20,33 @@ MetricsFn = Callable[[Sequence[Info]], dict[str, float]]
 SuccessFn = Callable[[Sequence[Info]], "bool | None"]
 
 
+@dataclass(frozen=True)
+class PathPlot:
+    """How the driver's ``trajectories.png`` draws a rollout: the per-step info ``key`` holding a
+    position (3,) [m], as horizontal distance from its start against height."""
+
+    key: str  # a trajectory key, e.g. "cube_pos"
+    title: str  # e.g. "cube paths"
+    ylabel: str  # e.g. "cube z [m]"
+
+
 @runtime_checkable
 class RolloutTarget(Protocol):
-    """Something the steering driver can roll a policy out on (sim or hardware)."""
+    """Something the steering driver can roll a policy out on (sim or hardware).
+
+    Besides the gym-like calls, a target says what the generic driver cannot know:
+    ``default_metric`` (what a sweep reports when none is named), ``trajectory_keys`` (the per-step
+    info quantities kept with each rollout for plots) and ``path_plot`` (how to draw them; None = no
+    trajectory plot).
+    """
 
     task: str  # the language task string recorded in datasets
     fps: int  # control rate [Hz]
     observation_space: gym.Space  # raw gym-convention obs dict (pixels / agent_pos / environment_state)
     action_space: gym.Space
+    default_metric: str
+    trajectory_keys: tuple[str, ...]
+    path_plot: PathPlot | None
 
     def reset(self, seed: int | None = None) -> tuple[Obs, Info]:
         """Start an episode: raw obs, info. On hardware this waits for the operator to reset the scene."""

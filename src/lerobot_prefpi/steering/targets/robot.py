@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from lerobot_prefpi.steering.targets.protocol import Info, MetricsFn, Obs, SuccessFn
+from lerobot_prefpi.steering.targets.protocol import Info, MetricsFn, Obs, PathPlot, SuccessFn
 
 
 def wait_for_operator_reset(target: RobotTarget) -> None:
@@ -30,6 +30,9 @@ def ask_operator_success(infos: Sequence[Info]) -> bool:
 
 
 class RobotTarget:
+    default_metric = "episode_time"
+    trajectory_keys: tuple[str, ...] = ()
+    path_plot: PathPlot | None = None
     """A ``RolloutTarget`` over a LeRobot ``Robot``.
 
     Observation: ``agent_pos`` = the ``<motor>.pos`` values of ``robot.observation_features`` in

@@ -7,7 +7,12 @@ from typing import Any
 import gymnasium as gym
 
 from lerobot_prefpi.steering.targets.gym import GymTarget, any_is_success
-from lerobot_prefpi.steering.targets.protocol import MetricsFn, SuccessFn
+from lerobot_prefpi.steering.targets.protocol import MetricsFn, PathPlot, SuccessFn
+
+# What the WidowX sim (and the sim behind the Robot API) reports per step, kept for plots.
+WIDOWX_TRAJECTORY_KEYS = ("cube_pos", "ee_pos", "cube_height", "grasped", "time")
+WIDOWX_PATH_PLOT = PathPlot(key="cube_pos", title="cube paths", ylabel="cube z [m]")
+WIDOWX_DEFAULT_METRIC = "max_height_grasped"
 
 
 class WidowXSimTarget(GymTarget):
@@ -18,6 +23,10 @@ class WidowXSimTarget(GymTarget):
     control_mode, max_episode_steps, ...); or pass a ready ``env``. ``task``, ``fps`` and the metric
     / success functions may be replaced as on any :class:`GymTarget`.
     """
+
+    default_metric = WIDOWX_DEFAULT_METRIC
+    trajectory_keys = WIDOWX_TRAJECTORY_KEYS
+    path_plot = WIDOWX_PATH_PLOT
 
     def __init__(self, env: gym.Env | None = None, *, gym_kwargs: dict[str, Any] | None = None,
                  metrics_fn: MetricsFn | None = None, success_fn: SuccessFn | None = None, **kwargs):
