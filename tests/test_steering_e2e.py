@@ -144,7 +144,7 @@ def test_resume_after_crash_in_each_phase(base, tmp_path, monkeypatch, phase):
             import lerobot_prefpi.steering.datasets as dsm
             _crash_once(m, dsm, "write_episode_columns", after_calls=1)
         elif phase == "train":
-            _crash_once(m, loop_mod, "finetune", after_calls=1)
+            _crash_once(m, loop_mod, "finetune_method", after_calls=1)
         elif phase == "push":  # a push that dies: dataset push after training of iteration 1
             _crash_once(m, loop_mod, "report", after_calls=0) if False else _crash_once(
                 m, loop_mod.report, "iteration_metrics", after_calls=1)

@@ -58,6 +58,10 @@ class Buffers:
                 if r not in fifo:
                     fifo.append(r)
 
+    def iterations(self) -> list[int]:
+        """The iterations whose rollouts the buffers hold, in order."""
+        return sorted({r.iteration for r in [*self.accumulated, *self.preferred, *self.negative]})
+
     def to_json(self) -> dict[str, Any]:
         return {
             "preferred_size": self.preferred_size,

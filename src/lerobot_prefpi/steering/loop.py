@@ -8,29 +8,30 @@
         D_acc    = D_acc ∪ Success(D_k)                     # iter_k/buffers.json
         dataset  = LeRobotDataset(D_k, scores, ranks, ...)  # iter_k/dataset/ (-> Hub branch iter_k)
         pi_{k+1} = finetune(pi_k; uncond on D_acc, [cfg] on D+, 0.4 : 1)
-        save pi_{k+1} with guidance w                       # iter_k/pretrained_model/
+        save pi_{k+1} with guidance w                       # iter_k/pretrained_model/ + train.json
         metrics                                             # iter_k/metrics.json
     if eval_rollouts:                                       # iter_K/: rollouts of pi_K + metrics.json
         D_K = rollout(pi_K, eval_rollouts)                  # (no ranking, no training)
 
-``state.json`` records the last finished phase; ``--resume=true`` continues from there. Every
-artefact is written atomically, rollouts episode by episode, so a kill at any point loses at
-most the episode batch in flight and never asks for a ranking twice.
+Resume has one rule: a phase is finished when its artefact exists (``ARTEFACTS``; the rollouts
+when every episode file does), and every artefact is written atomically, the phase's last act.
+So ``--resume=true`` redoes exactly the phases whose artefact is missing, a kill at any point
+loses at most the episode batch in flight, and a ranking once written is never asked for again.
+``state.json`` records the run's starting policy and its progress (for people and for
+``--resume`` checks); it does not decide what is skipped.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lerobot_prefpi.steering import report
-from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
+from lerobot_prefpi.io import atomic_write_json, read_json
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
 from lerobot_prefpi.ranking import (
     PreferenceSource,
@@ -40,45 +41,43 @@ from lerobot_prefpi.ranking import (
     select_top_successful,
     validate_ranking,
 )
+from lerobot_prefpi.steering import report
+from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
 from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, set_guidance
 from lerobot_prefpi.steering.config import SteerConfig
 from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
-from lerobot_prefpi.io import atomic_write_json, read_json
-from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
-from lerobot_prefpi.steering.targets import max_episode_steps
-from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, finetune
+from lerobot_prefpi.steering.rollout import EpisodeRecord, PolicyRunner, finished_episodes, rollout_episodes
+from lerobot_prefpi.steering.targets import RolloutTarget, max_episode_steps
+from lerobot_prefpi.steering.train import TrainResult, finetune_method
 
 logger = logging.getLogger(__name__)
 
-PHASES = ("rollout", "rank", "select", "dataset", "train", "push", "done")
+# phase -> the artefact (relative to iter_KKK/) whose presence means the phase finished
+ARTEFACTS = {
+    "rank": "ranking.json",
+    "select": "buffers.json",  # after selection.json
+    "dataset": "dataset/meta/info.json",  # the dataset dir is moved into place complete
+    "train": "train.json",  # after pretrained_model/
+    "push": "push.json",
+    "done": "metrics.json",
+}
 
 
 class SteeringRun:
     """One steering run in ``output_dir``; :meth:`run` executes (or resumes) all iterations."""
 
-    def __init__(self, cfg: SteerConfig, targets: list, preference: PreferenceSource):
+    def __init__(self, cfg: SteerConfig, targets: list[RolloutTarget], preference: PreferenceSource):
         self.cfg, self.targets, self.preference = cfg, targets, preference
         preference.top_fraction = cfg.top_fraction  # a person's page shows how many the driver will use
         self.out = Path(cfg.output_dir)
         self.state_path = self.out / "state.json"
 
-    # ---- state -----------------------------------------------------------------------------
-
     def iter_dir(self, k: int) -> Path:
         return self.out / f"iter_{k:03d}"
 
-    def _state(self) -> dict[str, Any]:
-        return read_json(self.state_path, {"iteration": 0, "phase": None})
-
-    def _mark(self, k: int, phase: str) -> None:
-        atomic_write_json(self.state_path, {"iteration": k, "phase": phase,
-                                            "start_policy": str(self.cfg.policy.pretrained_path)})
-
-    def _done(self, k: int, phase: str) -> bool:
-        st = self._state()
-        if st["iteration"] > k:
-            return True
-        return st["iteration"] == k and st["phase"] is not None and PHASES.index(st["phase"]) >= PHASES.index(phase)
+    def finished(self, k: int, phase: str) -> bool:
+        """Whether iteration ``k``'s ``phase`` has run (its artefact exists)."""
+        return (self.iter_dir(k) / ARTEFACTS[phase]).is_file()
 
     def _policy_path(self, k: int) -> Path:
         """pi_k: the start policy for k = 0, else iteration k-1's checkpoint."""
@@ -91,7 +90,7 @@ class SteeringRun:
         self._check_output_dir()
         history = []
         for k in range(cfg.iterations):
-            if self._done(k, "done"):
+            if self.finished(k, "done"):
                 m = read_json(self.iter_dir(k) / "metrics.json")
                 if m.get("evaluation"):
                     raise ValueError(
@@ -104,110 +103,99 @@ class SteeringRun:
             history.append(self.iteration(k))
         if cfg.eval_rollouts:
             k = cfg.iterations
-            done = self._done(k, "done")
-            history.append(read_json(self.iter_dir(k) / "metrics.json") if done else self.evaluate(k))
+            history.append(read_json(self.iter_dir(k) / "metrics.json") if self.finished(k, "done")
+                           else self.evaluate(k))
         report.summarize(self.out, history, metric=getattr(cfg.preference, "metric", None),
                          path_plot=self.targets[0].path_plot)
         return history
 
     def iteration(self, k: int) -> dict[str, Any]:
-        cfg, d = self.cfg, self.iter_dir(k)
-        logger.info("=== iteration %d/%d: %s", k + 1, cfg.iterations, d)
+        """Algorithm 1's body for iteration k; each phase is skipped when its artefact exists."""
+        logger.info("=== iteration %d/%d: %s", k + 1, self.cfg.iterations, self.iter_dir(k))
         clock = _PhaseClock()
         with clock("load"):
-            policy, pre, post = load_policy(self._policy_path(k), device=cfg.device,
-                                            guidance=self._deployed_guidance() if k == 0 else None,
-                                            condition_path=cfg.condition_path)
-        task = self.targets[0].task
-
+            policy, pre, post = self._load(k)                                # pi_k
         with clock("rollout"):
-            records = self._rollouts(k, policy, pre, post, task)             # D_k
-        success = self._success(records)
+            records = self._rollouts(k, policy, pre, post, self.cfg.rollouts)   # D_k
+        success = {r.episode: bool(r.success) for r in records}  # None (no detector): a person marks it
         with clock("rank"):
-            ranking = self._rank(k, records, success)                         # user / scorer
+            ranking = self._rank(k, records, success)                         # a person / a scorer
         preferred, buffers = self._select(k, ranking, success)               # D+_k, D+, D_acc
         with clock("dataset"):
-            if not self._done(k, "dataset"):
-                rows = episode_rows(records, k, ranking, preferred, success)
-                write_iteration_dataset(records, d / "dataset", repo_id=cfg.dataset.repo_id, task=task,
-                                        fps=int(getattr(self.targets[0], "fps", 10)), rows=rows,
-                                        use_videos=cfg.dataset.use_videos)
-                self._mark(k, "dataset")
+            self._dataset(k, records, ranking, preferred, success)            # -> LeRobot dataset
         with clock("train"):
             train = self._train(k, policy, pre, post, buffers)               # pi_{k+1}
         with clock("push"):
-            if not self._done(k, "push"):
-                if cfg.dataset.push_to_hub:
-                    push_iteration(d / "dataset", cfg.dataset.repo_id, k, private=cfg.dataset.private)
-                    if cfg.dataset.push_checkpoints:
-                        _push_checkpoint(d / "pretrained_model", f"{cfg.dataset.repo_id}-policy", k,
-                                         cfg.dataset.private)
-                self._mark(k, "push")
+            self._push(k)                                                     # -> Hub
         metrics = report.iteration_metrics(k, records, success, ranking, preferred, buffers, train)
         metrics["timing_s"] = clock.seconds  # this process's wall time per phase (a resumed phase counts 0)
-        atomic_write_json(d / "metrics.json", metrics)
-        self._mark(k, "done")
+        self._finish(k, "done", metrics)
         report.log_iteration(metrics)
         return metrics
 
     def evaluate(self, k: int) -> dict[str, Any]:
         """Roll out pi_k (the final policy) ``eval_rollouts`` times; no ranking, no training."""
-        cfg, d = self.cfg, self.iter_dir(k)
-        logger.info("=== evaluation of the final policy pi_%d: %d rollouts -> %s", k, cfg.eval_rollouts, d)
+        logger.info("=== evaluation of the final policy pi_%d: %d rollouts -> %s", k, self.cfg.eval_rollouts,
+                    self.iter_dir(k))
         clock = _PhaseClock()
         with clock("load"):
-            policy, pre, post = load_policy(self._policy_path(k), device=cfg.device)
+            policy, pre, post = load_policy(self._policy_path(k), device=self.cfg.device)
         with clock("rollout"):
-            records = self._rollouts(k, policy, pre, post, self.targets[0].task, n=cfg.eval_rollouts)
-        success = self._success(records)
-        buffers = Buffers.from_json(read_json(self.iter_dir(k - 1) / "buffers.json"))
+            records = self._rollouts(k, policy, pre, post, self.cfg.eval_rollouts)
+        success = {r.episode: bool(r.success) for r in records}
+        buffers = Buffers.from_json(read_json(self.iter_dir(k - 1) / ARTEFACTS["select"]))
         metrics = report.iteration_metrics(k, records, success, None, [], buffers, None)
         metrics["evaluation"] = True
         metrics["timing_s"] = clock.seconds
-        atomic_write_json(d / "metrics.json", metrics)
-        self._mark(k, "done")
+        self._finish(k, "done", metrics)
         report.log_iteration(metrics)
         return metrics
 
     # ---- phases ----------------------------------------------------------------------------
 
-    def _rollouts(self, k, policy, pre, post, task, n: int | None = None):
-        cfg = self.cfg
-        _check_features(policy, self.targets[0])
-        runner = PolicyRunner(policy, pre, post, task)
-        max_steps = cfg.max_steps or max_episode_steps(self.targets[0])
-        records = rollout_episodes(self.targets, runner, n or cfg.rollouts, self.iter_dir(k) / "rollouts",
-                                   seed=cfg.seed + 100_000 * k, max_steps=max_steps, reset_act=runner.reset,
-                                   progress=cfg.progress, desc=f"iter {k} rollouts",
-                                   render=self.preference.wants_video,
-                                   post_success_steps=cfg.post_success_steps)
-        if not self._done(k, "rollout"):
-            self._mark(k, "rollout")
+    def _finish(self, k: int, phase: str, artefact: Any) -> None:
+        """Write the phase's artefact (atomically: the phase's last act) and note the progress."""
+        atomic_write_json(self.iter_dir(k) / ARTEFACTS[phase], artefact)
+        self._note(k, phase)
+
+    def _note(self, k: int, phase: str) -> None:
+        atomic_write_json(self.state_path, {"iteration": k, "phase": phase,
+                                            "start_policy": str(self.cfg.policy.pretrained_path)})
+
+    def _load(self, k: int):
+        return load_policy(self._policy_path(k), device=self.cfg.device,
+                           guidance=self._deployed_guidance() if k == 0 else None,
+                           condition_path=self.cfg.condition_path)
+
+    def _rollouts(self, k: int, policy, pre, post, n: int) -> list[EpisodeRecord]:
+        """N episodes of pi_k; episodes already on disk are kept (the phase resumes episode by episode)."""
+        cfg, rollout_dir = self.cfg, self.iter_dir(k) / "rollouts"
+        if len(set(finished_episodes(rollout_dir)) & set(range(n))) < n:
+            _check_features(policy, self.targets[0])
+        runner = PolicyRunner(policy, pre, post, self.targets[0].task)
+        records = rollout_episodes(self.targets, runner, n, rollout_dir, seed=cfg.seed + 100_000 * k,
+                                   max_steps=cfg.max_steps or max_episode_steps(self.targets[0]),
+                                   reset_act=runner.reset, progress=cfg.progress, desc=f"iter {k} rollouts",
+                                   render=self.preference.wants_video, post_success_steps=cfg.post_success_steps)
+        self._note(k, "rollout")
         return records
 
-    def _success(self, records) -> dict[int, bool]:
-        # A target without a detector returns None: it is then a person's call (ranking overrides).
-        return {r.episode: bool(r.success) for r in records}
-
-    def _rank(self, k, records, success) -> Ranking:
-        path = self.iter_dir(k) / "ranking.json"
-        if path.is_file():  # never ask twice
-            return Ranking.from_json(read_json(path))
+    def _rank(self, k: int, records: list[EpisodeRecord], success: dict[int, bool]) -> Ranking:
+        if self.finished(k, "rank"):  # never ask twice
+            return Ranking.from_json(read_json(self.iter_dir(k) / ARTEFACTS["rank"]))
         summaries = [RolloutSummary(episode=r.episode, success=success[r.episode], metrics=r.metrics,
                                     length=r.length) for r in records]
         ranking = self.preference.rank(k, summaries, self.iter_dir(k))
         ranking.order = validate_ranking(ranking.order, [r.episode for r in records],
                                          what=f"ranking from preference source {self.preference.name!r}")
-        atomic_write_json(path, ranking.to_json())
-        self._mark(k, "rank")
+        self._finish(k, "rank", ranking.to_json())
         return ranking
 
-    def _select(self, k, ranking: Ranking, success) -> tuple[list[int], Buffers]:
+    def _select(self, k: int, ranking: Ranking, success: dict[int, bool]) -> tuple[list[int], Buffers]:
         d = self.iter_dir(k)
-        if self._done(k, "select") and (d / "buffers.json").is_file():
-            return read_json(d / "selection.json")["preferred"], Buffers.from_json(read_json(d / "buffers.json"))
-        prev = self.iter_dir(k - 1) / "buffers.json"
-        buffers = Buffers.from_json(read_json(prev)) if k > 0 else Buffers(
+        if self.finished(k, "select"):
+            return read_json(d / "selection.json")["preferred"], Buffers.from_json(read_json(d / ARTEFACTS["select"]))
+        buffers = Buffers.from_json(read_json(self.iter_dir(k - 1) / ARTEFACTS["select"])) if k > 0 else Buffers(
             preferred_size=self.cfg.buffer_size, negative_size=self.cfg.dpo.negative_buffer_size)
         ok = effective_success(success, ranking.success_overrides)
         preferred = select_top_successful(ranking, success, self.cfg.top_fraction)
@@ -220,49 +208,48 @@ class SteeringRun:
                               [EpisodeRef(k, e) for e in preferred], [EpisodeRef(k, e) for e in bottom])
         atomic_write_json(d / "selection.json", {"preferred": preferred,
                                                   "successful": sorted(e for e, v in ok.items() if v)})
-        atomic_write_json(d / "buffers.json", buffers.to_json())
-        self._mark(k, "select")
+        self._finish(k, "select", buffers.to_json())
         return preferred, buffers
 
-    def _train(self, k, policy, pre, post, buffers: Buffers) -> TrainResult | None:
+    def _dataset(self, k: int, records, ranking: Ranking, preferred: list[int], success) -> None:
+        if self.finished(k, "dataset"):
+            return
+        target = self.targets[0]
+        write_iteration_dataset(records, self.iter_dir(k) / "dataset", repo_id=self.cfg.dataset.repo_id,
+                                task=target.task, fps=int(target.fps),
+                                rows=episode_rows(records, k, ranking, preferred, success),
+                                use_videos=self.cfg.dataset.use_videos)
+        self._note(k, "dataset")
+
+    def _train(self, k: int, policy, pre, post, buffers: Buffers) -> TrainResult | None:
         d, cfg = self.iter_dir(k), self.cfg
-        if self._done(k, "train"):
-            return _read_train(d)
+        if self.finished(k, "train"):
+            return TrainResult.from_json(read_json(d / ARTEFACTS["train"]))
         if not buffers.accumulated and not buffers.preferred:
             logger.warning("iteration %d: D_acc and D+ are empty; pi_{k+1} = pi_k (checkpoint copied).", k)
-            save_checkpoint(policy, pre, post, d / "pretrained_model")
-            atomic_write_json(d / "train.json", {"steps": 0, "losses": [], "cond_fraction": math.nan})
-            self._mark(k, "train")
-            return None
-        from lerobot.datasets.factory import resolve_delta_timestamps
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-        iterations = sorted({r.iteration for r in [*buffers.accumulated, *buffers.preferred, *buffers.negative]})
-        meta = LeRobotDataset(cfg.dataset.repo_id, root=self.iter_dir(iterations[0]) / "dataset").meta
-        delta = resolve_delta_timestamps(policy.config, meta)
-        datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=self.iter_dir(it) / "dataset", delta_timestamps=delta)
-                    for it in iterations}
-        episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb)
-        if cfg.method == "dpo" and buffers.preferred and buffers.negative:
-            from lerobot_prefpi.steering.dpo import dpo_finetune
-
-            result = dpo_finetune(policy, pre, episodes, list(buffers.preferred), list(buffers.negative),
-                                  cfg.train, cfg.dpo, progress=cfg.progress, desc=f"iter {k} dpo")
+            result = None
         else:
-            if cfg.method == "prefpi":
-                uncond, cond = buffers.accumulated, list(buffers.preferred)
-            else:  # ifbc (and dpo without pairs yet): behaviour cloning of D+, no condition, no guidance
-                uncond, cond = list(buffers.preferred) or buffers.accumulated, []
-            result = finetune(policy, pre, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
-                              mix=cfg.mix, progress=cfg.progress, desc=f"iter {k} train")
-        set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s guidance (baselines: the uncond branch)
-        if cfg.action_margin is not None:
-            self._widen_action_bounds(k, policy, pre, buffers)
+            result = finetune_method(cfg.method, policy, pre, {it: self.iter_dir(it) / "dataset" for it in
+                                                              buffers.iterations()}, buffers, cfg,
+                                     desc=f"iter {k} {cfg.method}")
+            set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s guidance (baselines: the uncond branch)
+            if cfg.action_margin is not None:
+                self._widen_action_bounds(k, policy, pre, buffers)
         save_checkpoint(policy, pre, post, d / "pretrained_model")
-        atomic_write_json(d / "train.json", {"steps": result.steps, "losses": result.losses,
-                                             "cond_fraction": result.cond_fraction})
-        self._mark(k, "train")
+        self._finish(k, "train", TrainResult.to_json(result))
         return result
+
+    def _push(self, k: int) -> None:
+        cfg, d = self.cfg, self.iter_dir(k)
+        if self.finished(k, "push"):
+            return
+        pushed: dict[str, str] = {}
+        if cfg.dataset.push_to_hub:
+            pushed["dataset"] = push_iteration(d / "dataset", cfg.dataset.repo_id, k, private=cfg.dataset.private)
+            if cfg.dataset.push_checkpoints:
+                _push_checkpoint(d / "pretrained_model", f"{cfg.dataset.repo_id}-policy", k, cfg.dataset.private)
+                pushed["checkpoint"] = f"{cfg.dataset.repo_id}-policy"
+        self._finish(k, "push", pushed)
 
     def _widen_action_bounds(self, k: int, policy, pre, buffers: Buffers) -> None:
         """pi_{k+1} may sample ``action_margin`` beyond the furthest action of any successful rollout."""
@@ -313,13 +300,6 @@ class _PhaseClock:
             yield
         finally:
             self.seconds[phase] = round(self.seconds.get(phase, 0.0) + time.perf_counter() - t0, 3)
-
-
-def _read_train(d: Path) -> TrainResult | None:
-    data = read_json(d / "train.json")
-    if not data or not data["steps"]:
-        return None
-    return TrainResult(steps=data["steps"], losses=data["losses"], cond_fraction=data["cond_fraction"])
 
 
 def _push_checkpoint(path: Path, repo_id: str, k: int, private: bool | None) -> None:

@@ -13,6 +13,8 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from tqdm import tqdm
@@ -21,7 +23,10 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
 from lerobot_prefpi.policy.condition import add_condition, strip_condition
-from lerobot_prefpi.steering.buffers import BranchMixSampler, Draw, EpisodeRef
+from lerobot_prefpi.steering.buffers import BranchMixSampler, Buffers, Draw, EpisodeRef
+
+if TYPE_CHECKING:
+    from lerobot_prefpi.steering.config import SteerConfig
 
 logger = logging.getLogger(__name__)
 
@@ -106,6 +111,49 @@ class TrainResult:
     def final_loss(self) -> float:
         tail = self.losses[-max(1, len(self.losses) // 10):]
         return float(sum(tail) / len(tail)) if tail else math.nan
+
+    @staticmethod
+    def to_json(result: TrainResult | None) -> dict:
+        """``train.json``; no fine-tune (nothing to train on) is ``{"steps": 0}``."""
+        if result is None:
+            return {"steps": 0, "losses": [], "cond_fraction": math.nan}
+        return {"steps": result.steps, "losses": result.losses, "cond_fraction": result.cond_fraction}
+
+    @classmethod
+    def from_json(cls, data: dict | None) -> TrainResult | None:
+        if not data or not data["steps"]:
+            return None
+        return cls(steps=data["steps"], losses=data["losses"], cond_fraction=data["cond_fraction"])
+
+
+def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, Path], buffers: Buffers,
+                    cfg: SteerConfig, *, desc: str = "train") -> TrainResult:
+    """pi_{k+1} from pi_k (in place) by ``method``, on the iteration datasets at ``dataset_roots``.
+
+    - ``prefpi``: uncond branch on D_acc, ``[cfg]`` branch on D+, mixed ``cfg.uncond_ratio`` : 1;
+    - ``ifbc``: behaviour cloning of D+ alone, no condition (D_acc while D+ is empty);
+    - ``dpo``: Diffusion-DPO of D+ against the negative FIFO (``steering/dpo.py``); like ifbc until
+      both buffers hold episodes.
+    """
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    first = LeRobotDataset(cfg.dataset.repo_id, root=dataset_roots[min(dataset_roots)])
+    delta = resolve_delta_timestamps(policy.config, first.meta)
+    datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
+                for it, root in dataset_roots.items()}
+    episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb)
+    if method == "dpo" and buffers.preferred and buffers.negative:
+        from lerobot_prefpi.steering.dpo import dpo_finetune
+
+        return dpo_finetune(policy, preprocessor, episodes, list(buffers.preferred), list(buffers.negative),
+                            cfg.train, cfg.dpo, progress=cfg.progress, desc=desc)
+    if method == "prefpi":
+        uncond, cond = buffers.accumulated, list(buffers.preferred)
+    else:
+        uncond, cond = list(buffers.preferred) or buffers.accumulated, []
+    return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
+                    mix=cfg.mix, progress=cfg.progress, desc=desc)
 
 
 def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[EpisodeRef],
