@@ -56,7 +56,7 @@ def test_time_preference_prefers_faster():
 
 
 def test_fifo_eviction_and_accumulation():
-    b = Buffers(preferred_size=3)
+    b = Buffers(preferred_size=3, negative_size=5)
     b.add_iteration([EpisodeRef(0, i) for i in range(4)], [EpisodeRef(0, 1), EpisodeRef(0, 3)])
     b.add_iteration([EpisodeRef(1, i) for i in (0, 2)], [EpisodeRef(1, 2), EpisodeRef(1, 0)])
     assert list(b.preferred) == [EpisodeRef(0, 3), EpisodeRef(1, 2), EpisodeRef(1, 0)]  # (0,1) evicted first

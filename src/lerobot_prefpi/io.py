@@ -72,3 +72,19 @@ def episode_json(rollout_dir: Path, episode: int) -> Path:
 
 def render_npz(rollout_dir: Path, episode: int) -> Path:
     return Path(rollout_dir) / f"ep_{episode:04d}.render.npz"
+
+
+EPISODE_COLUMN_PREFIX = "prefpi/"
+
+
+def write_episode_columns(dataset_root: Path, rows: dict[int, dict[str, Any]]) -> None:
+    """Add ``prefpi/<name>`` columns, one value per episode, to a LeRobot dataset's
+    ``meta/episodes/*.parquet`` (extra columns survive LeRobot loading and ``episode_filter``)."""
+    import pandas as pd
+
+    names = sorted({k for row in rows.values() for k in row})
+    for path in sorted((Path(dataset_root) / "meta" / "episodes").rglob("*.parquet")):
+        df = pd.read_parquet(path)
+        for name in names:
+            df[EPISODE_COLUMN_PREFIX + name] = [rows[int(i)].get(name) for i in df["episode_index"]]
+        df.to_parquet(path, index=False)

@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from lerobot_prefpi.envs.widowx.constants import EPISODE_STEPS
+
 WIDOWX_GYM_ID = "lerobot_prefpi/WidowXCubePickPlace-v0"
-WIDOWX_MAX_EPISODE_STEPS = 150  # 15 s at 10 Hz
 
 if WIDOWX_GYM_ID not in gym.registry:
     gym.register(
         id=WIDOWX_GYM_ID,
         entry_point="lerobot_prefpi.envs.widowx.env:WidowXCubePickPlaceEnv",
-        max_episode_steps=WIDOWX_MAX_EPISODE_STEPS,
+        max_episode_steps=EPISODE_STEPS,
     )
 
 try:  # the LeRobot EnvConfig subclass (registers "prefpi_widowx")

@@ -42,6 +42,24 @@ logger = logging.getLogger(__name__)
 DEFAULT_CONDITION_TOKEN = "[cfg]"
 
 
+@dataclass(frozen=True)
+class PaperFinetune:
+    """The PrefPI paper's fine-tune per iteration: AdamW, constant lr after a warmup, grad clip;
+    3000 steps at batch 12 (pi0.5). The policy's training preset and the driver's ``--train.*``
+    defaults both come from here."""
+
+    lr: float = 5e-5
+    betas: tuple[float, float] = (0.9, 0.95)
+    weight_decay: float = 1e-10
+    warmup_steps: int = 20
+    grad_clip_norm: float = 1.0
+    steps: int = 3000
+    batch_size: int = 12
+
+
+PAPER_FINETUNE = PaperFinetune()
+
+
 class BackboneConfig(draccus.ChoiceRegistry):
     """Choice registry for the policy wrapped by ``prefpi`` (``--policy.backbone.type=...``).
 
@@ -149,11 +167,11 @@ class PrefPIConfig(PreTrainedConfig):
     vlm_size: VLMSizeConfig | None = None
 
     # Training presets (the paper's fine-tuning settings; used by lerobot-train's --use_policy_training_preset)
-    optimizer_lr: float = 5e-5
-    optimizer_betas: tuple[float, float] = (0.9, 0.95)
-    optimizer_weight_decay: float = 1e-10
-    optimizer_grad_clip_norm: float = 1.0
-    scheduler_warmup_steps: int = 20
+    optimizer_lr: float = PAPER_FINETUNE.lr
+    optimizer_betas: tuple[float, float] = PAPER_FINETUNE.betas
+    optimizer_weight_decay: float = PAPER_FINETUNE.weight_decay
+    optimizer_grad_clip_norm: float = PAPER_FINETUNE.grad_clip_norm
+    scheduler_warmup_steps: int = PAPER_FINETUNE.warmup_steps
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -16,7 +16,7 @@ class WidowXSimRobotConfig(RobotConfig):
     camera_names: list[str] = field(default_factory=lambda: list(C.CAMERAS))  # [] = joints only
     image_height: int = 96  # [px]
     image_width: int = 96
-    max_steps: int = 150  # control steps per episode (RobotTarget truncates there)
+    max_steps: int = C.EPISODE_STEPS  # control steps per episode (RobotTarget truncates there)
     seed: int | None = None  # scene seed of the first reset_scene() without an explicit seed
 
     def __post_init__(self):

@@ -33,10 +33,10 @@ class Buffers:
     """D_acc, the FIFO D+ (capacity ``preferred_size``) and, for the DPO baseline, a FIFO of the
     lowest-ranked rollouts (capacity ``negative_size``); serialisable for resume."""
 
-    preferred_size: int = 40
+    preferred_size: int  # --buffer_size
+    negative_size: int  # --dpo.negative_buffer_size
     accumulated: list[EpisodeRef] = field(default_factory=list)
     preferred: deque[EpisodeRef] = field(default_factory=deque)
-    negative_size: int = 50
     negative: deque[EpisodeRef] = field(default_factory=deque)
 
     def __post_init__(self) -> None:
@@ -77,8 +77,8 @@ class Buffers:
             preferred_size=int(data["preferred_size"]),
             accumulated=[EpisodeRef.from_json(v) for v in data["accumulated"]],
             preferred=deque(EpisodeRef.from_json(v) for v in data["preferred"]),
-            negative_size=int(data.get("negative_size", 50)),
-            negative=deque(EpisodeRef.from_json(v) for v in data.get("negative", [])),
+            negative_size=int(data["negative_size"]),
+            negative=deque(EpisodeRef.from_json(v) for v in data["negative"]),
         )
 
 

@@ -20,13 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_prefpi.io import atomic_replace_dir
+from lerobot_prefpi.io import atomic_replace_dir, write_episode_columns
 from lerobot_prefpi.steering.rollout import EpisodeRecord
 
 logger = logging.getLogger(__name__)
-
-COLUMN_PREFIX = "prefpi/"
-
 
 def branch_name(iteration: int) -> str:
     return f"iter_{iteration:03d}"
@@ -43,18 +40,6 @@ def dataset_features(record: EpisodeRecord, use_videos: bool = True) -> dict[str
         else:
             feats[key] = {"dtype": "float32", "shape": tuple(arr.shape[1:]), "names": None}
     return feats
-
-
-def write_episode_columns(root: Path, rows: dict[int, dict[str, Any]]) -> None:
-    """Add ``prefpi/<name>`` columns, one value per episode, to ``meta/episodes/*.parquet``."""
-    import pandas as pd
-
-    names = sorted({k for row in rows.values() for k in row})
-    for path in sorted((Path(root) / "meta" / "episodes").rglob("*.parquet")):
-        df = pd.read_parquet(path)
-        for name in names:
-            df[COLUMN_PREFIX + name] = [rows[int(i)].get(name) for i in df["episode_index"]]
-        df.to_parquet(path, index=False)
 
 
 def episode_rows(records: Sequence[EpisodeRecord], iteration: int, ranking, preferred: Sequence[int],

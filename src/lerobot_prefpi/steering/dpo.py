@@ -26,11 +26,10 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from tqdm import tqdm
 
-from lerobot.optim import AdamWConfig
-from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from lerobot_prefpi.steering.buffers import BranchMixSampler, EpisodeRef
-from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, TrainSettings
+from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, TrainSettings, build_optimizer
 
 logger = logging.getLogger(__name__)
 
@@ -76,11 +75,9 @@ def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Se
 
     winners, losers = loader(preferred, settings.seed), loader(negative, settings.seed + 1)
     params = [p for p in policy.parameters() if p.requires_grad]
-    optimizer = AdamWConfig(lr=settings.lr, betas=settings.betas, eps=settings.eps,
-                            weight_decay=settings.weight_decay, grad_clip_norm=settings.grad_clip_norm).build(params)
-    scheduler = ConstantWithWarmupSchedulerConfig(num_warmup_steps=settings.warmup_steps).build(
-        optimizer, num_training_steps=settings.steps)
-    ema = [p.detach().clone() for p in params]
+    optimizer, scheduler = build_optimizer(params, settings)
+    ema = AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(dpo.ema_decay), use_buffers=False)
+    ema.update_parameters(policy)  # starts from pi_k's weights
     model = policy.backbone.diffusion
     num_t = model.noise_scheduler.config.num_train_timesteps
     torch.manual_seed(settings.seed)
@@ -102,12 +99,10 @@ def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Se
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad()
-        with torch.no_grad():
-            for e, p in zip(ema, params, strict=True):
-                e.lerp_(p.detach(), 1.0 - dpo.ema_decay)
+        ema.update_parameters(policy)
         result.losses.append(float(loss.item()))
     with torch.no_grad():
-        for e, p in zip(ema, params, strict=True):
+        for p, e in zip(policy.parameters(), ema.module.parameters(), strict=True):
             p.copy_(e)
     policy.eval()
     return result

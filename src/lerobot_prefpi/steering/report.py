@@ -82,41 +82,44 @@ def summarize(out: Path, history: list[dict[str, Any]], metric: str | None = Non
     logger.info("summary written to %s", out)
 
 
-def plot_learning_curve(history, metric: str, path: Path) -> None:
-    import matplotlib
+def plot_metric_and_success(x, xlabel: str, metric: str, mean, std, mean_successful, success_pct,
+                            path: Path, title: str) -> None:
+    """Two panels: the metric over all rollouts (mean ± std) and over the successful ones, and the
+    success rate, against ``x`` (iterations, or guidance scales for a sweep)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ks = [m["iteration"] for m in history]
-    mean = np.array([m["metrics"].get(metric, _stats([]))["mean"] for m in history])
-    std = np.array([m["metrics"].get(metric, _stats([]))["std"] for m in history])
-    ok = np.array([m.get("metrics_successful", {}).get(metric, _stats([]))["mean"] for m in history])
-    succ = [100 * m["success_rate"] for m in history]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
-    a.errorbar(ks, mean, yerr=std, marker="o", capsize=3, label="all rollouts (mean ± std)")
-    a.plot(ks, ok, marker="s", ls="--", label="successful rollouts (mean)")
+    fig = Figure(figsize=(9, 3.5))
+    a, b = fig.subplots(1, 2)
+    a.errorbar(x, mean, yerr=std, marker="o", capsize=3, label="all rollouts (mean ± std)")
+    a.plot(x, mean_successful, marker="s", ls="--", label="successful rollouts (mean)")
     a.legend(fontsize=8)
-    a.set(xlabel="iteration (rollouts of pi_k)", ylabel=metric, title=f"{metric} per iteration")
-    b.plot(ks, succ, marker="o", color="tab:green")
-    b.set(xlabel="iteration", ylabel="success rate [%]", ylim=(0, 105), title="success rate")
+    a.set(xlabel=xlabel, ylabel=metric, title=f"{metric} {title}")
+    b.plot(x, success_pct, marker="o", color="tab:green")
+    b.set(xlabel=xlabel, ylabel="success rate [%]", ylim=(0, 105), title=f"success rate {title}")
     for ax in (a, b):
-        ax.set_xticks(ks)
+        ax.set_xticks(list(x))
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+
+
+def plot_learning_curve(history, metric: str, path: Path) -> None:
+    def stat(m, key, field):
+        return m.get(key, {}).get(metric, _stats([]))[field]
+
+    plot_metric_and_success([m["iteration"] for m in history], "iteration (rollouts of pi_k)", metric,
+                            [stat(m, "metrics", "mean") for m in history], [stat(m, "metrics", "std") for m in history],
+                            [stat(m, "metrics_successful", "mean") for m in history],
+                            [100 * m["success_rate"] for m in history], path, "per iteration")
 
 
 def plot_trajectories(out: Path, n_iterations: int, path: Path, plot: PathPlot) -> None:
     """The target's paths (side view: distance travelled vs height) of the first and last iteration."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     shown = sorted({0, n_iterations - 1})
-    fig, axes = plt.subplots(1, len(shown), figsize=(5 * len(shown), 3.5), squeeze=False)
+    fig = Figure(figsize=(5 * len(shown), 3.5))
+    axes = fig.subplots(1, len(shown), squeeze=False)
     for ax, k in zip(axes[0], shown, strict=True):
         rdir = out / f"iter_{k:03d}" / "rollouts"
         for p in sorted(rdir.glob("ep_*.json")):
@@ -133,4 +136,3 @@ def plot_trajectories(out: Path, n_iterations: int, path: Path, plot: PathPlot) 
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -14,6 +14,7 @@ import numpy as np
 
 from lerobot_prefpi.steering.checkpoints import load_policy
 from lerobot_prefpi.io import atomic_write_json
+from lerobot_prefpi.steering import report
 from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
 from lerobot_prefpi.steering.targets import max_episode_steps
 
@@ -54,7 +55,11 @@ def guidance_sweep(checkpoint: Path, targets: list, scales: list[float], rollout
     atomic_write_json(out / "sweep.json", {"checkpoint": str(checkpoint), "metric": metric,
                                            "results": [r.__dict__ for r in results]})
     print(sweep_table(results, metric))
-    _plot(results, metric, out / "sweep.png")
+    stat = [r.metrics.get(metric, {}) for r in results]
+    report.plot_metric_and_success([r.scale for r in results], "guidance scale w", metric,
+                                   [m.get("mean", np.nan) for m in stat], [m.get("std", np.nan) for m in stat],
+                                   [m.get("mean_successful", np.nan) for m in stat],
+                                   [100 * r.success_rate for r in results], out / "sweep.png", "vs w")
     return results
 
 
@@ -65,24 +70,3 @@ def sweep_table(results: list[SweepResult], metric: str) -> str:
         lines.append(f"{r.scale:>5g} {100 * r.success_rate:>7.0f}% {s['mean']:>26.4f} {s['std']:>8.4f} "
                      f"{s['mean_successful']:>18.4f}")
     return "\n".join(lines)
-
-
-def _plot(results: list[SweepResult], metric: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    w = [r.scale for r in results]
-    mean = [r.metrics.get(metric, {}).get("mean", np.nan) for r in results]
-    std = [r.metrics.get(metric, {}).get("std", np.nan) for r in results]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
-    a.errorbar(w, mean, yerr=std, marker="o", capsize=3)
-    a.set(xlabel="guidance scale w", ylabel=metric, title=f"{metric} vs w")
-    b.plot(w, [100 * r.success_rate for r in results], marker="o", color="tab:green")
-    b.set(xlabel="guidance scale w", ylabel="success [%]", ylim=(0, 105), title="success vs w")
-    for ax in (a, b):
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -23,6 +23,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
 from lerobot_prefpi.policy.condition import add_condition, strip_condition
+from lerobot_prefpi.policy.configuration_prefpi import PAPER_FINETUNE
 from lerobot_prefpi.steering.buffers import BranchMixSampler, Buffers, Draw, EpisodeRef
 
 if TYPE_CHECKING:
@@ -35,14 +36,14 @@ logger = logging.getLogger(__name__)
 class TrainSettings:
     """Fine-tune settings per iteration (defaults: the paper's)."""
 
-    steps: int = 3000
-    batch_size: int = 12
-    lr: float = 5e-5
-    betas: tuple[float, float] = (0.9, 0.95)
+    steps: int = PAPER_FINETUNE.steps
+    batch_size: int = PAPER_FINETUNE.batch_size
+    lr: float = PAPER_FINETUNE.lr
+    betas: tuple[float, float] = PAPER_FINETUNE.betas
     eps: float = 1e-8
-    weight_decay: float = 1e-10
-    warmup_steps: int = 20
-    grad_clip_norm: float = 1.0
+    weight_decay: float = PAPER_FINETUNE.weight_decay
+    warmup_steps: int = PAPER_FINETUNE.warmup_steps
+    grad_clip_norm: float = PAPER_FINETUNE.grad_clip_norm
     num_workers: int = 0
     # Dataset items (observation history + action chunk of one frame) kept in memory once read,
     # up to this many MiB: frames are drawn many times per fine-tune and LeRobot's reader costs
@@ -156,6 +157,15 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
                     mix=cfg.mix, progress=cfg.progress, desc=desc)
 
 
+def build_optimizer(params, settings: TrainSettings):
+    """LeRobot's AdamW and constant-with-warmup schedule, configured by ``settings``."""
+    optimizer = AdamWConfig(lr=settings.lr, betas=settings.betas, eps=settings.eps,
+                            weight_decay=settings.weight_decay, grad_clip_norm=settings.grad_clip_norm).build(params)
+    scheduler = ConstantWithWarmupSchedulerConfig(num_warmup_steps=settings.warmup_steps).build(
+        optimizer, num_training_steps=settings.steps)
+    return optimizer, scheduler
+
+
 def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[EpisodeRef],
              cond: Sequence[EpisodeRef], settings: TrainSettings, *, uncond_ratio: float,
              mix: str = "branch", progress: bool = True, desc: str = "train") -> TrainResult:
@@ -171,11 +181,7 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
         episodes, batch_size=settings.batch_size, sampler=sampler, num_workers=settings.num_workers,
         pin_memory=device.startswith("cuda"), persistent_workers=False,
     )
-    optimizer = AdamWConfig(lr=settings.lr, betas=settings.betas, eps=settings.eps,
-                            weight_decay=settings.weight_decay,
-                            grad_clip_norm=settings.grad_clip_norm).build(policy.get_optim_params())
-    scheduler = ConstantWithWarmupSchedulerConfig(num_warmup_steps=settings.warmup_steps).build(
-        optimizer, num_training_steps=settings.steps)
+    optimizer, scheduler = build_optimizer(policy.get_optim_params(), settings)
     model, optimizer, scheduler = accelerator.prepare(policy, optimizer, scheduler)
     torch.manual_seed(settings.seed)
     model.train()

@@ -49,7 +49,17 @@ SUCCESS_Z_TOL = 0.012  # [m] cube bottom within this of the plate top
 SUCCESS_MAX_SPEED = 0.05  # [m/s] cube linear speed
 FALLEN_Z = -0.05  # [m] cube centre below this: it left the table -> failure
 
-OBS_TYPES: tuple[str, ...] = ("state", "pixels", "pixels_agent_pos", "pixels_agent_pos_state")
+EPISODE_STEPS = 150  # [control steps] per episode: 15 s at 10 Hz
+CONTROL_MODES: tuple[str, ...] = ("joint", "ee_delta")  # 7 absolute joint targets | 5-D [dx, dy, dz, dyaw, g]
+
+# obs_type -> the observation keys it has (LeRobot's gym convention)
+OBS_KEYS: dict[str, tuple[str, ...]] = {
+    "state": ("agent_pos", "environment_state"),
+    "pixels": ("pixels",),
+    "pixels_agent_pos": ("pixels", "agent_pos"),
+    "pixels_agent_pos_state": ("pixels", "agent_pos", "environment_state"),
+}
+OBS_TYPES: tuple[str, ...] = tuple(OBS_KEYS)
 CAMERAS: tuple[str, ...] = ("agentview", "wrist")
 AGENT_POS_DIM = ACTION_DIM  # 6 arm joint positions [rad] + gripper opening [0, 1]
 # environment_state: cube position (3) [m], cube quaternion w,x,y,z (4), plate position (3) [m]

@@ -23,13 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_prefpi.envs.widowx import constants as C
+from lerobot_prefpi.io import atomic_write_json, read_json, write_episode_columns
 from lerobot_prefpi.envs.widowx.expert import CARRY_PATHS
 
 logger = logging.getLogger(__name__)
 
 ENV_STATE_NAMES = ["cube_x", "cube_y", "cube_z", "cube_qw", "cube_qx", "cube_qy", "cube_qz",
                    "plate_x", "plate_y", "plate_z"]
-EPISODE_COLUMN_PREFIX = "prefpi/"
 
 
 @dataclass
@@ -67,7 +67,7 @@ class DemosConfig:
     image_height: int = 96  # [px]
     image_width: int = 96
     video: bool = True  # MP4 videos (True) or PNG images (False)
-    max_steps: int = 150  # control steps per episode
+    max_steps: int = C.EPISODE_STEPS  # control steps per episode
     # keep recording the expert's plan this many control steps after the first successful step
     # (the rest of the release, then the retreat): without it an episode ends on the one frame
     # whose action opens the gripper, and a learned policy hardly ever opens (measured: 0/30)
@@ -209,7 +209,7 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
         ds.finalize()
         env.close()
     root = Path(ds.root)
-    _write_episode_columns(root, params)
+    write_episode_columns(root, dict(enumerate(params)))
     widen_quaternion_stats(root)
     if cfg.push_to_hub:
         LeRobotDataset(cfg.repo_id, root=root).push_to_hub(private=cfg.private)
@@ -229,7 +229,6 @@ def widen_quaternion_stats(root: Path) -> None:
     the few degrees of tilt of its own less precise grasp to |x| >> 1 (measured: 10.8) and fails
     after every grasp. Mean, std and quantiles stay as measured.
     """
-    from lerobot_prefpi.io import atomic_write_json, read_json
 
     path = root / "meta" / "stats.json"
     stats = read_json(path)
@@ -239,14 +238,3 @@ def widen_quaternion_stats(root: Path) -> None:
     for i in QUATERNION_DIMS:
         feat["min"][i], feat["max"][i] = -1.0, 1.0
     atomic_write_json(path, stats)
-
-
-def _write_episode_columns(root: Path, params: list[dict[str, float]]) -> None:
-    """Add ``prefpi/<name>`` columns (one row per episode) to ``meta/episodes/*.parquet``."""
-    import pandas as pd
-
-    for path in sorted((root / "meta" / "episodes").rglob("*.parquet")):
-        df = pd.read_parquet(path)
-        for name in params[0] if params else []:
-            df[EPISODE_COLUMN_PREFIX + name] = [params[int(i)][name] for i in df["episode_index"]]
-        df.to_parquet(path, index=False)

@@ -53,7 +53,6 @@ from lerobot_prefpi.envs.widowx import scene as S
 from lerobot_prefpi.envs.widowx.ik import DLSIK, top_down_rotation
 from lerobot_prefpi.envs.widowx.rendering import CameraRenderer
 
-CONTROL_MODES = ("joint", "ee_delta")
 # ee_delta target bounds [m]: keep the grasp site over the table and inside the arm's reach.
 EE_TARGET_LOW = np.array([0.10, -0.35, 0.005])
 EE_TARGET_HIGH = np.array([0.45, 0.35, 0.40])
@@ -79,13 +78,14 @@ def joint_action_space() -> spaces.Box:
 
 def observation_space(obs_type: str, height: int, width: int) -> spaces.Dict:
     """The Dict space of one observation for ``obs_type`` at camera size ``height`` x ``width``."""
+    keys = C.OBS_KEYS[obs_type]
     d: dict[str, spaces.Space] = {}
-    if obs_type.startswith("pixels"):
+    if "pixels" in keys:
         img = spaces.Box(0, 255, (height, width, 3), dtype=np.uint8)
         d["pixels"] = spaces.Dict({cam: img for cam in C.CAMERAS})
-    if obs_type in ("state", "pixels_agent_pos", "pixels_agent_pos_state"):
+    if "agent_pos" in keys:
         d["agent_pos"] = spaces.Box(-np.inf, np.inf, (C.AGENT_POS_DIM,), dtype=np.float32)
-    if obs_type in ("state", "pixels_agent_pos_state"):
+    if "environment_state" in keys:
         d["environment_state"] = spaces.Box(-np.inf, np.inf, (C.ENV_STATE_DIM,), dtype=np.float32)
     return spaces.Dict(d)
 
@@ -137,8 +137,8 @@ class WidowXCubePickPlaceEnv(gym.Env):
     ):
         if obs_type not in C.OBS_TYPES:
             raise ValueError(f"obs_type must be one of {C.OBS_TYPES}, got {obs_type!r}")
-        if control_mode not in CONTROL_MODES:
-            raise ValueError(f"control_mode must be one of {CONTROL_MODES}, got {control_mode!r}")
+        if control_mode not in C.CONTROL_MODES:
+            raise ValueError(f"control_mode must be one of {C.CONTROL_MODES}, got {control_mode!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         for name, v in (("observation_height", observation_height), ("observation_width", observation_width),

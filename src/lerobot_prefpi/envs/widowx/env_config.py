@@ -23,7 +23,6 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from lerobot_prefpi.envs.widowx import constants as C
 
 GYM_NAMESPACE = "lerobot_prefpi"
-CONTROL_MODES = ("joint", "ee_delta")
 
 
 @EnvConfig.register_subclass("prefpi_widowx")
@@ -32,7 +31,7 @@ class WidowXEnvConfig(EnvConfig):
     # gym id is f"lerobot_prefpi/{task}"
     task: str | None = "WidowXCubePickPlace-v0"
     fps: int = C.CONTROL_FPS
-    episode_length: int = 150  # control steps (15 s at 10 Hz)
+    episode_length: int = C.EPISODE_STEPS  # control steps (15 s at 10 Hz)
 
     # observations
     obs_type: str = "pixels_agent_pos"  # state | pixels | pixels_agent_pos | pixels_agent_pos_state
@@ -64,8 +63,8 @@ class WidowXEnvConfig(EnvConfig):
     def __post_init__(self):
         if self.obs_type not in C.OBS_TYPES:
             raise ValueError(f"env.obs_type must be one of {C.OBS_TYPES}, got {self.obs_type!r}")
-        if self.control_mode not in CONTROL_MODES:
-            raise ValueError(f"env.control_mode must be one of {CONTROL_MODES}, got {self.control_mode!r}")
+        if self.control_mode not in C.CONTROL_MODES:
+            raise ValueError(f"env.control_mode must be one of {C.CONTROL_MODES}, got {self.control_mode!r}")
         if self.fps != C.CONTROL_FPS:
             raise ValueError(f"env.fps must be {C.CONTROL_FPS} (the env steps at 10 Hz), got {self.fps}")
         if self.episode_length < 1:
@@ -78,14 +77,15 @@ class WidowXEnvConfig(EnvConfig):
 
     def _default_features(self) -> dict[str, PolicyFeature]:
         feats = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7 if self.control_mode == "joint" else 5,))}
-        if self.obs_type.startswith("pixels"):
+        keys = C.OBS_KEYS[self.obs_type]
+        if "pixels" in keys:
             for cam in C.CAMERAS:
                 feats[f"pixels/{cam}"] = PolicyFeature(
                     type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)
                 )
-        if self.obs_type in ("state", "pixels_agent_pos", "pixels_agent_pos_state"):
+        if "agent_pos" in keys:
             feats["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(C.AGENT_POS_DIM,))
-        if self.obs_type in ("state", "pixels_agent_pos_state"):
+        if "environment_state" in keys:
             feats["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(C.ENV_STATE_DIM,))
         return feats
 

@@ -133,7 +133,11 @@ def make_gym_targets(g: GymTargetConfig, n: int) -> list[RolloutTarget]:
                       gym_kwargs=g.kwargs) for _ in range(n)]
 
 
-def max_episode_steps(target: RolloutTarget, default: int = 150) -> int:
+# Episode cap for a target that states none (a gym env without a TimeLimit, a robot without max_steps).
+DEFAULT_MAX_STEPS = 150
+
+
+def max_episode_steps(target: RolloutTarget, default: int = DEFAULT_MAX_STEPS) -> int:
     """The target's own episode cap (gym spec / robot max_steps), else ``default``."""
     for get in (lambda: target.env.spec.max_episode_steps, lambda: target.max_steps):
         try:
