@@ -45,14 +45,9 @@ def import_gymnasium_robotics() -> types.ModuleType:
     import gymnasium as gym
     import mujoco
 
-    try:
-        import gymnasium_robotics
-        from gymnasium_robotics.utils import mujoco_utils
-    except ImportError as e:  # pragma: no cover - a dependency of the project
-        raise ImportError(
-            "Gymnasium-Robotics is not installed: `pip install gymnasium-robotics` (the project's set-up "
-            "installs it)."
-        ) from e
+    import gymnasium_robotics
+    from gymnasium_robotics.utils import mujoco_utils
+
     gym.register_envs(gymnasium_robotics)
     if joint_type_check_broken(mujoco) and not isinstance(mujoco_utils.mujoco, _MujocoWithIntJointTypes):
         mujoco_utils.mujoco = _MujocoWithIntJointTypes(mujoco)

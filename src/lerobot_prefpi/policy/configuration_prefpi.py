@@ -78,12 +78,10 @@ def _register_backbones() -> None:
 
     BackboneConfig.register_subclass("diffusion", DiffusionConfig)
     # Flow-matching VLAs (the condition is the `[cfg]` prompt prefix).
-    try:
-        from lerobot.policies.pi0.configuration_pi0 import PI0Config
-        from lerobot.policies.pi05.configuration_pi05 import PI05Config
-        from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
-    except ImportError:  # pragma: no cover - lerobot built without the `pi` extra
-        return
+    from lerobot.policies.pi0.configuration_pi0 import PI0Config
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
     BackboneConfig.register_subclass("pi0", PI0Config)
     BackboneConfig.register_subclass("pi05", PI05Config)
     BackboneConfig.register_subclass("smolvla", SmolVLAConfig)

@@ -25,9 +25,10 @@ import torch
 from huggingface_hub import hf_hub_download
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from safetensors.torch import load_file
-from torch import Tensor, nn
+from torch import Tensor
 
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import get_device_from_parameters
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_prefpi.policy.condition import CONDITION_KEY, condition_from_tasks
@@ -94,7 +95,7 @@ class PrefPIPolicy(PreTrainedPolicy):
         # Flow backbones' prompt steps rewrite `task` (pi0.5: "Task: ..., State: ..."); PrefPI's
         # prompt step keeps the task as given under TASK_AS_GIVEN_KEY.
         tasks = batch[TASK_AS_GIVEN_KEY] if TASK_AS_GIVEN_KEY in batch else batch["task"]
-        condition = condition_from_tasks(tasks, self.config.condition_token, device=_device(self))
+        condition = condition_from_tasks(tasks, self.config.condition_token, device=get_device_from_parameters(self))
         loss, output = self.backbone.forward({**batch, CONDITION_KEY: condition})
         info = dict(output or {})
         info["cond_fraction"] = condition.float().mean().item()
@@ -199,10 +200,6 @@ class PrefPIPolicy(PreTrainedPolicy):
 # Tensors PrefPI adds to a plain backbone (absent from plain checkpoints; initialised so that the
 # plain checkpoint's behaviour is reproduced).
 _NEW_TENSOR_PREFIXES = ("diffusion.condition_embedding.", "diffusion.condition_mlp.")
-
-
-def _device(module: nn.Module) -> torch.device:
-    return next(module.parameters()).device
 
 
 def _resolve_weights_file(path: str | Path) -> str:

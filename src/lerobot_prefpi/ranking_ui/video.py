@@ -13,7 +13,6 @@ import logging
 import math
 import os
 import tempfile
-from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -64,32 +63,30 @@ def _even_upscaled(frames: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(frames.astype(np.uint8, copy=False))
 
 
-def encode_mp4(frames: np.ndarray, path: Path, fps: int = 10, crf: int = 23) -> Path:
-    """Write (T, H, W, 3) uint8 frames as an H.264/yuv420p MP4 with faststart; atomic."""
-    try:
-        import av
-    except ImportError as e:  # pragma: no cover - av comes with LeRobot
-        raise ImportError("encoding rollout videos needs PyAV: pip install av") from e
+def encode_mp4(frames: np.ndarray, path: Path, fps: int = 10) -> Path:
+    """Write (T, H, W, 3) uint8 frames as an H.264/yuv420p MP4 that a browser can start playing
+    before it has the whole file; atomic.
+
+    LeRobot's ``write_video`` encodes the (upscaled, even-sized) frames; the file is then remuxed
+    with ``movflags=+faststart`` (the index moved to the front; no re-encode).
+    """
+    import av
+    from lerobot.utils.io_utils import write_video
+
     frames = _even_upscaled(np.asarray(frames))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".mp4")
-    os.close(fd)
-    try:
-        with av.open(tmp, mode="w", format="mp4", options={"movflags": "+faststart"}) as container:
-            stream = container.add_stream("libx264", rate=int(fps))
-            stream.width, stream.height = frames.shape[2], frames.shape[1]
-            stream.pix_fmt = "yuv420p"
-            stream.options = {"crf": str(crf), "preset": "veryfast", "tune": "animation"}
-            for img in frames:
-                for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                    container.mux(packet)
-            for packet in stream.encode():
-                container.mux(packet)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.stem}.") as tmp:
+        raw, fast = Path(tmp) / "raw.mp4", Path(tmp) / "fast.mp4"
+        write_video(raw, list(frames), fps=int(fps))
+        with av.open(str(raw)) as src, av.open(str(fast), mode="w", format="mp4",
+                                               options={"movflags": "+faststart"}) as dst:
+            stream = dst.add_stream_from_template(src.streams.video[0])
+            for packet in src.demux(src.streams.video[0]):
+                if packet.dts is not None:
+                    packet.stream = stream
+                    dst.mux(packet)
+        os.replace(fast, path)
     return path
 
 
@@ -105,14 +102,3 @@ def encode_episode_videos(iteration_dir: Path, episode: int, fps: int = 10) -> d
             encode_mp4(frames, dst, fps=fps)
         out[view] = dst
     return out
-
-
-def encode_iteration_videos(iteration_dir: Path, episodes: Sequence[int], fps: int = 10,
-                            progress: Callable[[int, int], None] | None = None) -> dict[int, dict[str, Path]]:
-    """MP4s for all episodes of an iteration: episode -> view -> path. ``progress(done, total)``."""
-    videos = {}
-    for i, ep in enumerate(episodes):
-        videos[ep] = encode_episode_videos(iteration_dir, ep, fps=fps)
-        if progress is not None:
-            progress(i + 1, len(episodes))
-    return videos

@@ -21,11 +21,11 @@ Examples:
 From Python: ``from lerobot_prefpi.scripts.demos import DemosConfig, record_demos``.
 """
 
-import logging
 
 from lerobot.configs import parser
 
 from lerobot_prefpi.envs.widowx.demos import DemosConfig, DemosResult, Spread, record_demos
+from lerobot.utils.utils import init_logging
 
 __all__ = ["DemosConfig", "DemosResult", "Spread", "record_demos", "main"]
 
@@ -41,7 +41,7 @@ def demos_main(cfg: DemosConfig) -> DemosResult:
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    init_logging()
     demos_main()
 
 

@@ -17,13 +17,13 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import logging
 import re
 import sys
 from pathlib import Path
 
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.common import DEFAULT_TOP_FRACTION
+from lerobot.utils.utils import init_logging
 
 
 def resolve_iteration_dir(path: Path) -> tuple[Path, int]:
@@ -59,7 +59,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    init_logging()
     args = parse_args(argv)
     from lerobot_prefpi.ranking_ui.episodes import read_rollouts
     from lerobot_prefpi.ranking_ui.web import WebSource

@@ -26,13 +26,13 @@ Examples:
 """
 
 
-import logging
 
 from lerobot.configs import parser
 from lerobot.utils.import_utils import register_third_party_plugins
 
 import lerobot_prefpi  # noqa: F401  (registers prefpi, prefpi_widowx)
 from lerobot_prefpi.steering.config import SteerConfig
+from lerobot.utils.utils import init_logging
 
 
 @parser.wrap()
@@ -45,7 +45,7 @@ def steer(cfg: SteerConfig):
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    init_logging()
     register_third_party_plugins()
     steer()
 

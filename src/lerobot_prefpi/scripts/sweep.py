@@ -7,7 +7,6 @@
 Same seeds at every w; prints a table, writes sweep.json and sweep.png.
 """
 
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.import_utils import register_third_party_plugins
 
 import lerobot_prefpi  # noqa: F401
+from lerobot.utils.utils import init_logging
 
 
 @dataclass
@@ -62,7 +62,7 @@ def sweep(cfg: SweepConfig):
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    init_logging()
     register_third_party_plugins()
     sweep()
 

@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from tqdm import tqdm
 
+from lerobot.utils.random_utils import set_seed
+
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from lerobot_prefpi.steering.buffers import BranchMixSampler, EpisodeRef
@@ -80,7 +82,7 @@ def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Se
     ema.update_parameters(policy)  # starts from pi_k's weights
     model = policy.backbone.diffusion
     num_t = model.noise_scheduler.config.num_train_timesteps
-    torch.manual_seed(settings.seed)
+    set_seed(settings.seed)
     policy.train()
     result = TrainResult(steps=settings.steps, cond_fraction=0.0)
     for _ in tqdm(range(settings.steps), desc=desc, disable=not progress):

@@ -73,12 +73,9 @@ def summarize(out: Path, history: list[dict[str, Any]], metric: str | None = Non
     table = summary_table(history, metric)
     print("\n" + table + "\n", flush=True)
     atomic_write_json(out / "summary.json", {"metric": metric, "history": history})
-    try:
-        plot_learning_curve(history, metric or "success", out / "learning_curve.png")
-        if path_plot is not None:
-            plot_trajectories(out, len(history), out / "trajectories.png", path_plot)
-    except ImportError:  # pragma: no cover - matplotlib is a dependency; keep the run alive anyway
-        logger.warning("matplotlib missing: no plots written")
+    plot_learning_curve(history, metric or "success", out / "learning_curve.png")
+    if path_plot is not None:
+        plot_trajectories(out, len(history), out / "trajectories.png", path_plot)
     logger.info("summary written to %s", out)
 
 

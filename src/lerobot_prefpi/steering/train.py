@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING
 import torch
 from tqdm import tqdm
 
+from lerobot.utils.random_utils import set_seed
+
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
@@ -97,9 +99,6 @@ class BranchedEpisodes(torch.utils.data.Dataset):
                 self._cache[key], self._cache_left = item, self._cache_left - size
         task = strip_condition(item["task"], self.token)
         return {**item, "task": add_condition(task, self.token) if draw.conditioned else task}
-
-    def __len__(self) -> int:
-        return sum(len(ds) for ds in self.datasets.values())
 
 
 @dataclass
@@ -183,7 +182,7 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
     )
     optimizer, scheduler = build_optimizer(policy.get_optim_params(), settings)
     model, optimizer, scheduler = accelerator.prepare(policy, optimizer, scheduler)
-    torch.manual_seed(settings.seed)
+    set_seed(settings.seed)
     model.train()
     result = TrainResult(steps=settings.steps)
     cond_seen = 0.0

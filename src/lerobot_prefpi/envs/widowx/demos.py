@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_prefpi.envs.widowx import constants as C
-from lerobot_prefpi.io import atomic_write_json, read_json, write_episode_columns
+from lerobot_prefpi.io import write_episode_columns
 from lerobot_prefpi.envs.widowx.expert import CARRY_PATHS
 
 logger = logging.getLogger(__name__)
@@ -230,11 +230,12 @@ def widen_quaternion_stats(root: Path) -> None:
     after every grasp. Mean, std and quantiles stay as measured.
     """
 
-    path = root / "meta" / "stats.json"
-    stats = read_json(path)
+    from lerobot.datasets.io_utils import load_stats, write_stats
+
+    stats = load_stats(root)
     feat = (stats or {}).get("observation.environment_state")
     if not feat:
         return
     for i in QUATERNION_DIMS:
         feat["min"][i], feat["max"][i] = -1.0, 1.0
-    atomic_write_json(path, stats)
+    write_stats(stats, root)

@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from lerobot.utils.robot_utils import precise_sleep
+
 from lerobot_prefpi.steering.targets.protocol import Info, MetricsFn, Obs, PathPlot, SuccessFn
 
 
@@ -129,9 +131,7 @@ class RobotTarget:
             raise ValueError(f"action has non-finite values {action.tolist()}; not sent to the robot")
         self.robot.send_action({k: float(v) for k, v in zip(self.action_keys, action, strict=True)})
         if self.realtime:
-            delay = self._next_tick - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+            precise_sleep(self._next_tick - time.perf_counter())
             self._next_tick = max(self._next_tick + 1.0 / self.fps, time.perf_counter())
         self._steps += 1
         obs = self._obs()
