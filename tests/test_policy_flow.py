@@ -157,7 +157,8 @@ def test_preprocessor_tokenizes_both_prompts_with_the_backbone_steps(assets, kin
     from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
 
     pre, _ = make_prefpi_pre_post_processors(policy.config, dataset_stats=assets["ds"].meta.stats)
-    tok = next(s for s in pre.steps if type(s).__name__ == "TokenizerProcessorStep").input_tokenizer
+    prompt = next(s for s in pre.steps if type(s).__name__ == "PrefPIConditionPromptStep")
+    tok = next(s for s in prompt.prompt_steps if type(s).__name__ == "TokenizerProcessorStep").input_tokenizer
     decode = lambda ids, mask: tok.decode(ids[mask])  # noqa: E731
     for i in range(3):
         cond = decode(batch[TOKENS_C][i], batch[MASK_C][i])
@@ -183,12 +184,28 @@ def test_preprocessor_round_trips_through_json(assets, tmp_path):
     step = next(s for s in saved["steps"] if s.get("registry_name") == "prefpi_condition_prompt")
     assert [s["registry_name"] for s in step["config"]["prompt_steps"]] == [
         "pi05_prepare_state_tokenizer_processor_step", "tokenizer_processor"]
+    top = [s.get("registry_name") for s in saved["steps"]]
+    assert "tokenizer_processor" not in top  # the prompt steps are stored once, inside PrefPI's step
     loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
     ds = assets["ds"]
     raw = {k: ds[0][k][None] for k in ("observation.state", "observation.environment_state", "observation.images.cam")}
     a, b = pre({**raw, "task": [TASK]}), loaded({**raw, "task": [TASK]})
     for key in (TOKENS_U, MASK_U, TOKENS_C, MASK_C, OBS_LANGUAGE_TOKENS):
         assert torch.equal(a[key], b[key]), key
+    # A training batch (it has actions) is tokenized once: its own prompt, no branch prompts.
+    tokenizer = next(s for s in step_obj(loaded).prompt_steps if type(s).__name__ == "TokenizerProcessorStep")
+    calls = []
+    real = tokenizer.__class__.__call__
+    tokenizer.__class__.__call__ = lambda self, t: calls.append(1) or real(self, t)
+    try:
+        train = loaded({**raw, "action": ds[0]["action"][None], "task": [TASK]})
+    finally:
+        tokenizer.__class__.__call__ = real
+    assert len(calls) == 1 and TOKENS_C not in train and OBS_LANGUAGE_TOKENS in train
+
+
+def step_obj(pipeline):
+    return next(s for s in pipeline.steps if type(s).__name__ == "PrefPIConditionPromptStep")
 
 
 # ---- guided sampling ------------------------------------------------------------------------

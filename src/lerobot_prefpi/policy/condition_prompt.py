@@ -1,24 +1,27 @@
-"""`PrefPIConditionPromptStep`: both branches' prompts, tokenized by the backbone's own steps.
+"""`PrefPIConditionPromptStep`: the backbone's prompt steps, and at inference both branches' prompts.
 
-Guided sampling with a flow VLA (pi0 / pi0.5 / SmolVLA) needs two prompts for every
-observation: the unconditional one (the task) and the conditional one (``"[cfg] " + task``).
-This processor step builds both and runs each through ``prompt_steps`` — the backbone pipeline's
-own prompt builder and tokenizer (pi0.5: ``"Task: [cfg] ..., State: ...;\\nAction: "`` and the
-PaliGemma tokenizer) — so the conditional tokens are exactly what training saw for a
-``"[cfg] ..."`` task. It adds, under ``observation.*`` (the keys LeRobot's pipelines keep)::
+The step wraps ``prompt_steps`` — the backbone pipeline's own prompt builder and tokenizer (pi0.5:
+``"Task: ..., State: ...;\\nAction: "`` and the PaliGemma tokenizer) — in their place in the
+pipeline. It runs them on the sample's own task, giving the standard
+``observation.language.tokens`` exactly as a plain LeRobot policy's pipeline does (what training
+uses; a ``"[cfg] ..."`` task is the preference branch). Those steps rewrite ``task`` itself
+(pi0.5: the full prompt), so the task as given is kept as ``prefpi.task`` (complementary data),
+from which ``PrefPIPolicy.forward`` reads each sample's branch.
+
+Guided sampling needs two prompts for every observation: the unconditional one (the task) and
+the conditional one (``"[cfg] " + task``). At inference (a transition without an action) the step
+also runs the prompt steps on each, so the conditional tokens are exactly what training saw, and
+adds, under ``observation.*`` (the keys LeRobot's pipelines keep)::
 
     observation.language.tokens_uncond, observation.language.attention_mask_uncond   (B, L)
     observation.language.tokens_cond,   observation.language.attention_mask_cond     (B, L)
 
-and leaves ``task`` as given: LeRobot's steps after it tokenize the task into the standard
-``observation.language.tokens`` exactly as for a plain LeRobot policy (what training uses).
-Those steps rewrite ``task`` itself (pi0.5: the full prompt), so the task as given is also kept
-as ``prefpi.task`` (complementary data), from which ``PrefPIPolicy.forward`` reads each
-sample's branch.
+Training batches are tokenized once (their own prompt only); the prompt steps are serialised
+once, inside this step's entry of ``policy_preprocessor.json``.
 
-Order matters: the step goes right before the backbone's prompt steps (which overwrite ``task``
-with the full prompt) and after normalisation (pi0.5 writes the normalised, discretised state
-into its prompt). ``make_flow_pre_post_processors`` places it.
+Order matters: the step stands where the backbone's prompt steps stood, after normalisation
+(pi0.5 writes the normalised, discretised state into its prompt). ``make_flow_pre_post_processors``
+places it.
 
 Registered (``prefpi_condition_prompt``) on import of the configuration module, so a saved
 ``policy_preprocessor.json`` loads wherever a ``prefpi`` config can.
@@ -98,28 +101,38 @@ class PrefPIConditionPromptStep(ProcessorStep):
             )
         self.prompt_steps = [s if isinstance(s, ProcessorStep) else deserialize_step(s) for s in self.prompt_steps]
 
+    def _prompted(self, transition: EnvTransition, tasks: list[str] | None = None) -> EnvTransition:
+        """``transition`` through the prompt steps (with ``tasks`` as its task, when given)."""
+        # The prompt steps may edit complementary data in place: each run gets its own copy.
+        complementary = dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+        if tasks is not None:
+            complementary["task"] = tasks
+        out: EnvTransition = {**transition, TransitionKey.COMPLEMENTARY_DATA: complementary}
+        for step in self.prompt_steps:
+            out = step(out)
+        return out
+
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         complementary = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
         tasks = complementary.get("task")
         if tasks is None:  # no prompt: the backbone's own prompt step reports it
-            return transition
+            return self._prompted(transition)
         tasks = [tasks] if isinstance(tasks, str) else list(tasks)
-        observation = dict(transition.get(TransitionKey.OBSERVATION) or {})
+        out = self._prompted(transition)
+        out[TransitionKey.COMPLEMENTARY_DATA] = {**out[TransitionKey.COMPLEMENTARY_DATA], TASK_AS_GIVEN_KEY: tasks}
+        if transition.get(TransitionKey.ACTION) is not None:  # a training batch: its own prompt only
+            return out
+        observation = dict(out[TransitionKey.OBSERVATION])
         prompts = {
             "uncond": [strip_condition(t, self.condition_token) for t in tasks],
             "cond": [add_condition(t, self.condition_token) for t in tasks],
         }
         for branch, branch_tasks in prompts.items():
-            # The prompt steps may edit complementary data in place: give each branch its own copy.
-            sub: EnvTransition = {**transition,
-                                  TransitionKey.COMPLEMENTARY_DATA: {**complementary, "task": branch_tasks}}
-            for step in self.prompt_steps:
-                sub = step(sub)
+            sub = self._prompted(transition, branch_tasks)
             tokens_key, mask_key = branch_keys(branch)
             observation[tokens_key] = sub[TransitionKey.OBSERVATION][OBS_LANGUAGE_TOKENS]
             observation[mask_key] = sub[TransitionKey.OBSERVATION][OBS_LANGUAGE_ATTENTION_MASK]
-        return {**transition, TransitionKey.OBSERVATION: observation,
-                TransitionKey.COMPLEMENTARY_DATA: {**complementary, TASK_AS_GIVEN_KEY: tasks}}
+        return {**out, TransitionKey.OBSERVATION: observation}
 
     def get_config(self) -> dict[str, Any]:
         return {"condition_token": self.condition_token, "prompt_steps": [serialize_step(s) for s in self.prompt_steps]}
@@ -131,13 +144,12 @@ class PrefPIConditionPromptStep(ProcessorStep):
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
     ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        sub = {kind: dict(feats) for kind, feats in features.items()}
+        out = {kind: dict(feats) for kind, feats in features.items()}
         for step in self.prompt_steps:
-            sub = step.transform_features(sub)
-        observation = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
-        added = sub.get(PipelineFeatureType.OBSERVATION, {})
+            out = step.transform_features(out)
+        observation = dict(out.get(PipelineFeatureType.OBSERVATION, {}))
         for branch in BRANCHES:
             for src, dst in zip((OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK), branch_keys(branch), strict=True):
-                if src in added:
-                    observation[dst] = added[src]
-        return {**features, PipelineFeatureType.OBSERVATION: observation}
+                if src in observation:
+                    observation[dst] = observation[src]
+        return {**out, PipelineFeatureType.OBSERVATION: observation}

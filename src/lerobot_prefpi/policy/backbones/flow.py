@@ -398,7 +398,7 @@ def make_flow_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """The backbone's LeRobot pipelines, with :class:`PrefPIConditionPromptStep` before its prompt steps.
+    """The backbone's LeRobot pipelines, its prompt steps wrapped by :class:`PrefPIConditionPromptStep`.
 
     ``dataset_meta`` is accepted for LeRobot's factory signature; the flow pipelines don't use it.
     """
@@ -412,8 +412,8 @@ def make_flow_pre_post_processors(
             f"make_flow_pre_post_processors: LeRobot's {factory} no longer ends its prompt with "
             f"[{prompt_cls.__name__}, TokenizerProcessorStep]; got {[type(s).__name__ for s in steps]}."
         )
-    steps.insert(i - 1, PrefPIConditionPromptStep(condition_token=config.condition_token,
-                                                  prompt_steps=[steps[i - 1], steps[i]]))
+    steps[i - 1 : i + 1] = [PrefPIConditionPromptStep(condition_token=config.condition_token,
+                                                       prompt_steps=[steps[i - 1], steps[i]])]
     pre = PolicyProcessorPipeline[dict[str, Any], dict[str, Any]](
         steps=steps, name=pre.name, to_transition=pre.to_transition, to_output=pre.to_output
     )
