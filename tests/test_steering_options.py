@@ -157,3 +157,19 @@ def test_item_cache_returns_the_same_items_with_each_draws_prompt(tmp_path):
     tight = BranchedEpisodes({0: ds}, "[cfg]", cache_mb=0)
     tight[Draw(EpisodeRef(0, 0), 0, False)]
     assert not tight._cache  # over the budget: read every time
+
+
+class SaysSolved(SucceedsAt):
+    def step(self, action):
+        obs, r, term, trunc, info = super().step(action)
+        return obs, r, term, trunc, {"solved": info.pop("is_success"), **info}
+
+
+def test_gym_success_key_names_the_envs_success_flag(tmp_path):
+    target = GymTarget(SaysSolved(at=2), metrics_fn=_metrics, success_key="solved")
+    rec = rollout_episodes([target], _act, 1, tmp_path, seed=0, max_steps=10, progress=False,
+                           post_success_steps=1)[0]
+    assert rec.success is True and rec.length == 3  # success seen through the key; 1 frame past it
+    plain = GymTarget(SaysSolved(at=2), metrics_fn=_metrics)
+    assert rollout_episodes([plain], _act, 1, tmp_path / "plain", seed=0, max_steps=10,
+                            progress=False)[0].success is None  # no is_success: no detector

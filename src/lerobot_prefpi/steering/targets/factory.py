@@ -130,6 +130,7 @@ def make_gym_targets(g: GymTargetConfig, n: int) -> list[RolloutTarget]:
     elif g.package:
         importlib.import_module(g.package)
     return [GymTarget(g.id, task=g.task or None, fps=g.fps, obs_mapping=obs_mapping_from(g.obs_map),
+                      success_key=g.success_key,
                       gym_kwargs=g.kwargs) for _ in range(n)]
 
 

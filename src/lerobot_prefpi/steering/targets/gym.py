@@ -85,9 +85,6 @@ def any_is_success(infos: Sequence[Info]) -> bool | None:
 
 
 class GymTarget:
-    default_metric = "return"
-    trajectory_keys: tuple[str, ...] = ()
-    path_plot: PathPlot | None = None
     """A ``RolloutTarget`` over a gymnasium env.
 
     Args:
@@ -99,10 +96,16 @@ class GymTarget:
         metrics_fn: ``infos -> {name: float}``; default ``return_metrics``.
         success_fn: ``infos -> bool | None``; default ``any_is_success``.
         gym_kwargs: passed to ``gym.make`` when ``env`` is an id.
+        success_key: the ``info`` key holding per-step success when the env does not call it
+            ``is_success`` (LeRobot's and Gymnasium-Robotics' name); its value is copied there.
 
     Each step's info gets ``reward`` (the step's reward) and ``time`` [s] (steps / fps) added when
     the env does not provide them, so metric functions can use them.
     """
+
+    default_metric = "return"
+    trajectory_keys: tuple[str, ...] = ()
+    path_plot: PathPlot | None = None
 
     def __init__(
         self,
@@ -114,7 +117,9 @@ class GymTarget:
         metrics_fn: MetricsFn | None = None,
         success_fn: SuccessFn | None = None,
         gym_kwargs: dict[str, Any] | None = None,
+        success_key: str = "is_success",
     ):
+        self.success_key = success_key
         self.env = gym.make(env, **(gym_kwargs or {})) if isinstance(env, str) else env
         if task is None:
             for attr in ("task_description", "task"):
@@ -157,6 +162,8 @@ class GymTarget:
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
         info = dict(info)
+        if self.success_key != "is_success" and self.success_key in info:
+            info["is_success"] = bool(info[self.success_key])
         info.setdefault("reward", float(reward))
         info.setdefault("time", self._steps / self.fps)
         return self._map(obs), float(reward), bool(terminated), bool(truncated), info

@@ -32,9 +32,6 @@ def ask_operator_success(infos: Sequence[Info]) -> bool:
 
 
 class RobotTarget:
-    default_metric = "episode_time"
-    trajectory_keys: tuple[str, ...] = ()
-    path_plot: PathPlot | None = None
     """A ``RolloutTarget`` over a LeRobot ``Robot``.
 
     Observation: ``agent_pos`` = the ``<motor>.pos`` values of ``robot.observation_features`` in
@@ -53,6 +50,10 @@ class RobotTarget:
         realtime: keep the loop at ``fps`` by sleeping after each ``send_action`` (hardware: True).
         disconnect_on_close: call ``robot.disconnect()`` in ``close()``.
     """
+
+    default_metric = "episode_time"
+    trajectory_keys: tuple[str, ...] = ()
+    path_plot: PathPlot | None = None
 
     def __init__(
         self,
