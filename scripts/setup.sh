@@ -62,4 +62,6 @@ if [ "$venv" != "$root/.venv" ] && [ "$(readlink .venv 2>/dev/null)" != "$venv" 
 fi
 .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e "$root" 2>/dev/null \
   || .venv/bin/python -m pip install -q --no-deps -e "$root"
+# FFmpeg's shared libraries for LeRobot's video decoding (torchcodec); one line if not possible.
+bash scripts/install_ffmpeg.sh
 echo "setup: ready ($(readlink -f .venv))"

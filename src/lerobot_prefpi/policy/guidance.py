@@ -76,11 +76,11 @@ class CFGConfig(GuidanceConfig):
         enabled: False samples the conditional branch alone at every step (same as scale = 1).
     """
 
-    scale: float = 5.0
-    start: float = 0.0
-    stop: float = 1.0
-    schedule: str = "constant"
-    enabled: bool = True
+    scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
+    start: float = 0.0  # guidance applies from this fraction of the denoising steps (0 = first)
+    stop: float = 1.0  # ... up to this fraction; outside [start, stop) the conditional branch alone
+    schedule: str = "constant"  # w over [start, stop): constant | linear_decay | cosine_decay | linear_rise
+    enabled: bool = True  # false: the conditional branch alone (= scale 1)
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -112,9 +112,9 @@ class APGConfig(CFGConfig):
             (diffusers: ``adaptive_projected_guidance_momentum``).
     """
 
-    norm_threshold: float = 1.0
-    eta: float = 0.0
-    momentum: float | None = None
+    norm_threshold: float = 1.0  # cap on the guidance term's L2 norm per sample; 0 = no cap
+    eta: float = 0.0  # weight of its part parallel to the conditional prediction (0 = drop it)
+    momentum: float | None = None  # reverse momentum over the steps (paper: -0.5); null = off
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -136,7 +136,7 @@ class CFGZeroStarConfig(CFGConfig):
             matching's velocity; 0 = off).
     """
 
-    zero_init_steps: int = 0
+    zero_init_steps: int = 0  # the first this many steps predict zero (flow matching); 0 = off
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -25,7 +25,6 @@ From Python: ``from lerobot_prefpi.scripts.demos import DemosConfig, record_demo
 from lerobot.configs import parser
 
 from lerobot_prefpi.envs.widowx.demos import DemosConfig, DemosResult, Spread, record_demos
-from lerobot.utils.utils import init_logging
 
 __all__ = ["DemosConfig", "DemosResult", "Spread", "record_demos", "main"]
 
@@ -41,8 +40,10 @@ def demos_main(cfg: DemosConfig) -> DemosResult:
 
 
 def main() -> None:
-    init_logging()
-    demos_main()
+    from lerobot_prefpi.scripts import cli
+
+    cli.init_quiet_logging()
+    cli.run(demos_main, "lerobot-prefpi-demos")
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ from pathlib import Path
 
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.common import DEFAULT_TOP_FRACTION
-from lerobot.utils.utils import init_logging
 
 
 def resolve_iteration_dir(path: Path) -> tuple[Path, int]:
@@ -59,7 +58,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    init_logging()
+    from lerobot_prefpi.scripts import cli
+
+    cli.init_quiet_logging()
     args = parse_args(argv)
     from lerobot_prefpi.ranking_ui.episodes import read_rollouts
     from lerobot_prefpi.ranking_ui.web import WebSource

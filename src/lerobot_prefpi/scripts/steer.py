@@ -27,12 +27,30 @@ Examples:
 
 
 
+import sys
+
 from lerobot.configs import parser
 from lerobot.utils.import_utils import register_third_party_plugins
 
 import lerobot_prefpi  # noqa: F401  (registers prefpi, prefpi_widowx)
-from lerobot_prefpi.steering.config import SteerConfig
-from lerobot.utils.utils import init_logging
+from lerobot_prefpi.scripts import cli
+from lerobot_prefpi.steering.config import CONDITION_PATHS, METHODS, MIXES, SteerConfig
+
+PROG = "lerobot-prefpi-steer"
+
+
+def choices() -> dict:
+    """Flags whose value must be one of a known set (checked before parsing: one line if not)."""
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.robots.config import RobotConfig
+
+    from lerobot_prefpi.policy.guidance import GuidanceConfig
+    from lerobot_prefpi.steering.preferences import PreferenceConfig
+
+    return {"env.type": lambda: EnvConfig.get_known_choices(), "robot.type": lambda: RobotConfig.get_known_choices(),
+            "preference.type": lambda: PreferenceConfig.get_known_choices(),
+            "guidance.type": lambda: GuidanceConfig.get_known_choices(), "method": lambda: METHODS,
+            "mix": lambda: MIXES, "condition_path": lambda: CONDITION_PATHS}
 
 
 @parser.wrap()
@@ -45,9 +63,11 @@ def steer(cfg: SteerConfig):
 
 
 def main() -> None:
-    init_logging()
+    cli.init_quiet_logging()
     register_third_party_plugins()
-    steer()
+    cli.check_choices(sys.argv[1:], choices(), PROG)
+    cli.check_policy_path(sys.argv[1:], PROG)
+    cli.run(steer, PROG)
 
 
 if __name__ == "__main__":

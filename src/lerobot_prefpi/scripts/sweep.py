@@ -7,6 +7,7 @@
 Same seeds at every w; prints a table, writes sweep.json and sweep.png.
 """
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,22 +17,21 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.import_utils import register_third_party_plugins
 
 import lerobot_prefpi  # noqa: F401
-from lerobot.utils.utils import init_logging
 
 
 @dataclass
 class SweepConfig:
     policy: PreTrainedConfig | None = None  # --policy.path=<prefpi checkpoint>
-    env: EnvConfig | None = None
-    scales: list[float] = field(default_factory=lambda: [0.0, 1.0, 2.0, 5.0, 8.0])
-    rollouts: int = 20
-    n_envs: int = 4
+    env: EnvConfig | None = None  # --env.type=prefpi_widowx, ...
+    scales: list[float] = field(default_factory=lambda: [0.0, 1.0, 2.0, 5.0, 8.0])  # guidance scales w, e.g. '[0,1,5]'
+    rollouts: int = 20  # rollouts per scale (the same env seeds at every w)
+    n_envs: int = 4  # episodes rolled out in lockstep
     metric: str | None = None  # the episode metric to report; default: the target's (WidowX: max_height_grasped)
-    seed: int = 5000
-    max_steps: int | None = None
-    output_dir: Path = Path("outputs/sweep")
-    device: str | None = None
-    progress: bool = True
+    seed: int = 5000  # env seed of rollout i: seed + i
+    max_steps: int | None = None  # per-episode cap [control steps]; default: the env's
+    output_dir: Path = Path("outputs/sweep")  # sweep.json, sweep.png and the rollouts per w
+    device: str | None = None  # torch device (default: the checkpoint's)
+    progress: bool = True  # progress bars
 
     def __post_init__(self):
         path = parser.get_path_arg("policy")
@@ -62,9 +62,14 @@ def sweep(cfg: SweepConfig):
 
 
 def main() -> None:
-    init_logging()
+    from lerobot_prefpi.scripts import cli
+
+    cli.init_quiet_logging()
     register_third_party_plugins()
-    sweep()
+    prog = "lerobot-prefpi-sweep"
+    cli.check_choices(sys.argv[1:], {"env.type": lambda: EnvConfig.get_known_choices()}, prog)
+    cli.check_policy_path(sys.argv[1:], prog)
+    cli.run(sweep, prog)
 
 
 if __name__ == "__main__":

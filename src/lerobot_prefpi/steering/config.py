@@ -47,13 +47,13 @@ class GymTargetConfig:
         task: the language task recorded in datasets.
     """
 
-    id: str = ""
-    package: str | None = None
-    kwargs: dict = field(default_factory=dict)
-    obs_map: dict[str, str] = field(default_factory=dict)
-    success_key: str = "is_success"
-    task: str = ""
-    fps: int = 10
+    id: str = ""  # gymnasium id, e.g. FetchPickAndPlace-v4
+    package: str | None = None  # module imported first so the id is registered (gymnasium_robotics, ...)
+    kwargs: dict = field(default_factory=dict)  # gym.make keyword arguments (JSON)
+    obs_map: dict[str, str] = field(default_factory=dict)  # raw key -> agent_pos | environment_state | pixels/<cam> (JSON)
+    success_key: str = "is_success"  # info key of per-step success
+    task: str = ""  # language task recorded in datasets; default the env's
+    fps: int = 10  # control rate [Hz]
 
     def __post_init__(self) -> None:
         if not self.id:
@@ -77,69 +77,53 @@ class DatasetOutputConfig:
         use_videos: store camera frames as videos (LeRobot's default) rather than images.
     """
 
-    repo_id: str | None = None
-    push_to_hub: bool = False
-    push_checkpoints: bool = False
-    private: bool | None = None
-    use_videos: bool = True
+    repo_id: str | None = None  # Hub dataset repo (iteration k: branch iter_KKK); default local/<output_dir name>
+    push_to_hub: bool = False  # push each iteration's dataset when it is written
+    push_checkpoints: bool = False  # also push each checkpoint to <repo_id>-policy (branch iter_KKK)
+    private: bool | None = None  # create the Hub repos private
+    use_videos: bool = True  # camera frames as videos (LeRobot's default) rather than images
 
 
 @dataclass
 class SteerConfig:
     """PrefPI's Algorithm 1 for K iterations of N rollouts from a starting policy."""
 
-    # Starting policy: --policy.path=<checkpoint dir> (prefpi or a plain backbone checkpoint)
-    policy: PreTrainedConfig | None = None
-    # Target (exactly one)
-    env: EnvConfig | None = None
-    gym: GymTargetConfig | None = None
-    robot: RobotConfig | None = None
-    # Preference source
+    policy: PreTrainedConfig | None = None  # --policy.path=<checkpoint dir>: prefpi or a plain diffusion/pi0/pi05/smolvla one
+    env: EnvConfig | None = None  # a target (exactly one of env, gym, robot): --env.type=prefpi_widowx, ...
+    gym: GymTargetConfig | None = None  # a target: any gymnasium id, --gym.id=... --gym.obs_map=...
+    robot: RobotConfig | None = None  # a target: a LeRobot robot, --robot.type=prefpi_widowx250, ...
+    # Preference source: --preference.type=height|time|direction|throw|metric|success|file|web|terminal
     preference: PreferenceConfig = field(default_factory=HeightPreference)
-    method: str = "prefpi"
+    method: str = "prefpi"  # prefpi | ifbc (behaviour cloning of D+) | dpo (iterative Diffusion-DPO)
 
-    # Algorithm 1
-    iterations: int = 3  # K
-    rollouts: int = 40  # N per iteration
-    top_fraction: float = 0.4  # D+_k = the top 40 percent of the successful rollouts
-    buffer_size: int = 40  # FIFO capacity of D+
-    uncond_ratio: float = 0.4  # episodes drawn uncond : cond = 0.4 : 1
-    # How the ratio weighs: "branch" = P(uncond) = ratio / (1 + ratio) whatever the buffer sizes;
-    # "episode" = every D_acc episode weighs `ratio`, every D+ episode 1 (P(uncond) grows with D_acc).
-    mix: str = "branch"
-    # The guidance every deployed PrefPI policy pi_k samples with (--guidance.type=cfg|apg|cfg_zero_star,
-    # --guidance.scale=w, --guidance.start/stop/schedule...; policy/guidance.py). The baselines deploy w = 0.
-    guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))  # type: ignore[assignment]
-    # Condition path when the starting policy is a plain LeRobot checkpoint (a prefpi one keeps its own):
-    # "embedding" or "mlp" (PrefPIConfig.condition_path).
-    condition_path: str = "embedding"
-    # After the last iteration, roll out the final policy pi_K this many times (no ranking, no
-    # training) into iter_K/ so the summary ends with how the steered policy behaves; 0 = skip.
-    eval_rollouts: int = 0
-    train: TrainSettings = field(default_factory=TrainSettings)
-    dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only
-
-    # Diffusion policies sample inside the box their training actions spanned (LeRobot's
-    # clip_sample_range in normalised units). A number m lets pi_{k+1} go m beyond the furthest any
-    # successful rollout so far went, per action dimension (policy.action_bounds); None = the box
-    # stays as the starting policy had it.
+    # ---- Algorithm 1
+    iterations: int = 3  # K: PrefPI iterations (rollout -> rank -> select -> fine-tune)
+    rollouts: int = 40  # N: rollouts per iteration
+    top_fraction: float = 0.4  # D+_k = this top fraction of the successful rollouts, in (0, 1]
+    buffer_size: int = 40  # FIFO capacity of the preferred buffer D+ [episodes]
+    uncond_ratio: float = 0.4  # unconditional : conditional episode draws (the paper's 0.4 : 1)
+    mix: str = "branch"  # branch: P(uncond) = r/(1+r) | episode: every D_acc episode weighs r, every D+ one 1
+    # the guidance each deployed PrefPI policy samples with: --guidance.type=cfg|apg|cfg_zero_star, .scale, .start, .stop, .schedule
+    guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))
+    condition_path: str = "embedding"  # embedding | mlp: the condition path when --policy.path is a plain checkpoint
+    eval_rollouts: int = 0  # rollouts of the final policy pi_K into iter_K/ (no ranking, no training); 0 = none
+    train: TrainSettings = field(default_factory=TrainSettings)  # the fine-tune per iteration (--train.*)
+    dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only (--dpo.*)
+    # diffusion: pi_{k+1} may sample this far (normalised units) beyond what any successful rollout reached, per action dimension; null: the starting box
     action_margin: float | None = None
 
-    # Rollouts
-    n_envs: int = 4  # episodes rolled out in lockstep (batched policy calls)
-    max_steps: int | None = None  # per-episode cap; default: the env's episode length
-    # Frames recorded past a rollout's first success (the release and the retreat, as the demos
-    # record them; success and metrics are still judged at the first success). Env configs with a
-    # `terminate_on_success` option (prefpi_widowx) get it turned off for this.
-    post_success_steps: int = 10
-    seed: int = 1000
+    # ---- Rollouts
+    n_envs: int = 4  # episodes rolled out in lockstep (one batched policy call per step)
+    max_steps: int | None = None  # per-episode cap [control steps]; default: the target's episode length
+    post_success_steps: int = 10  # frames recorded past a rollout's first success (judged there); 0 = stop at it
+    seed: int = 1000  # env seed of iteration k's episode i: seed + 100000 k + i
 
-    # Outputs
-    output_dir: Path | None = None
-    dataset: DatasetOutputConfig = field(default_factory=DatasetOutputConfig)
-    resume: bool = False
-    progress: bool = True
-    device: str | None = None
+    # ---- Outputs
+    output_dir: Path | None = None  # where iter_KKK/ go; default outputs/steer/<date_time>
+    dataset: DatasetOutputConfig = field(default_factory=DatasetOutputConfig)  # --dataset.repo_id, .push_to_hub, ...
+    resume: bool = False  # continue the run in output_dir (finished phases are kept, never re-ranked)
+    progress: bool = True  # progress bars
+    device: str | None = None  # torch device (default: the checkpoint's)
 
     def __post_init__(self) -> None:
         policy_path = parser.get_path_arg("policy")

@@ -38,11 +38,11 @@ logger = logging.getLogger(__name__)
 
 @dataclass
 class DPOSettings:
-    beta: float = 1.0
+    beta: float = 1.0  # DPO inverse temperature
     kappa: float = 0.02  # cap on the unpreferred term
     penalty: float = 1.0  # λ of the SmoothL1 penalty beyond the cap
-    negative_buffer_size: int = 50
-    ema_decay: float = 0.995
+    negative_buffer_size: int = 50  # FIFO capacity of the lowest-ranked rollouts [episodes]
+    ema_decay: float = 0.995  # EMA of the fine-tuned weights (the deployed policy)
 
     def __post_init__(self) -> None:
         if self.beta <= 0 or self.kappa < 0 or self.penalty < 0:

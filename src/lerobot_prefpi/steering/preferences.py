@@ -96,7 +96,7 @@ class MetricPreference(PreferenceConfig):
 class HeightPreference(MetricPreference):
     """Higher transport (max cube height while grasped) preferred."""
 
-    metric: str = "max_height_grasped"
+    metric: str = "max_height_grasped"  # the episode metric ranked
 
 
 @PreferenceConfig.register_subclass("time")
@@ -104,8 +104,8 @@ class HeightPreference(MetricPreference):
 class TimePreference(MetricPreference):
     """Faster completion preferred (``lower=false``: slower)."""
 
-    metric: str = "completion_time"
-    lower: bool = True
+    metric: str = "completion_time"  # the episode metric ranked
+    lower: bool = True  # true: lower values preferred (faster)
 
 
 @PreferenceConfig.register_subclass("direction")
@@ -114,7 +114,7 @@ class DirectionPreference(MetricPreference):
     """Larger signed displacement of the transport path preferred (the WidowX env's signed lateral
     displacement of the grasped cube path, > 0 to the left of travel; ``lower=true``: to the right)."""
 
-    metric: str = "lateral_displacement_signed"
+    metric: str = "lateral_displacement_signed"  # the episode metric ranked
 
 
 @PreferenceConfig.register_subclass("throw")
@@ -122,7 +122,7 @@ class DirectionPreference(MetricPreference):
 class ThrowPreference(MetricPreference):
     """Farther throw (cube travel after release) preferred."""
 
-    metric: str = "throw_distance"
+    metric: str = "throw_distance"  # the episode metric ranked
 
 
 @PreferenceConfig.register_subclass("success")
@@ -180,8 +180,8 @@ class FileSource:
 class FilePreference(PreferenceConfig):
     """A ranking written elsewhere; ``path`` may contain ``{iteration}``."""
 
-    path: str = "rankings/iter_{iteration:03d}.json"
-    wait_s: float = 0.0
+    path: str = "rankings/iter_{iteration:03d}.json"  # ranking file per iteration ({iteration}, {iteration_dir})
+    wait_s: float = 0.0  # wait this long for the file to appear [s]; 0 = it must exist
 
     def build(self) -> PreferenceSource:
         return FileSource(self.path, self.wait_s)

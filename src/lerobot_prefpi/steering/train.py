@@ -38,21 +38,19 @@ logger = logging.getLogger(__name__)
 class TrainSettings:
     """Fine-tune settings per iteration (defaults: the paper's)."""
 
-    steps: int = PAPER_FINETUNE.steps
-    batch_size: int = PAPER_FINETUNE.batch_size
-    lr: float = PAPER_FINETUNE.lr
-    betas: tuple[float, float] = PAPER_FINETUNE.betas
-    eps: float = 1e-8
-    weight_decay: float = PAPER_FINETUNE.weight_decay
-    warmup_steps: int = PAPER_FINETUNE.warmup_steps
-    grad_clip_norm: float = PAPER_FINETUNE.grad_clip_norm
-    num_workers: int = 0
-    # Dataset items (observation history + action chunk of one frame) kept in memory once read,
-    # up to this many MiB: frames are drawn many times per fine-tune and LeRobot's reader costs
-    # milliseconds per item. 0 = read every draw from the dataset.
+    steps: int = PAPER_FINETUNE.steps  # optimizer steps per iteration (paper: 3000)
+    batch_size: int = PAPER_FINETUNE.batch_size  # samples per step (paper: 12)
+    lr: float = PAPER_FINETUNE.lr  # AdamW learning rate, constant after the warmup (paper: 5e-5)
+    betas: tuple[float, float] = PAPER_FINETUNE.betas  # AdamW betas (paper: 0.9 0.95)
+    eps: float = 1e-8  # AdamW epsilon
+    weight_decay: float = PAPER_FINETUNE.weight_decay  # AdamW weight decay (paper: 1e-10)
+    warmup_steps: int = PAPER_FINETUNE.warmup_steps  # linear lr warmup [steps] (paper: 20)
+    grad_clip_norm: float = PAPER_FINETUNE.grad_clip_norm  # gradient-norm clip; 0 = none (paper: 1.0)
+    num_workers: int = 0  # DataLoader worker processes
+    # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
     cache_mb: int = 2048
-    seed: int = 0
-    log_freq: int = 50
+    seed: int = 0  # sampling and training seed
+    log_freq: int = 50  # progress-bar loss update every this many steps
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size"):

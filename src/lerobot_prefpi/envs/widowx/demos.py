@@ -52,38 +52,34 @@ class Spread:
 
 @dataclass
 class DemosConfig:
-    # where
-    repo_id: str = "local/widowx_cube_demos"
+    repo_id: str = "local/widowx_cube_demos"  # dataset repo id (local/... when not pushed)
     root: str | None = None  # dataset folder; default $HF_LEROBOT_HOME/<repo_id>
     overwrite: bool = False  # delete an existing dataset folder first
-    push_to_hub: bool = False
-    private: bool = False
+    push_to_hub: bool = False  # push the dataset to the Hub (needs network and a user/name repo_id)
+    private: bool = False  # create the Hub repo private
 
-    # what
-    num_episodes: int = 50
+    num_episodes: int = 50  # successful expert episodes to record
     seed: int = 0  # first env seed; failed episodes move on to the next seed
-    task: str = C.TASK
-    cameras: list[str] = field(default_factory=lambda: list(C.CAMERAS))  # [] = state only
-    image_height: int = 96  # [px]
-    image_width: int = 96
-    video: bool = True  # MP4 videos (True) or PNG images (False)
+    task: str = C.TASK  # language task recorded with every frame
+    cameras: list[str] = field(default_factory=lambda: list(C.CAMERAS))  # subset of agentview, wrist; [] = state only
+    image_height: int = 96  # camera image height [px]
+    image_width: int = 96  # camera image width [px]
+    video: bool = True  # MP4 videos (true) or PNG images (false)
     max_steps: int = C.EPISODE_STEPS  # control steps per episode
-    # keep recording the expert's plan this many control steps after the first successful step
-    # (the rest of the release, then the retreat): without it an episode ends on the one frame
-    # whose action opens the gripper, and a learned policy hardly ever opens (measured: 0/30)
+    # frames past the first successful step (the release, then the retreat): without them an
+    # episode ends on the one frame whose action opens the gripper, and a learned policy hardly ever opens
     post_success_steps: int = 10
     max_failure_fraction: float = 0.5  # give up when more than this fraction of the seeds fail
     scene_randomization: float = 1.0  # cube/plate pose ranges (1 = full workspace); match --env.scene_randomization
     mirror_scene: bool = True  # cube/plate sides random; match --env.mirror_scene
 
-    # behaviour priors of the scripted expert
-    height: Spread = field(default_factory=lambda: Spread(0.10, 0.0))  # transport height [m]
+    height: Spread = field(default_factory=lambda: Spread(0.10, 0.0))  # transport height [m] (--height.center, .spread)
     speed: Spread = field(default_factory=lambda: Spread(0.15, 0.0))  # [m/s]
     lateral_offset: Spread = field(default_factory=lambda: Spread(0.0, 0.0))  # [m], > 0 left of travel
     release_distance: Spread = field(default_factory=lambda: Spread(0.0, 0.0))  # [m], > 0 tosses the cube
-    joint_noise: float = 0.0  # [rad]
-    waypoint_noise: float = 0.0  # [m]
-    carry_path: str = "box"  # "box" (up, level, down) or "arc" (one arc peaking at the height)
+    joint_noise: float = 0.0  # std of the noise on commanded joint targets [rad]
+    waypoint_noise: float = 0.0  # std of the noise on the expert's waypoints [m]
+    carry_path: str = "box"  # box (up, level, down) | arc (one arc peaking at the height)
 
     def __post_init__(self):
         if self.num_episodes < 1:
