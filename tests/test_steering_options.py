@@ -173,3 +173,19 @@ def test_gym_success_key_names_the_envs_success_flag(tmp_path):
     plain = GymTarget(SaysSolved(at=2), metrics_fn=_metrics)
     assert rollout_episodes([plain], _act, 1, tmp_path / "plain", seed=0, max_steps=10,
                             progress=False)[0].success is None  # no is_success: no detector
+
+
+def test_widowx_rollouts_record_the_side_and_front_views_for_people(tmp_path):
+    from lerobot_prefpi.ranking_ui.video import views_in
+    from lerobot_prefpi.steering.targets import WidowXSimTarget
+
+    target = WidowXSimTarget(obs_type="state", visualization_height=32, visualization_width=32)
+    try:
+        rollout_episodes([target], lambda b: np.tile(target.env.unwrapped.arm_ctrl.tolist() + [1.0], (1, 1)).astype(
+            np.float32), 1, tmp_path, seed=0, max_steps=3, progress=False, render=True)
+    finally:
+        target.close()
+    views = views_in(tmp_path, 0)
+    assert set(views) == {"side", "agentview"}
+    with np.load(views["side"][0]) as data:
+        assert data["side"].shape == (3, 32, 32, 3)

@@ -145,7 +145,7 @@ def test_rendered_frames_have_configured_shape_from_both_cameras():
     assert not np.array_equal(obs["pixels"]["agentview"], obs["pixels"]["wrist"])
     red = (obs["pixels"]["agentview"][..., 0] > 150) & (obs["pixels"]["agentview"][..., 1] < 80)
     assert red.sum() > 3, "the red cube is not visible in the agentview camera"
-    assert env.render().shape == (60, 80, 3)
+    assert env.render().shape == (60, 2 * 80, 3)  # the default render views: side + agentview
     env.close()
 
 
@@ -291,3 +291,29 @@ def test_scene_randomization_scales_the_pose_ranges():
     assert np.ptp(full, axis=0).min() > 4 * np.ptp(narrow, axis=0).max() > 0
     with pytest.raises(ValueError, match="scene_randomization"):
         gym.make(WIDOWX_GYM_ID, obs_type="state", render_mode=None, scene_randomization=1.5)
+
+
+def test_side_view_shows_the_carry_height_and_render_views_are_chosen():
+    env = make_env(obs_type="state", visualization_height=64, visualization_width=80)
+    env.reset(seed=0)
+    assert env.render().shape == (64, 2 * 80, 3)  # side + agentview, side by side
+    views = env.unwrapped.render_view_frames()
+    assert list(views) == ["side", "agentview"] and views["side"].shape == (64, 80, 3)
+
+    def red_row(img):  # mean image row of the red cube's pixels
+        r, g, b = (img[..., i].astype(int) for i in range(3))
+        rows, _ = np.nonzero((r > 150) & (g < 80) & (b < 80))
+        return rows.mean()
+
+    rows = []
+    for z in (0.05, 0.20):
+        env.unwrapped.set_cube_pose([0.28, 0.0, z])
+        rows.append(red_row(env.unwrapped.render_view_frames()["side"]))
+    assert rows[1] < rows[0] - 10  # 15 cm higher: clearly higher in the side view
+    env.close()
+    only = make_env(obs_type="state", visualization_height=32, visualization_width=32, render_views=("wrist",))
+    only.reset(seed=0)
+    assert only.render().shape == (32, 32, 3)
+    only.close()
+    with pytest.raises(ValueError, match="render_views must be a non-empty subset"):
+        make_env(obs_type="state", render_views=("top",))

@@ -4,7 +4,8 @@ the demo recorder all use it.
 
 Rollouts: ``iter_KKK/rollouts/ep_XXXX.npz`` (feature arrays), ``ep_XXXX.json`` (episode, seed,
 success, metrics, length; written last, so it marks the episode complete), ``ep_XXXX.render.npz``
-(``target.render()`` frames, key ``frames``, for people to watch).
+(what people watch: one array per view the target names, e.g. ``side`` and ``agentview`` for the
+WidowX sim, or ``frames`` for a target's ``render()``).
 """
 
 from __future__ import annotations

@@ -46,7 +46,9 @@ def views_in(rollout_dir: Path, episode: int) -> dict[str, tuple[Path, str]]:
                     out["image"] = (npz, key)
     render = render_npz(rollout_dir, episode)
     if render.is_file():
-        out["render"] = (render, "frames")
+        with np.load(render) as data:  # "frames": a target's render(); else one array per named view
+            for key in data.files:
+                out["render" if key == "frames" else key] = (render, key)
     return out
 
 

@@ -145,6 +145,15 @@ def _trajectory(infos: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[st
     return out
 
 
+def _views(target) -> dict[str, np.ndarray]:
+    """What people watch of this step: the target's named views, else its ``render()`` frame."""
+    views = getattr(target, "render_views", None)
+    if callable(views):
+        return views() or {}
+    frame = target.render() if hasattr(target, "render") else None
+    return {} if frame is None else {"frames": np.asarray(frame)}
+
+
 def rollout_episodes(
     targets: Sequence[Any],
     act: Callable[[dict[str, Any]], np.ndarray],
@@ -188,7 +197,7 @@ def rollout_episodes(
             obs.append(o)
             infos.append([info])
         frames: list[list[dict[str, np.ndarray]]] = [[] for _ in chunk]
-        rendered: list[list[np.ndarray]] = [[] for _ in chunk]
+        rendered: list[list[dict[str, np.ndarray]]] = [[] for _ in chunk]
         done = [False] * len(chunk)
         judged = [0] * len(chunk)  # infos[: judged] decide success and metrics (0 = all of them)
         failure = [""] * len(chunk)
@@ -198,8 +207,8 @@ def rollout_episodes(
                 if done[j]:
                     continue
                 frames[j].append({**flatten_observation(obs[j]), "action": actions[j]})
-                if render and hasattr(target, "render"):
-                    rendered[j].append(np.asarray(target.render()))
+                if render:
+                    rendered[j].append(_views(target))
                 o, _, terminated, truncated, info = target.step(actions[j])
                 obs[j] = o
                 infos[j].append(info)
@@ -219,8 +228,9 @@ def rollout_episodes(
                 metrics=target.episode_metrics(scored), trajectory=_trajectory(infos[j], target.trajectory_keys),
                 failure_reason="" if judged[j] else failure[j],
             )
-            if render and rendered[j]:
-                atomic_write_npz(render_npz(rollout_dir, ep), {"frames": np.stack(rendered[j])})
+            if render and rendered[j] and rendered[j][0]:
+                atomic_write_npz(render_npz(rollout_dir, ep),
+                                 {view: np.stack([f[view] for f in rendered[j]]) for view in rendered[j][0]})
             _save_episode(rollout_dir, rec)  # the .json last: it marks the episode complete
             bar.update(1)
     bar.close()

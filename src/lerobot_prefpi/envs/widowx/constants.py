@@ -60,7 +60,11 @@ OBS_KEYS: dict[str, tuple[str, ...]] = {
     "pixels_agent_pos_state": ("pixels", "agent_pos", "environment_state"),
 }
 OBS_TYPES: tuple[str, ...] = tuple(OBS_KEYS)
-CAMERAS: tuple[str, ...] = ("agentview", "wrist")
+CAMERAS: tuple[str, ...] = ("agentview", "wrist")  # the policy's cameras (observation.images.*)
+# Views for people (render(), the ranking page, eval videos): "side" looks across the transport path
+# at table height, so carry height reads directly; "agentview" is the elevated front view.
+VIEWS: tuple[str, ...] = ("side", "agentview", "wrist")
+RENDER_VIEWS: tuple[str, ...] = ("side", "agentview")  # render()'s default
 AGENT_POS_DIM = ACTION_DIM  # 6 arm joint positions [rad] + gripper opening [0, 1]
 # environment_state: cube position (3) [m], cube quaternion w,x,y,z (4), plate position (3) [m]
 ENV_STATE_DIM = 10

@@ -96,8 +96,11 @@ class WidowXCubePickPlaceEnv(gym.Env):
     Args:
         obs_type: one of ``constants.OBS_TYPES``.
         observation_height, observation_width: camera image size [px].
-        render_mode: "rgb_array" (``render()`` returns the agentview at the visualization size) or None.
-        visualization_height, visualization_width: ``render()`` image size [px].
+        render_mode: "rgb_array" (``render()`` returns the ``render_views`` side by side) or None.
+        visualization_height, visualization_width: each view's size in ``render()`` [px].
+        render_views: the views ``render()`` shows (``constants.VIEWS``: ``side`` shows the carry
+            height, ``agentview`` the scene from above the front, ``wrist`` the gripper);
+            ``render_view_frames()`` returns them one by one.
         control_mode: "joint" or "ee_delta".
         binary_gripper: gripper command >= 0.5 = fully open, < 0.5 = closed (True), or the
             opening mapped linearly to the fingers (False).
@@ -125,6 +128,7 @@ class WidowXCubePickPlaceEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         visualization_height: int = 256,
         visualization_width: int = 256,
+        render_views: tuple[str, ...] | list[str] = C.RENDER_VIEWS,
         control_mode: str = "joint",
         binary_gripper: bool = True,
         terminate_on_success: bool = True,
@@ -154,6 +158,10 @@ class WidowXCubePickPlaceEnv(gym.Env):
         self.obs_type, self.control_mode, self.render_mode = obs_type, control_mode, render_mode
         self.obs_height, self.obs_width = observation_height, observation_width
         self.vis_height, self.vis_width = visualization_height, visualization_width
+        self.render_views = tuple(render_views)
+        unknown = [v for v in self.render_views if v not in C.VIEWS]
+        if not self.render_views or unknown:
+            raise ValueError(f"render_views must be a non-empty subset of {list(C.VIEWS)}, got {list(render_views)}")
         self.terminate_on_success = terminate_on_success
         self.binary_gripper = bool(binary_gripper)
         self.init_joint_noise = init_joint_noise
@@ -271,11 +279,17 @@ class WidowXCubePickPlaceEnv(gym.Env):
         return obs, float(success), terminated, False, dict(info)
 
     def render(self):
+        """The ``render_views`` side by side, (vis_height, n * vis_width, 3) uint8."""
+        views = self.render_view_frames()
+        return None if views is None else np.concatenate([views[v] for v in self.render_views], axis=1)
+
+    def render_view_frames(self) -> dict[str, np.ndarray] | None:
+        """Each of the ``render_views``: view -> (vis_height, vis_width, 3) uint8."""
         if self.render_mode != "rgb_array":
             return None
         if self._vis_renderer is None:
-            self._vis_renderer = CameraRenderer(self.model, self.vis_height, self.vis_width, ("agentview",))
-        return self._vis_renderer.render(self.data)["agentview"]
+            self._vis_renderer = CameraRenderer(self.model, self.vis_height, self.vis_width, self.render_views)
+        return self._vis_renderer.render(self.data)
 
     def close(self):
         for r in (self._renderer, self._vis_renderer):

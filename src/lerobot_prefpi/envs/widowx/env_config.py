@@ -40,6 +40,8 @@ class WidowXEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     visualization_height: int = 256  # [px] render() / eval videos
     visualization_width: int = 256
+    # views for people (render(), eval videos, the ranking page): side (carry height) | agentview | wrist
+    render_views: list[str] = field(default_factory=lambda: list(C.RENDER_VIEWS))
 
     # control and episode
     control_mode: str = "joint"  # joint: 7 absolute joint targets; ee_delta: 5-D [dx, dy, dz, dyaw, g]
@@ -63,6 +65,9 @@ class WidowXEnvConfig(EnvConfig):
     def __post_init__(self):
         if self.obs_type not in C.OBS_TYPES:
             raise ValueError(f"env.obs_type must be one of {C.OBS_TYPES}, got {self.obs_type!r}")
+        bad = [v for v in self.render_views if v not in C.VIEWS]
+        if not self.render_views or bad:
+            raise ValueError(f"env.render_views must be a non-empty subset of {list(C.VIEWS)}, got {self.render_views}")
         if self.control_mode not in C.CONTROL_MODES:
             raise ValueError(f"env.control_mode must be one of {C.CONTROL_MODES}, got {self.control_mode!r}")
         if self.fps != C.CONTROL_FPS:
@@ -106,6 +111,7 @@ class WidowXEnvConfig(EnvConfig):
             "render_mode": self.render_mode,
             "visualization_height": self.visualization_height,
             "visualization_width": self.visualization_width,
+            "render_views": tuple(self.render_views),
             "control_mode": self.control_mode,
             "binary_gripper": self.binary_gripper,
             "terminate_on_success": self.terminate_on_success,

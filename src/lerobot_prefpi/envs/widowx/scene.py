@@ -69,7 +69,7 @@ def build_spec(max_render_size: int = 256) -> mujoco.MjSpec:
     # Rendering for CPUs: no shadow map, no multisampling, plain lighting.
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0
-    spec.visual.global_.offwidth = max(640, len(C.CAMERAS) * max_render_size)  # cameras side by side
+    spec.visual.global_.offwidth = max(640, len(C.VIEWS) * max_render_size)  # cameras side by side
     spec.visual.global_.offheight = max(480, max_render_size)
     spec.visual.headlight.ambient = [0.4, 0.4, 0.4]
     spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
@@ -99,6 +99,12 @@ def build_spec(max_render_size: int = 256) -> mujoco.MjSpec:
     agent_pos = (0.62, 0.0, 0.45)
     world.add_camera(
         name="agentview", pos=list(agent_pos), xyaxes=_look_at_xyaxes(agent_pos, (0.2, 0.0, 0.05)), fovy=50.0
+    )
+    # Side view for people: in front of the robot at table height, looking back across the cube ->
+    # plate path (along y), so the carry height is the image's vertical axis.
+    side_pos = (1.0, 0.0, 0.12)
+    world.add_camera(
+        name="side", pos=list(side_pos), xyaxes=_look_at_xyaxes(side_pos, (0.28, 0.0, 0.10)), fovy=42.0
     )
 
     plate = world.add_body(name=PLATE_BODY, mocap=True, pos=[0.28, -0.12, C.PLATE_THICKNESS / 2])

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 import gymnasium as gym
 
 from lerobot_prefpi.steering.targets.gym import GymTarget, any_is_success
@@ -38,3 +40,7 @@ class WidowXSimTarget(GymTarget):
         super().__init__(env if env is not None else WIDOWX_GYM_ID, metrics_fn=metrics_fn or episode_metrics,
                          success_fn=success_fn or any_is_success,
                          gym_kwargs=None if env is not None else {**(gym_kwargs or {}), **kwargs}, **target_kw)
+
+    def render_views(self) -> dict[str, np.ndarray] | None:
+        """Each view people watch (the env's ``render_views``): view -> (H, W, 3) uint8."""
+        return self.env.unwrapped.render_view_frames()
