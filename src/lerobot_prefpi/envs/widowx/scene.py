@@ -102,9 +102,9 @@ def build_spec(max_render_size: int = 256) -> mujoco.MjSpec:
     )
     # Side view for people: in front of the robot at table height, looking back across the cube ->
     # plate path (along y), so the carry height is the image's vertical axis.
-    side_pos = (1.0, 0.0, 0.12)
+    side_pos = (0.78, 0.0, 0.13)
     world.add_camera(
-        name="side", pos=list(side_pos), xyaxes=_look_at_xyaxes(side_pos, (0.28, 0.0, 0.10)), fovy=42.0
+        name="side", pos=list(side_pos), xyaxes=_look_at_xyaxes(side_pos, (0.26, 0.0, 0.11)), fovy=50.0
     )
 
     plate = world.add_body(name=PLATE_BODY, mocap=True, pos=[0.28, -0.12, C.PLATE_THICKNESS / 2])
