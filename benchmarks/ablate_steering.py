@@ -2,10 +2,12 @@
 
 Every arm is one `lerobot-prefpi-steer` run of the README main job's steering stage (the main
 job's base policy, 3 iterations x 30 rollouts ranked by the height scorer, then 30 rollouts of the
-final policy) with the same env seeds and training seed; an arm only adds its own driver options
-to the "before" arm (the recipe as it was: rollouts cut at their first success, plain CFG at
-w = 5, the box of the demos' actions, the embedding condition path, 300 fine-tune steps at batch 64
-and lr 3e-5, the per-branch 0.4 : 1 mix).
+final policy) with the same env seeds and training seed. "before" is the recipe as it was
+(rollouts cut at their first success, plain CFG at w = 5, the box of the demos' actions, the
+embedding condition path, 300 fine-tune steps at batch 64 and lr 3e-5, the per-branch 0.4 : 1 mix);
+"post_success" adds the post-success frames alone. That one is a data fix (the release was missing
+from every rollout), so every other arm adds its one change to "post_success", and "combined"
+takes the changes that helped (`--arm combined=...`).
 
     .venv/bin/python benchmarks/ablate_steering.py                      # every arm
     .venv/bin/python benchmarks/ablate_steering.py --arms before post_success
@@ -30,16 +32,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 BEFORE = ["--post_success_steps=0", "--guidance.type=cfg", "--guidance.scale=5"]
 # name -> the driver options that replace / extend BEFORE's
+POST = ["--post_success_steps=10"]
 ARMS: dict[str, list[str]] = {
     "before": [],
-    "post_success": ["--post_success_steps=10"],
-    "guidance_stop05": ["--guidance.stop=0.5"],
-    "guidance_w8_stop05": ["--guidance.scale=8", "--guidance.stop=0.5"],
-    "guidance_apg": ["--guidance.type=apg", "--guidance.norm_threshold=1.0", "--guidance.eta=0.0"],
-    "action_margin": ["--action_margin=0.1"],
-    "condition_mlp": ["--condition_path=mlp"],
-    "mix_episode": ["--mix=episode"],
-    "paper_budget": ["--train.steps=3000", "--train.batch_size=12", "--train.lr=5e-5"],
+    "post_success": POST,
+    "guidance_stop05": [*POST, "--guidance.stop=0.5"],
+    "guidance_w8_stop05": [*POST, "--guidance.scale=8", "--guidance.stop=0.5"],
+    "guidance_apg": [*POST, "--guidance.type=apg", "--guidance.norm_threshold=1.0", "--guidance.eta=0.0"],
+    "action_margin": [*POST, "--action_margin=0.1"],
+    "condition_mlp": [*POST, "--condition_path=mlp"],
+    "mix_episode": [*POST, "--mix=episode"],
+    "paper_budget": [*POST, "--train.steps=3000", "--train.batch_size=12", "--train.lr=5e-5"],
 }
 
 
