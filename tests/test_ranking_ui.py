@@ -296,6 +296,74 @@ def test_web_source_returns_an_earlier_submission_without_asking(tmp_path):
         src.close()
 
 
+def test_off_loopback_every_request_needs_the_access_secret(tmp_path, caplog):
+    d = fake_iteration(tmp_path / "iter_000")
+    server = RankingServer("0.0.0.0", 0)
+    try:
+        secret = server.secret
+        assert secret and server.url.endswith(f"/?access={secret}")
+        base = f"http://127.0.0.1:{server.port}/"
+        server.show(_session(d))
+        _wait_status(server, "ranking")
+        with caplog.at_level("WARNING"):
+            assert _http("GET", base)[0] == 403
+            assert _http("GET", base + "api/state")[0] == 403
+            assert _http("GET", base + "?access=wrong")[0] == 403
+        assert "refused GET / from 127.0.0.1" in caplog.text
+        code, _, headers = _http("GET", base + f"?access={secret}")
+        assert code == 200 and "HttpOnly" in headers["Set-Cookie"]
+        cookie = {"Cookie": headers["Set-Cookie"].split(";", 1)[0]}
+        st = json.loads(_http("GET", base + "api/state", headers=cookie)[1])  # the page's own requests
+        video = base + st["rollouts"][0]["videos"]["wrist"].lstrip("/")
+        assert _http("GET", video)[0] == 403 and _http("GET", video, headers=cookie)[0] == 200
+        body = {"iteration": 0, "token": st["token"], "mode": "pick", "picked": [0, 1]}
+        assert _http("POST", base + "api/submit", body)[0] == 403 and not core.pending_path(d).exists()
+        assert _http("POST", base + "api/submit", body, headers={"X-PrefPI-Access": secret})[0] == 200
+    finally:
+        server.close()
+    loopback = RankingServer("127.0.0.1", 0)
+    try:  # on loopback no secret: whoever uses this machine; foreign Host names are refused
+        assert loopback.secret is None and "access" not in loopback.url
+        assert _http("GET", loopback.url + "api/state")[0] == 200
+        assert _http("GET", loopback.url + "api/state", headers={"Host": "evil.example"})[0] == 403
+    finally:
+        loopback.close()
+
+
+def test_two_tabs_submitting_at_once_the_first_valid_one_wins(tmp_path):
+    d = fake_iteration(tmp_path / "iter_000")
+    server = RankingServer("127.0.0.1", 0)
+    try:
+        server.show(_session(d))
+        _wait_status(server, "ranking")
+        st = json.loads(_http("GET", server.url + "api/state")[1])
+        picks = [[0, 1], [1, 3], [3, 0], [0, 3]]
+        results = [None] * len(picks)
+
+        def submit(i):
+            body = {"iteration": 0, "token": st["token"], "mode": "pick", "picked": picks[i]}
+            results[i] = _http("POST", server.url + "api/submit", body)
+
+        threads = [threading.Thread(target=submit, args=(i,)) for i in range(len(picks))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        codes = [r[0] for r in results]
+        assert sorted(codes) == [200, 422, 422, 422], codes
+        winner = picks[codes.index(200)]
+        saved = json.loads(core.pending_path(d).read_text())
+        assert saved["order"][:2] == winner  # what was written is the winner's, whole
+        assert all("already submitted" in json.loads(r[1])["error"] for r in results if r[0] == 422)
+        req = urllib.request.Request(server.url + "api/submit", data=b"{not json", method="POST",
+                                     headers={"Content-Type": "application/json"})
+        with pytest.raises(urllib.error.HTTPError) as bad:
+            urllib.request.urlopen(req, timeout=5)
+        assert bad.value.code == 422 and "not valid JSON" in json.loads(bad.value.read())["error"]
+    finally:
+        server.close()
+
+
 def test_preference_configs_register_and_build(tmp_path, capsys):
     import draccus
 
@@ -305,7 +373,7 @@ def test_preference_configs_register_and_build(tmp_path, capsys):
     src = cfg.preference.build()
     try:
         assert src.name == "web" and src.wants_video and not src.server.loopback_only
-        assert re.match(r"http://127\.0\.0\.1:\d+/", src.url)
+        assert re.match(r"http://[^/]+:\d+/\?access=[\w-]{20,}$", src.url)  # off loopback: the secret in the URL
         busy = src.server.port
         with pytest.raises(OSError, match="choose another --preference.port"):
             draccus.parse(Wrapper, args=["--preference.type=web", f"--preference.port={busy}",

@@ -14,17 +14,27 @@ API (all JSON):
 Validation is server side (:mod:`lerobot_prefpi.ranking_ui.core`); the page only shows the
 message. Bound to 127.0.0.1 by default; requests naming another Host are refused there (DNS
 rebinding), and POST/PUT bodies must be ``application/json`` (no cross-site form posts).
+
+Who may rank: on loopback, whoever can use this machine. Bound to any other interface the page
+needs an access secret (as Jupyter's ``?token=``): the printed URL carries it
+(``http://host:port/?access=<secret>``); the first request with it sets an HttpOnly cookie, and every
+request after that (the API and the videos too) must carry the secret (cookie, ``?access=`` or an
+``X-PrefPI-Access`` header). Without it: 403, logged with the client's address.
 """
 
 from __future__ import annotations
 
+import hmac
+import http.cookies
 import ipaddress
 import json
 import logging
 import re
 import secrets
+import socket
 import threading
 import time
+import urllib.parse
 from dataclasses import dataclass, field
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -42,6 +52,7 @@ STATIC_DIR = Path(__file__).parent / "static"
 STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                 ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
 MAX_BODY = 1 << 20
+ACCESS_COOKIE = "prefpi_access"
 _VIDEO_RE = re.compile(r"^/video/([0-9a-f]+)/(\d+)/([A-Za-z0-9_.-]+)\.mp4$")
 
 
@@ -113,6 +124,32 @@ class _Handler(BaseHTTPRequestHandler):
     def _error(self, status: int, message: str) -> None:
         self._json(status, {"ok": False, "error": message})
 
+    def _access_ok(self) -> bool:
+        """The access secret, when the page is off loopback (cookie, ?access= or header)."""
+        secret = self.server.secret
+        if secret is None:
+            return True
+        query = urllib.parse.parse_qs(urllib.parse.urlsplit(self.path).query)
+        cookies = http.cookies.SimpleCookie(self.headers.get("Cookie") or "")
+        given = [*query.get("access", []), self.headers.get("X-PrefPI-Access") or "",
+                 cookies[ACCESS_COOKIE].value if ACCESS_COOKIE in cookies else ""]
+        if any(hmac.compare_digest(g.encode(), secret.encode()) for g in given if g):
+            return True
+        logger.warning("ranking page: refused %s %s from %s (no or wrong access secret)", self.command,
+                       self.path.split("?", 1)[0], self.client_address[0])
+        return False
+
+    def _allowed(self) -> bool:
+        """Host and access checks for every request; sends the 403 when refused."""
+        if not self._host_ok():
+            self._error(HTTPStatus.FORBIDDEN, "unexpected Host header")
+            return False
+        if not self._access_ok():
+            self._error(HTTPStatus.FORBIDDEN, "this ranking page needs its access secret: open the URL the driver "
+                                              "printed (…/?access=…)")
+            return False
+        return True
+
     def _host_ok(self) -> bool:
         if not self.server.loopback_only:
             return True
@@ -137,11 +174,13 @@ class _Handler(BaseHTTPRequestHandler):
         self.do_GET()
 
     def do_GET(self) -> None:
-        if not self._host_ok():
-            return self._error(HTTPStatus.FORBIDDEN, "unexpected Host header")
+        if not self._allowed():
+            return
         path = self.path.split("?", 1)[0]
         if path in ("/", "/index.html"):
-            return self._static("index.html")
+            cookie = None if self.server.secret is None else (
+                f"{ACCESS_COOKIE}={self.server.secret}; HttpOnly; SameSite=Strict; Path=/")
+            return self._static("index.html", cookie=cookie)
         if path.startswith("/static/"):
             return self._static(path[len("/static/"):])
         if path == "/api/state":
@@ -155,8 +194,8 @@ class _Handler(BaseHTTPRequestHandler):
         self._error(HTTPStatus.NOT_FOUND, f"no such page: {path}")
 
     def do_PUT(self) -> None:
-        if not self._host_ok():
-            return self._error(HTTPStatus.FORBIDDEN, "unexpected Host header")
+        if not self._allowed():
+            return
         if self.path != "/api/draft":
             return self._error(HTTPStatus.NOT_FOUND, f"no such endpoint: {self.path}")
         try:
@@ -172,8 +211,8 @@ class _Handler(BaseHTTPRequestHandler):
         self._json(200, {"ok": True})
 
     def do_POST(self) -> None:
-        if not self._host_ok():
-            return self._error(HTTPStatus.FORBIDDEN, "unexpected Host header")
+        if not self._allowed():
+            return
         if self.path != "/api/submit":
             return self._error(HTTPStatus.NOT_FOUND, f"no such endpoint: {self.path}")
         try:
@@ -210,11 +249,11 @@ class _Handler(BaseHTTPRequestHandler):
                 f"ranking iteration {session.iteration}: reload the page.")
         return session
 
-    def _static(self, name: str) -> None:
+    def _static(self, name: str, cookie: str | None = None) -> None:
         path = (STATIC_DIR / name).resolve()
         if path.parent != STATIC_DIR.resolve() or not path.is_file() or path.suffix not in STATIC_TYPES:
             return self._error(HTTPStatus.NOT_FOUND, f"no such file: {name}")
-        self._send(200, path.read_bytes(), STATIC_TYPES[path.suffix])
+        self._send(200, path.read_bytes(), STATIC_TYPES[path.suffix], {"Set-Cookie": cookie} if cookie else None)
 
     def _video(self, token: str, episode: int, view: str) -> None:
         session = self.server.session
@@ -245,6 +284,7 @@ class _Server(ThreadingHTTPServer):
     allow_reuse_address = True
     session: RankingSession | None = None
     loopback_only = True
+    secret: str | None = None
     idle_message = "Waiting for the driver's rollouts; they will show here when they are ready."
 
     def __init__(self, *a, **kw):
@@ -265,14 +305,24 @@ class RankingServer:
             raise OSError(f"the ranking page cannot listen on {host}:{port} ({e}); choose another "
                           "--preference.port (0 picks a free one).") from e
         self._httpd.loopback_only = _is_loopback(host)
+        # off loopback, an access secret (in the printed URL) guards every request
+        self._httpd.secret = None if self._httpd.loopback_only else secrets.token_urlsafe(18)
         self.host, self.port = host, self._httpd.server_address[1]
         self._thread = threading.Thread(target=self._httpd.serve_forever, name="prefpi-ranking-page", daemon=True)
         self._thread.start()
 
     @property
     def url(self) -> str:
-        host = "127.0.0.1" if self.host in ("", "0.0.0.0", "::") else self.host
-        return f"http://{host if ':' not in host else f'[{host}]'}:{self.port}/"
+        """The page's URL, with its access secret when the page is off loopback."""
+        host = self.host
+        if host in ("", "0.0.0.0", "::"):  # every interface: name this machine for the others
+            host = socket.gethostname() or "127.0.0.1"
+        access = "" if self._httpd.secret is None else f"?access={self._httpd.secret}"
+        return f"http://{host if ':' not in host else f'[{host}]'}:{self.port}/{access}"
+
+    @property
+    def secret(self) -> str | None:
+        return self._httpd.secret
 
     @property
     def loopback_only(self) -> bool:
