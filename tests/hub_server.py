@@ -239,12 +239,34 @@ class LoopbackHub:
         self.requests: collections.deque = collections.deque(maxlen=10_000)  # (method, path, status)
         self.errors: list[str] = []  # tracebacks of 500s (a server bug, never a client error)
         self.unrouted: list[tuple[str, str]] = []  # (method, path) the server has no route for
+        self.faults: list[dict] = []  # injected failures, consumed in order (see fail_next / drop_next)
         self._lock = threading.RLock()
         self._counter = 0
         self._httpd: ThreadingHTTPServer | None = None
         self._thread: threading.Thread | None = None
         self._site_dir: str | None = None
         self.endpoint = ""
+
+    # ------------------------------------------------------------------ fault injection
+    def fail_next(self, times: int, status: int = 500, *, match: str = "", headers: dict | None = None) -> None:
+        """The next ``times`` requests whose path contains ``match`` answer ``status`` (with ``headers``,
+        e.g. ``{"Retry-After": "1"}`` for a 429) instead of being handled."""
+        with self._lock:
+            self.faults.append({"times": times, "status": status, "match": match, "headers": headers or {}})
+
+    def drop_next(self, times: int, *, match: str = "") -> None:
+        """The next ``times`` matching requests are read, then the connection is closed without an
+        answer (a connection dropped half-way through an upload)."""
+        with self._lock:
+            self.faults.append({"times": times, "drop": True, "match": match})
+
+    def _take_fault(self, method: str, path: str) -> dict | None:
+        with self._lock:
+            for fault in self.faults:
+                if fault["times"] > 0 and fault["match"] in path:
+                    fault["times"] -= 1
+                    return fault
+        return None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "LoopbackHub":
@@ -871,6 +893,13 @@ class _Handler(BaseHTTPRequestHandler):
             except ValueError:
                 self.close_connection = True
                 raise HubError(400, "Malformed request body") from None
+            fault = hub._take_fault(method, raw_path)
+            if fault is not None and fault.get("drop"):
+                hub.requests.append((method, self.path, "dropped"))
+                self.close_connection = True
+                return
+            if fault is not None:
+                raise HubError(fault["status"], f"injected failure ({fault['status']})", headers=fault["headers"])
             status, headers, data = hub.handle(method, raw_path, parse_qs(qs, keep_blank_values=True),
                                                self.headers, body)
         except HubError as e:

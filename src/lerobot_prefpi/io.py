@@ -30,8 +30,10 @@ def _atomic(path: Path, write) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.filename is None:
+            e.filename = str(path)  # name the file an ENOSPC / EIO was writing
         raise
 
 
@@ -44,10 +46,17 @@ def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def read_json(path: Path, default: Any = None) -> Any:
+    """The JSON in ``path``; ``default`` when there is no such file; a clear error when it is damaged."""
     path = Path(path)
     if not path.is_file():
         return default
-    return json.loads(path.read_text())
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(
+            f"{path} is damaged: not valid JSON ({e}). lerobot-prefpi replaces its files atomically, so it was "
+            "edited or the disk lost it; restore or fix it (deleting it redoes the phase that wrote it)."
+        ) from None
 
 
 def atomic_replace_dir(tmp_dir: Path, final_dir: Path) -> None:

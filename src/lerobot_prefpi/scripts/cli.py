@@ -75,15 +75,25 @@ def fail(prog: str, message: str) -> None:
 
 def run(main: Callable[[], Any], prog: str) -> Any:
     """``main()``, with configuration errors as one line (``PREFPI_DEBUG=1``: the traceback)."""
+    import errno
+
     from draccus.utils import DecodingError, ParsingError
+
+    from lerobot_prefpi.steering.loop import PushError
 
     try:
         return main()
     except (ValueError, FileNotFoundError, FileExistsError, NotImplementedError, KeyError, ParsingError,
-            DecodingError) as e:
+            DecodingError, PushError) as e:
         if os.environ.get("PREFPI_DEBUG"):
             raise
         fail(prog, _innermost(e))
+    except OSError as e:
+        if os.environ.get("PREFPI_DEBUG") or e.errno != errno.ENOSPC:
+            raise
+        fail(prog, f"no space left on device{f' writing {e.filename}' if e.filename else ''}. What was written "
+                   "before is intact (every file is replaced atomically); free space, then rerun the same command "
+                   "with --resume=true.")
 
 
 def _innermost(e: BaseException) -> str:

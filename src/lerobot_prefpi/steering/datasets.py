@@ -99,9 +99,45 @@ def push_iteration(root: Path, repo_id: str, iteration: int, private: bool | Non
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     branch = branch_name(iteration)
-    ds = LeRobotDataset(repo_id, root=root)
-    # A loaded dataset pins revision "v3.0" (the codebase tag), which a fresh repo lacks; push_to_hub
-    # would branch from it. Branch from the repo's current head instead (the previous push).
-    ds.revision = None
-    ds.push_to_hub(branch=branch, private=private, tags=["lerobot-prefpi", "prefpi-rollouts"])
+
+    def push() -> None:
+        ds = LeRobotDataset(repo_id, root=root)
+        # A loaded dataset pins revision "v3.0" (the codebase tag), which a fresh repo lacks; push_to_hub
+        # would branch from it. Branch from the repo's current head instead (the previous push).
+        ds.revision = None
+        ds.push_to_hub(branch=branch, private=private, tags=["lerobot-prefpi", "prefpi-rollouts"])
+
+    with_hub_retries(push, what=f"push of {root} to {repo_id}@{branch}")
     return branch
+
+
+HUB_RETRY_DELAYS_S = (2.0, 8.0, 30.0)  # waits before the 2nd, 3rd, 4th try (a 429's Retry-After wins)
+
+
+def with_hub_retries(fn, *, what: str, delays_s: tuple[float, ...] | None = None):
+    """``fn()``, tried again after a transient Hub failure: HTTP 429 (after its ``Retry-After``), 5xx,
+    or a dropped / refused / timed-out connection. huggingface_hub does not retry a failed commit
+    itself (measured against the loopback Hub: one 500, 429 or dropped connection fails the push).
+    A push repeated after a commit that did land only commits the same files again."""
+    import time
+
+    import httpx
+    from huggingface_hub.errors import HfHubHTTPError
+
+    delays_s = HUB_RETRY_DELAYS_S if delays_s is None else delays_s
+    for attempt in range(len(delays_s) + 1):
+        try:
+            return fn()
+        except (HfHubHTTPError, httpx.TransportError) as e:
+            response = getattr(e, "response", None)
+            status = getattr(response, "status_code", None)
+            transient = status is None or status == 429 or status >= 500
+            if not transient or attempt == len(delays_s):
+                raise
+            delay = delays_s[attempt]
+            retry_after = response.headers.get("Retry-After") if response is not None else None
+            if status == 429 and retry_after and retry_after.strip().isdigit():
+                delay = float(retry_after)
+            logger.warning("%s: %s (try %d of %d); trying again in %.0f s", what, f"HTTP {status}" if status else
+                           type(e).__name__, attempt + 1, len(delays_s) + 1, delay)
+            time.sleep(delay)

@@ -24,6 +24,7 @@ loses at most the episode batch in flight, and a ranking once written is never a
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import time
 from pathlib import Path
@@ -61,6 +62,10 @@ ARTEFACTS = {
     "push": "push.json",
     "done": "metrics.json",
 }
+
+
+class PushError(RuntimeError):
+    """A push to the Hub failed after huggingface_hub's own retries; the local data is intact."""
 
 
 class SteeringRun:
@@ -160,7 +165,8 @@ class SteeringRun:
 
     def _note(self, k: int, phase: str) -> None:
         atomic_write_json(self.state_path, {"iteration": k, "phase": phase,
-                                            "start_policy": str(self.cfg.policy.pretrained_path)})
+                                            "start_policy": str(self.cfg.policy.pretrained_path),
+                                            "settings": run_settings(self.cfg)})
 
     def _load(self, k: int):
         return load_policy(self._policy_path(k), device=self.cfg.device,
@@ -245,10 +251,21 @@ class SteeringRun:
             return
         pushed: dict[str, str] = {}
         if cfg.dataset.push_to_hub:
-            pushed["dataset"] = push_iteration(d / "dataset", cfg.dataset.repo_id, k, private=cfg.dataset.private)
-            if cfg.dataset.push_checkpoints:
-                _push_checkpoint(d / "pretrained_model", f"{cfg.dataset.repo_id}-policy", k, cfg.dataset.private)
-                pushed["checkpoint"] = f"{cfg.dataset.repo_id}-policy"
+            try:
+                pushed["dataset"] = push_iteration(d / "dataset", cfg.dataset.repo_id, k,
+                                                   private=cfg.dataset.private)
+                if cfg.dataset.push_checkpoints:
+                    _push_checkpoint(d / "pretrained_model", f"{cfg.dataset.repo_id}-policy", k, cfg.dataset.private)
+                    pushed["checkpoint"] = f"{cfg.dataset.repo_id}-policy"
+            except Exception as e:
+                if isinstance(e, (KeyboardInterrupt, SystemExit)):
+                    raise
+                raise PushError(
+                    f"pushing iteration {k} to the Hub ({cfg.dataset.repo_id}) failed: {type(e).__name__}: {e}. "
+                    f"Nothing local is lost: {d} holds the rollouts, the ranking, the dataset and the checkpoint. "
+                    "Rerun the same command with --resume=true to push what is missing (nothing is rolled out or "
+                    "ranked again)."
+                ) from e
         self._finish(k, "push", pushed)
 
     def _widen_action_bounds(self, k: int, policy, pre, buffers: Buffers) -> None:
@@ -284,7 +301,33 @@ class SteeringRun:
             raise ValueError(
                 f"--resume: {self.out} was started from {st['start_policy']}, not {self.cfg.policy.pretrained_path}."
             )
+        before, now = st.get("settings") or {}, run_settings(self.cfg)
+        changed = {k: (before[k], now.get(k)) for k in before if before[k] != now.get(k)}
+        if changed:
+            detail = "; ".join(f"{k}: was {json.dumps(a)}, now {json.dumps(b)}" for k, (a, b) in changed.items())
+            raise ValueError(
+                f"--resume: {self.out} was started with other settings ({detail}). Resume with the same settings, "
+                "or start a new --output_dir."
+            )
         logger.info("resuming %s at iteration %d after phase %s", self.out, st["iteration"], st["phase"])
+
+
+# SteerConfig fields that shape what a run collects and trains: a resumed run must keep them
+# (--iterations may grow, --eval_rollouts, --dataset.*, --device, --progress and --n_envs may change)
+_RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "seed",
+                 "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
+                 "env", "gym", "robot", "dpo")
+_TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
+                   "seed")
+
+
+def run_settings(cfg: SteerConfig) -> dict[str, Any]:
+    """The settings a resumed run must keep, JSON-encoded (draccus, as on the command line)."""
+    import draccus
+
+    out = {name: draccus.encode(getattr(cfg, name)) for name in _RUN_SETTINGS}
+    out.update({f"train.{name}": draccus.encode(getattr(cfg.train, name)) for name in _TRAIN_SETTINGS})
+    return json.loads(json.dumps(out, default=str))
 
 
 class _PhaseClock:
@@ -305,13 +348,17 @@ class _PhaseClock:
 def _push_checkpoint(path: Path, repo_id: str, k: int, private: bool | None) -> None:
     from huggingface_hub import HfApi
 
-    from lerobot_prefpi.steering.datasets import branch_name
+    from lerobot_prefpi.steering.datasets import branch_name, with_hub_retries
 
     api = HfApi()
-    api.create_repo(repo_id, repo_type="model", exist_ok=True, private=private)
-    api.create_branch(repo_id, branch=branch_name(k), repo_type="model", exist_ok=True)
-    api.upload_folder(repo_id=repo_id, folder_path=str(path), repo_type="model", revision=branch_name(k),
-                      commit_message=f"PrefPI iteration {k} checkpoint")
+
+    def push() -> None:
+        api.create_repo(repo_id, repo_type="model", exist_ok=True, private=private)
+        api.create_branch(repo_id, branch=branch_name(k), repo_type="model", exist_ok=True)
+        api.upload_folder(repo_id=repo_id, folder_path=str(path), repo_type="model", revision=branch_name(k),
+                          commit_message=f"PrefPI iteration {k} checkpoint")
+
+    with_hub_retries(push, what=f"push of {path} to {repo_id}@{branch_name(k)}")
 
 
 def _check_features(policy, target) -> None:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,15 +119,63 @@ def load_episode(rollout_dir: Path, episode: int) -> EpisodeRecord:
 
 
 def finished_episodes(rollout_dir: Path) -> list[int]:
-    """Episodes completely on disk (the .json is written last, after the .npz)."""
+    """Episodes completely and soundly on disk (the .json is written last, after the .npz).
+
+    An episode whose files do not read back (edited, or damaged on disk) is moved to
+    ``rollouts/damaged/`` — kept, never deleted — and counts as not finished, so it is rolled out
+    again (same seed).
+    """
     if not rollout_dir.is_dir():
         return []
     done = []
     for p in sorted(rollout_dir.glob("ep_*.json")):
         ep = int(p.stem.split("_")[1])
-        if episode_npz(rollout_dir, ep).is_file():
-            done.append(ep)
+        npz = episode_npz(rollout_dir, ep)
+        if not npz.is_file():
+            continue
+        problem = _unreadable(npz, p)
+        if problem:
+            damaged = rollout_dir / "damaged"
+            damaged.mkdir(exist_ok=True)
+            for f in (p, npz):
+                os.replace(f, damaged / f.name)
+            logger.warning("rollout %s is damaged (%s): moved to %s, it will be rolled out again", p.name, problem,
+                           damaged)
+            continue
+        done.append(ep)
     return done
+
+
+def _npz_lengths(path: Path) -> dict[str, int]:
+    """Leading dimension of every array in an .npz, from the array headers (nothing else is read);
+    checks the zip's CRCs on the way (``testzip``)."""
+    out = {}
+    with zipfile.ZipFile(path) as z:
+        bad = z.testzip()
+        if bad is not None:
+            raise ValueError(f"corrupt member {bad}")
+        for name in z.namelist():
+            with z.open(name) as f:
+                version = np.lib.format.read_magic(f)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, _ = read(f)
+            out[name.removesuffix(".npy")] = int(shape[0]) if shape else 0
+    return out
+
+
+def _unreadable(npz: Path, meta: Path) -> str:
+    """Why an episode's files do not read back ("" when they do)."""
+    try:
+        info = json.loads(meta.read_text())
+        missing = [k for k in ("episode", "seed", "success", "metrics", "trajectory", "length") if k not in info]
+        if missing:
+            return f"{meta.name} lacks {missing}"
+        lengths = _npz_lengths(npz)
+    except Exception as e:  # any read error: a zip/JSON/array problem
+        return f"{type(e).__name__}: {e}"
+    if not lengths or set(lengths.values()) != {int(info["length"])}:
+        return f"{npz.name} holds {lengths}, the record says {info['length']} frames"
+    return ""
 
 
 def _save_episode(rollout_dir: Path, rec: EpisodeRecord) -> None:
