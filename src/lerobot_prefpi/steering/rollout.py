@@ -233,6 +233,8 @@ def rollout_episodes(
     if post_success_steps < 0:
         raise ValueError(f"`post_success_steps` must be >= 0, got {post_success_steps}.")
     rollout_dir.mkdir(parents=True, exist_ok=True)
+    for stale in rollout_dir.glob(".ep_*.tmp"):  # a write killed half-way: never read, now removed
+        stale.unlink(missing_ok=True)
     todo = [e for e in range(n_episodes) if e not in set(finished_episodes(rollout_dir))]
     bar = tqdm(total=n_episodes, initial=n_episodes - len(todo), desc=desc, disable=not progress, unit="ep")
     b = len(targets)

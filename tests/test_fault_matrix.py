@@ -1,0 +1,153 @@
+"""The fault matrix against the real CLI (slow tier): ``lerobot-prefpi-steer``'s main in a subprocess
+on tiny sizes, killed with SIGKILL at random moments (several seeds of the moment), then resumed
+with ``--resume=true`` until it completes. After every run:
+
+- it completed; every episode of every iteration is in its dataset exactly once;
+- each ranking was handed to the driver from the person's file, and never while the iteration's
+  ranking.json already existed (a ranking is never asked for twice);
+- the checkpoints load; no temp file or torn artefact is left;
+- episodes rolled out before the first kill equal those of an unfaulted run with the same seeds.
+
+Rankings appear the way a person's would: iteration 1's only after the driver has waited for it a
+while, so kills land in the ranking wait too. ``FAULT_MATRIX_SEEDS`` (default 3) sets the number of
+kill schedules; each run's kills (time, the phase state.json showed) go to ``fault_matrix.json``
+for docs/reliability.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from helpers import widowx_base_policy
+
+pytestmark = pytest.mark.slow
+
+N, K = 4, 2
+ORDERS = {0: [3, 1, 0, 2], 1: [2, 0, 3, 1]}
+MARKS = {"3": True, "1": True, "0": True}  # the tiny random policy never succeeds on its own
+PLUGIN = Path(__file__).parent / "fault_plugin"
+SEEDS = int(os.environ.get("FAULT_MATRIX_SEEDS", "3"))
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    return widowx_base_policy(tmp_path_factory.mktemp("matrix"))
+
+
+def driver(base: Path, out: Path, rankings: Path, resume: bool) -> subprocess.Popen:
+    args = [f"--policy.path={base}", "--env.type=prefpi_widowx", "--env.obs_type=state", "--env.episode_length=20",
+            "--preference.type=counting_file", f"--preference.path={rankings}/iter_{{iteration:03d}}.json",
+            "--preference.wait_s=600", f"--iterations={K}", f"--rollouts={N}", "--n_envs=2", "--train.steps=40",
+            "--train.batch_size=4", "--progress=false", f"--output_dir={out}", f"--resume={str(resume).lower()}"]
+    code = ("import sys, prefpi_counting; from lerobot_prefpi.scripts.steer import main; "
+            f"sys.argv = ['lerobot-prefpi-steer', *{args!r}]; main()")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(PLUGIN), os.environ.get("PYTHONPATH", "")]),
+           "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    return subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def person(rankings: Path, out: Path, waited: dict) -> None:
+    """Write a ranking file the way a person would: iteration 0's at once, iteration 1's after the
+    driver has waited 2 s for it (all its rollouts on disk, no ranking.json yet)."""
+    rankings.mkdir(exist_ok=True)
+    for k in range(K):
+        f = rankings / f"iter_{k:03d}.json"
+        if f.exists():
+            continue
+        rollouts = out / f"iter_{k:03d}" / "rollouts"
+        ready = k == 0 or (len(list(rollouts.glob("ep_*.json"))) == N and not (rollouts.parent / "ranking.json").exists())
+        if not ready:
+            return
+        waited.setdefault(k, time.monotonic())
+        if k == 0 or time.monotonic() - waited[k] >= 2.0:
+            tmp = f.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"order": ORDERS[k], "success_overrides": MARKS}))
+            os.replace(tmp, f)
+
+
+def run_to_completion(base, out, rankings, kill_times: list[float]) -> tuple[list[dict], dict]:
+    """Run, SIGKILL after each of ``kill_times`` [s] of that attempt, resume; returns the kills and
+    the episodes on disk at the first kill (their metrics)."""
+    kills, waited, attempt, before_first_kill = [], {}, 0, {}
+    while True:
+        proc = driver(base, out, rankings, resume=attempt > 0)
+        t0 = time.monotonic()
+        deadline = kill_times[attempt] if attempt < len(kill_times) else None
+        while proc.poll() is None:
+            person(rankings, out, waited)
+            if deadline is not None and time.monotonic() - t0 >= deadline:
+                state = json.loads((out / "state.json").read_text()) if (out / "state.json").is_file() else {}
+                proc.send_signal(signal.SIGKILL)
+                proc.wait()
+                if not kills:
+                    before_first_kill = episode_metrics(out)
+                kills.append({"after_s": round(deadline, 2), "iteration": state.get("iteration"),
+                              "last_phase": state.get("phase")})
+                break
+            time.sleep(0.1)
+        else:
+            output = proc.stdout.read()
+            assert proc.returncode == 0, f"attempt {attempt} failed ({proc.returncode}):\n{output[-4000:]}"
+            return kills, before_first_kill
+        attempt += 1
+        assert attempt < 20, "no progress"
+
+
+def episode_metrics(out: Path) -> dict[tuple[int, int], dict]:
+    return {(k, int(p.stem.split("_")[1])): json.loads(p.read_text())["metrics"]
+            for k in range(K) for p in sorted((out / f"iter_{k:03d}" / "rollouts").glob("ep_*.json"))}
+
+
+def check_run(out: Path, rankings: Path) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_prefpi.steering.checkpoints import load_policy
+
+    for k in range(K):
+        d = out / f"iter_{k:03d}"
+        ds = LeRobotDataset("local/x", root=d / "dataset")
+        assert ds.num_episodes == N and sorted(ds.meta.episodes["episode_index"]) == list(range(N))
+        assert sorted(ds.meta.episodes["prefpi/rank"]) == list(range(N))
+        assert json.loads((d / "ranking.json").read_text())["order"] == ORDERS[k]
+        assert sorted(p.name for p in (d / "rollouts").glob("ep_*.npz")) == [f"ep_{i:04d}.npz" for i in range(N)]
+        assert not list(d.rglob(".*.tmp")) and not list(d.glob(".*.tmp")), list(d.rglob(".*tmp*"))
+        load_policy(d / "pretrained_model")
+    served = [json.loads(line) for line in (rankings / "served.jsonl").read_text().splitlines()]
+    assert not [s for s in served if s["ranking_json_existed"]], served  # never asked again once stored
+    assert sorted({s["iteration"] for s in served}) == list(range(K))
+
+
+def test_sigkill_at_random_moments_then_resume(base, tmp_path):
+    reference = tmp_path / "reference"
+    t0 = time.monotonic()
+    run_to_completion(base, reference, tmp_path / "reference_rankings", [])
+    duration = time.monotonic() - t0  # one unfaulted run, start-up included
+    check_run(reference, tmp_path / "reference_rankings")
+    expected = episode_metrics(reference)
+    report = []
+    for seed in range(SEEDS):
+        rng = random.Random(seed)
+        # kill moments anywhere in an attempt (start-up, the imports, included); the first one
+        # late enough that episodes are on disk
+        kill_times = [rng.uniform(0.45, 0.9) * duration, rng.uniform(0.2, 0.6) * duration,
+                      rng.uniform(0.2, 0.6) * duration]
+        out, rankings = tmp_path / f"run_{seed}", tmp_path / f"rankings_{seed}"
+        kills, before = run_to_completion(base, out, rankings, kill_times)
+        check_run(out, rankings)
+        # what the first process rolled out before it was killed is the unfaulted run's, exactly
+        assert before and all(expected[key] == m for key, m in before.items()), (seed, kills)
+        report.append({"seed": seed, "kills": kills, "episodes_before_first_kill": len(before)})
+    out_file = Path(os.environ.get("FAULT_MATRIX_REPORT", tmp_path / "fault_matrix.json"))
+    out_file.write_text(json.dumps(report, indent=2))
+    print(json.dumps({"reference_run_s": round(duration, 1), "runs": report}))
+    assert all(r["kills"] for r in report)  # every schedule killed the driver at least once
