@@ -156,3 +156,21 @@ def test_a_hub_that_keeps_failing_stops_the_run_with_how_to_push_again(base, tmp
     resumed.dataset.repo_id, resumed.dataset.push_to_hub = "prefpi-user/faults", True
     run(resumed, src)
     assert src.calls == 1 and json.loads((out / "iter_000" / "push.json").read_text())["dataset"] == "iter_000"
+
+
+def test_a_dataset_whose_features_differ_from_the_policys_is_named(tmp_path):
+    from helpers import features_of, tiny_dataset, tiny_diffusion_backbone
+
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+    from lerobot_prefpi.steering.train import check_dataset_features
+
+    ds = tiny_dataset(tmp_path / "ds")
+    inp, out = features_of(ds)
+    cfg = PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=inp, output_features=out)
+    check_dataset_features(cfg, ds.meta.features, tmp_path / "ds")  # matching: fine
+    feats = {k: v for k, v in ds.meta.features.items() if k != "observation.environment_state"}
+    with pytest.raises(ValueError, match=r"has no feature 'observation.environment_state'"):
+        check_dataset_features(cfg, feats, tmp_path / "ds")
+    wrong = {**ds.meta.features, "action": {**ds.meta.features["action"], "shape": (7,)}}
+    with pytest.raises(ValueError, match=r"feature 'action' has shape \(7,\), the policy expects \(2,\)"):
+        check_dataset_features(cfg, wrong, tmp_path / "ds")

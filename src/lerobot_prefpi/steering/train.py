@@ -137,6 +137,8 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     first = LeRobotDataset(cfg.dataset.repo_id, root=dataset_roots[min(dataset_roots)])
+    for it, root in dataset_roots.items():
+        check_dataset_features(policy.config, LeRobotDataset(cfg.dataset.repo_id, root=root).meta.features, root)
     delta = resolve_delta_timestamps(policy.config, first.meta)
     datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
                 for it, root in dataset_roots.items()}
@@ -152,6 +154,21 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
         uncond, cond = list(buffers.preferred) or buffers.accumulated, []
     return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
                     mix=cfg.mix, progress=cfg.progress, desc=desc)
+
+
+def check_dataset_features(policy_config, features: dict, root: Path) -> None:
+    """The policy's input and output features must be in the dataset, with the same shapes."""
+    wanted = {**(policy_config.input_features or {}), **(policy_config.output_features or {})}
+    for key, feat in wanted.items():
+        have = features.get(key)
+        if have is None:
+            raise ValueError(f"dataset {root} has no feature {key!r}, which the policy needs (it has "
+                             f"{sorted(k for k in features if not k.startswith(('timestamp', 'frame_', 'episode_', 'index', 'task_')))}).")
+        shape = tuple(have["shape"])
+        if key.startswith("observation.image") and len(shape) == 3 and have.get("names", [None])[0] == "height":
+            shape = (shape[2], shape[0], shape[1])  # stored HWC, the policy's features are CHW
+        if shape != tuple(feat.shape):
+            raise ValueError(f"dataset {root}: feature {key!r} has shape {shape}, the policy expects {tuple(feat.shape)}.")
 
 
 def build_optimizer(params, settings: TrainSettings):
