@@ -1,5 +1,7 @@
 """Warm-started PrefPI fine-tune on the two branches, with LeRobot's optimizer/scheduler configs
-and ``accelerate`` (``accelerate launch lerobot-prefpi-steer ...`` runs it data-parallel).
+and ``accelerate``. pi0 / pi0.5 backbones train the paper's LoRA preset by default
+(``--train.peft=auto``; bf16, merged back into the weights after each fine-tune), diffusion a full
+fine-tune.
 
 Each training sample is a :class:`~lerobot_prefpi.steering.buffers.Draw`: an episode of D_acc
 (unconditional, original prompt) or of D+ (``[cfg]`` prompt), drawn 0.4 : 1 at the episode
@@ -9,6 +11,7 @@ level, and a frame uniform within it; the item is LeRobot's own dataset item for
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from collections.abc import Sequence
@@ -34,6 +37,9 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 
+PEFT_CHOICES = ("auto", "paper", "none")
+
+
 @dataclass
 class TrainSettings:
     """Fine-tune settings per iteration (defaults: the paper's)."""
@@ -51,6 +57,10 @@ class TrainSettings:
     cache_mb: int = 2048
     seed: int = 0  # sampling and training seed
     log_freq: int = 50  # progress-bar loss update every this many steps
+    # auto: the paper's LoRA preset for pi0 / pi05 backbones, a full fine-tune otherwise | paper | none
+    peft: str = "auto"
+    bf16: bool = True  # with the LoRA preset: PaliGemma + expert weights in bfloat16 (LeRobot's dtype=bfloat16)
+    gradient_checkpointing: bool = False  # pi0 / pi05: recompute activations in the backward pass (less memory)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size"):
@@ -61,6 +71,8 @@ class TrainSettings:
         for name in ("warmup_steps", "num_workers", "cache_mb"):
             if getattr(self, name) < 0:
                 raise ValueError(f"`train.{name}` must be >= 0, got {getattr(self, name)}.")
+        if self.peft not in PEFT_CHOICES:
+            raise ValueError(f"`train.peft` must be one of {PEFT_CHOICES}, got {self.peft!r}.")
 
 
 class BranchedEpisodes(torch.utils.data.Dataset):
@@ -143,6 +155,11 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
                 for it, root in dataset_roots.items()}
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb)
+    with training_view(policy, cfg.train, desc) as model:
+        return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc)
+
+
+def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc) -> TrainResult:
     if method == "dpo" and buffers.preferred and buffers.negative:
         from lerobot_prefpi.steering.dpo import dpo_finetune
 
@@ -154,6 +171,43 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
         uncond, cond = list(buffers.preferred) or buffers.accumulated, []
     return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
                     mix=cfg.mix, progress=cfg.progress, desc=desc)
+
+
+def uses_lora(policy, settings: TrainSettings) -> bool:
+    """Whether this fine-tune trains the paper's LoRA preset (``--train.peft``)."""
+    backbone = policy.config.backbone_type
+    if settings.peft == "paper" and backbone not in ("pi0", "pi05"):
+        raise ValueError(f"`train.peft=paper` is the LoRA preset of the pi0 / pi05 backbones, the policy's is "
+                         f"{backbone!r}; use --train.peft=none (or auto).")
+    return settings.peft == "paper" or (settings.peft == "auto" and backbone in ("pi0", "pi05"))
+
+
+@contextlib.contextmanager
+def training_view(policy, settings: TrainSettings, desc: str):
+    """The module to fine-tune: ``policy`` itself, or (LoRA preset) the policy wrapped by peft, merged
+    back into ``policy``'s own weights on exit, so the checkpoint is a plain ``prefpi`` one that
+    ``PrefPIPolicy.from_pretrained``, ``lerobot-eval`` and the sweep load without peft. Each
+    iteration adds fresh adapters to the merged weights of the last (warm start)."""
+    from lerobot_prefpi.policy.lora import apply_paper_lora, count_parameters
+
+    lora = uses_lora(policy, settings)
+    model = apply_paper_lora(policy, bf16=settings.bf16) if lora else policy
+    if settings.gradient_checkpointing:
+        inner = getattr(getattr(policy, "backbone", None), "model", None)
+        if not hasattr(inner, "gradient_checkpointing_enable"):
+            raise ValueError("`train.gradient_checkpointing` applies to the pi0 / pi05 backbones.")
+        inner.gradient_checkpointing_enable()
+    logger.info("%s: %s parameters%s", desc, count_parameters(model),
+                " (the paper's LoRA preset)" if lora else " (full fine-tune)")
+    try:
+        yield model
+    finally:
+        if settings.gradient_checkpointing:
+            policy.backbone.model.gradient_checkpointing_disable()
+        if lora:
+            model.merge_and_unload()  # LoRA folded into the weights; modules_to_save copies put back
+            for p in policy.parameters():
+                p.requires_grad_(True)
 
 
 def check_dataset_features(policy_config, features: dict, root: Path) -> None:
@@ -195,7 +249,7 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
         episodes, batch_size=settings.batch_size, sampler=sampler, num_workers=settings.num_workers,
         pin_memory=device.startswith("cuda"), persistent_workers=False,
     )
-    optimizer, scheduler = build_optimizer(policy.get_optim_params(), settings)
+    optimizer, scheduler = build_optimizer([p for p in policy.parameters() if p.requires_grad], settings)
     model, optimizer, scheduler = accelerator.prepare(policy, optimizer, scheduler)
     set_seed(settings.seed)
     model.train()
