@@ -309,3 +309,16 @@ def test_guidance_condition_path_and_action_margin_reach_every_checkpoint(base, 
     assert isinstance(policy.config.guidance, APGConfig) and policy.backbone.diffusion.condition_mlp is not None
     torch_bounds = policy.backbone.diffusion.action_bounds
     assert torch_bounds.shape == (7, 2) and float(torch_bounds[0, 0]) == bounds[0][0]
+
+
+def test_policy_overrides_on_the_command_line_reach_the_deployed_policy(base, tmp_path):
+    """--policy.path=<plain checkpoint> --policy.n_action_steps=2: the change is in every pi_k."""
+    src = FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+    cfg = make_cfg(base, out)
+    cfg.iterations = 1
+    assert cfg.policy.n_action_steps == 4
+    cfg.policy.n_action_steps = 2  # what --policy.n_action_steps=2 does to the parsed config
+    run(cfg, src)
+    saved = json.loads((out / "iter_000" / "pretrained_model" / "config.json").read_text())
+    assert saved["backbone"]["n_action_steps"] == 2 and saved["backbone"]["horizon"] == 8

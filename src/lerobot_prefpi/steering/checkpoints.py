@@ -17,19 +17,21 @@ logger = logging.getLogger(__name__)
 
 
 def load_policy(path: str | Path, *, device: str | None = None, guidance: GuidanceConfig | None = None,
-                condition_path: str = "embedding"):
+                condition_path: str = "embedding", config: PreTrainedConfig | None = None):
     """A ``PrefPIPolicy`` and its processors from a checkpoint dir.
 
     ``path`` may hold a ``prefpi`` checkpoint or a plain LeRobot one of a backbone type
     (``diffusion``, ``pi05``...): the latter is wrapped (same weights, new condition embedding,
     ``condition_path``). The processors (normalisation stats) are the checkpoint's own.
+    ``config``: the checkpoint's config as the command line changed it (``--policy.*`` on top of
+    ``--policy.path``, e.g. ``--policy.backbone.n_action_steps=5``); default: as saved.
     ``guidance`` (a copy of it) replaces the checkpoint's guidance.
     """
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
     path = Path(path)
-    cfg = PreTrainedConfig.from_pretrained(path)
+    cfg = config if config is not None else PreTrainedConfig.from_pretrained(path)
     if isinstance(cfg, PrefPIConfig):
         if device:
             cfg.device = device
@@ -37,6 +39,8 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance: Guidan
         policy = PrefPIPolicy.from_pretrained(path, config=cfg)
     else:
         kw = {"device": device} if device else {}
+        if config is not None:  # the plain checkpoint's config with the command line's changes
+            kw["backbone"] = config
         policy = PrefPIPolicy.from_backbone_pretrained(path, condition_path=condition_path, **kw)
     if guidance is not None:
         set_guidance(policy, guidance)

@@ -169,9 +169,10 @@ class SteeringRun:
                                             "settings": run_settings(self.cfg)})
 
     def _load(self, k: int):
+        first = k == 0  # the starting policy, with --policy.* applied; later ones as saved
         return load_policy(self._policy_path(k), device=self.cfg.device,
-                           guidance=self._deployed_guidance() if k == 0 else None,
-                           condition_path=self.cfg.condition_path)
+                           guidance=self._deployed_guidance() if first else None,
+                           condition_path=self.cfg.condition_path, config=self.cfg.policy if first else None)
 
     def _rollouts(self, k: int, policy, pre, post, n: int) -> list[EpisodeRecord]:
         """N episodes of pi_k; episodes already on disk are kept (the phase resumes episode by episode)."""
