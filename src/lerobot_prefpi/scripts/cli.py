@@ -35,6 +35,8 @@ def init_quiet_logging() -> None:
     init_logging()
     for handler in logging.getLogger().handlers:
         handler.addFilter(_DropExpected())
+    if int(os.environ.get("RANK", "0")) > 0:  # another process of a multi-process run: warnings only
+        logging.getLogger().setLevel(logging.WARNING)
 
 
 def check_choices(argv: Sequence[str], choices: Mapping[str, Callable[[], Sequence[str]]], prog: str) -> None:

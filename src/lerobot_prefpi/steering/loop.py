@@ -19,6 +19,11 @@ So ``--resume=true`` redoes exactly the phases whose artefact is missing, a kill
 loses at most the episode batch in flight, and a ranking once written is never asked for again.
 ``state.json`` records the run's starting policy and its progress (for people and for
 ``--resume`` checks); it does not decide what is skipped.
+
+Across processes (``accelerate launch --num_processes N lerobot-prefpi-steer ...``): the main
+process rolls out, ranks, selects and writes everything; every process fine-tunes its share of each
+batch (DDP through accelerate, gradients averaged); the processes meet before and after each
+fine-tune, and after each iteration.
 """
 
 from __future__ import annotations
@@ -72,10 +77,16 @@ class SteeringRun:
     """One steering run in ``output_dir``; :meth:`run` executes (or resumes) all iterations."""
 
     def __init__(self, cfg: SteerConfig, targets: list[RolloutTarget], preference: PreferenceSource):
+        import torch
+        from accelerate import PartialState
+
         self.cfg, self.targets, self.preference = cfg, targets, preference
         preference.top_fraction = cfg.top_fraction  # a person's page shows how many the driver will use
         self.out = Path(cfg.output_dir)
         self.state_path = self.out / "state.json"
+        cpu = str(cfg.device or "").startswith("cpu") or not torch.cuda.is_available()
+        self.procs = PartialState(cpu=cpu)  # one process unless launched with accelerate / torchrun
+        self.main = self.procs.is_main_process
 
     def iter_dir(self, k: int) -> Path:
         return self.out / f"iter_{k:03d}"
@@ -92,7 +103,9 @@ class SteeringRun:
 
     def run(self) -> list[dict[str, Any]]:
         cfg = self.cfg
-        self._check_output_dir()
+        if self.main:
+            self._check_output_dir()
+        self.procs.wait_for_everyone()
         history = []
         for k in range(cfg.iterations):
             if self.finished(k, "done"):
@@ -106,12 +119,14 @@ class SteeringRun:
                 history.append(m)
                 continue
             history.append(self.iteration(k))
-        if cfg.eval_rollouts:
+        if cfg.eval_rollouts and self.main:
             k = cfg.iterations
             history.append(read_json(self.iter_dir(k) / "metrics.json") if self.finished(k, "done")
                            else self.evaluate(k))
-        report.summarize(self.out, history, metric=getattr(cfg.preference, "metric", None),
-                         path_plot=self.targets[0].path_plot)
+        if self.main:
+            report.summarize(self.out, history, metric=getattr(cfg.preference, "metric", None),
+                             path_plot=self.targets[0].path_plot)
+        self.procs.wait_for_everyone()
         return history
 
     def iteration(self, k: int) -> dict[str, Any]:
@@ -120,6 +135,12 @@ class SteeringRun:
         clock = _PhaseClock()
         with clock("load"):
             policy, pre, post = self._load(k)                                # pi_k
+        if not self.main:  # another process of a multi-process run: the fine-tune only
+            self.procs.wait_for_everyone()
+            buffers = Buffers.from_json(read_json(self.iter_dir(k) / ARTEFACTS["select"]))
+            self._train(k, policy, pre, post, buffers)
+            self.procs.wait_for_everyone()
+            return {}
         with clock("rollout"):
             records = self._rollouts(k, policy, pre, post, self.cfg.rollouts)   # D_k
         success = {r.episode: bool(r.success) for r in records}  # None (no detector): a person marks it
@@ -128,6 +149,7 @@ class SteeringRun:
         preferred, buffers = self._select(k, ranking, success)               # D+_k, D+, D_acc
         with clock("dataset"):
             self._dataset(k, records, ranking, preferred, success)            # -> LeRobot dataset
+        self.procs.wait_for_everyone()
         with clock("train"):
             train = self._train(k, policy, pre, post, buffers)               # pi_{k+1}
         with clock("push"):
@@ -136,9 +158,10 @@ class SteeringRun:
         metrics["timing_s"] = clock.seconds  # this process's wall time per phase (a resumed phase counts 0)
         self._finish(k, "done", metrics)
         report.log_iteration(metrics)
+        self.procs.wait_for_everyone()
         return metrics
 
-    def evaluate(self, k: int) -> dict[str, Any]:
+    def evaluate(self, k: int) -> dict[str, Any]:  # the main process only
         """Roll out pi_k (the final policy) ``eval_rollouts`` times; no ranking, no training."""
         logger.info("=== evaluation of the final policy pi_%d: %d rollouts -> %s", k, self.cfg.eval_rollouts,
                     self.iter_dir(k))
@@ -240,10 +263,12 @@ class SteeringRun:
                                                               buffers.iterations()}, buffers, cfg,
                                      desc=f"iter {k} {cfg.method}")
             set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s guidance (baselines: the uncond branch)
-            if cfg.action_margin is not None:
+            if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)
-        save_checkpoint(policy, pre, post, d / "pretrained_model")
-        self._finish(k, "train", TrainResult.to_json(result))
+        if self.main:
+            save_checkpoint(policy, pre, post, d / "pretrained_model")
+            self._finish(k, "train", TrainResult.to_json(result))
+        self.procs.wait_for_everyone()  # the others load pi_{k+1} next
         return result
 
     def _push(self, k: int) -> None:

@@ -238,10 +238,11 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
              cond: Sequence[EpisodeRef], settings: TrainSettings, *, uncond_ratio: float,
              mix: str = "branch", progress: bool = True, desc: str = "train") -> TrainResult:
     """Fine-tune ``policy`` in place on the two branches; returns the loss curve."""
-    from accelerate import Accelerator
+    from accelerate import Accelerator, DistributedDataParallelKwargs
 
     device = str(policy.config.device or "cpu")
-    accelerator = Accelerator(cpu=device == "cpu", step_scheduler_with_optimizer=False)
+    accelerator = Accelerator(cpu=device == "cpu", step_scheduler_with_optimizer=False,
+                              kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
     lengths = {ref: episodes.episode_length(ref) for ref in {*uncond, *cond}}
     sampler = BranchMixSampler(uncond, cond, lengths, ratio=uncond_ratio, mix=mix,
                                seed=settings.seed + accelerator.process_index)
@@ -274,4 +275,16 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
     result.cond_fraction = cond_seen / settings.steps
     accelerator.unwrap_model(model).eval()
     accelerator.wait_for_everyone()
+    if accelerator.num_processes > 1:
+        check_synchronised(accelerator, [p for p in policy.parameters() if p.requires_grad])
     return result
+
+
+def check_synchronised(accelerator, params) -> None:
+    """Every process must end the fine-tune with the same weights (DDP averaged the gradients)."""
+    local = torch.stack([torch.sum(p.detach().double()) for p in params]).sum().reshape(1)
+    every = accelerator.gather(local.to(accelerator.device))
+    if not torch.allclose(every, every[0].expand_as(every), rtol=0, atol=0):
+        raise RuntimeError(f"the fine-tune's processes ended with different weights (checksums {every.tolist()}).")
+    logger.info("fine-tune: weights identical on all %d processes (checksum %.6f)", accelerator.num_processes,
+                float(every[0]))
