@@ -96,7 +96,7 @@ def two_pass(plain: PI05Policy, obs: dict, noise: torch.Tensor, guidance: Classi
     v_u, v_c = velocities
     with torch.no_grad():
         return flow_matching.euler_integrate(
-            lambda x, t: guidance.combine(v_u(x, t), v_c(x, t), round((1 - float(t[0])) * n) / n), noise, n)
+            lambda x, t: guidance.combine(v_u(x, t), v_c(x, t), round((1 - float(t[0])) * n), n), noise, n)
 
 
 def main(argv: list[str] | None = None) -> None:
