@@ -20,7 +20,7 @@ from typing import Any
 # (message start) of LeRobot log records that say nothing a user of these CLIs can act on: the
 # CPU-machine notices, and the plugin discovery reporting this very plugin
 _EXPECTED_ON_CPU = ("No accelerated backend detected", "Device 'None' is not available",
-                    "Imported third-party plugin: lerobot_policy_prefpi")
+                    "Imported third-party plugin: lerobot_policy_prefpi", "Using video codec:")
 
 
 class _DropExpected(logging.Filter):
@@ -32,7 +32,10 @@ def init_quiet_logging() -> None:
     """LeRobot's ``init_logging``, without the CPU-machine notices (on every handler, LeRobot's too)."""
     from lerobot.utils.utils import init_logging
 
+    import datasets
+
     init_logging()
+    datasets.disable_progress_bars()  # LeRobot's dataset writes: one "Map" bar per episode otherwise
     for handler in logging.getLogger().handlers:
         handler.addFilter(_DropExpected())
     if int(os.environ.get("RANK", "0")) > 0:  # another process of a multi-process run: warnings only
