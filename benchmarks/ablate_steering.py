@@ -39,6 +39,7 @@ ARMS: dict[str, list[str]] = {
     "guidance_stop05": [*POST, "--guidance.stop=0.5"],
     "guidance_w8_stop05": [*POST, "--guidance.scale=8", "--guidance.stop=0.5"],
     "guidance_w8": [*POST, "--guidance.scale=8"],
+    "guidance_w2": [*POST, "--guidance.scale=2"],
     "guidance_start03": [*POST, "--guidance.start=0.3"],
     "guidance_apg": [*POST, "--guidance.type=apg", "--guidance.norm_threshold=1.0", "--guidance.eta=0.0"],
     "action_margin": [*POST, "--action_margin=0.1"],

@@ -39,6 +39,7 @@ def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
                f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
                f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={1000 + 7919 * seed}",
                f"--guidance.scale={args.w}", f"--eval_rollouts={args.eval_rollouts or args.rollouts}",
+               *args.extra,
                f"--output_dir={out}", "--progress=false",
                f"--resume={str((out / 'state.json').is_file()).lower()}"]
         print(" ".join(cmd), flush=True)
@@ -65,6 +66,8 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=3e-5)
     p.add_argument("--w", type=float, default=5.0)
+    p.add_argument("--extra", nargs="*", default=[], metavar="OPTION",
+                   help="more lerobot-prefpi-steer options for every run, e.g. --extra=--guidance.type=apg")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
     args = p.parse_args()
     if not Path(args.policy, "model.safetensors").is_file():
