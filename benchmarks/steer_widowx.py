@@ -66,8 +66,8 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=3e-5)
     p.add_argument("--w", type=float, default=5.0)
-    p.add_argument("--extra", nargs="*", default=[], metavar="OPTION",
-                   help="more lerobot-prefpi-steer options for every run, e.g. --extra=--guidance.type=apg")
+    p.add_argument("--extra", action="append", default=[], metavar="OPTION",
+                   help="one more lerobot-prefpi-steer option for every run (repeatable), e.g. --extra=--guidance.type=apg")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
     args = p.parse_args()
     if not Path(args.policy, "model.safetensors").is_file():
