@@ -16,6 +16,18 @@ import lerobot_prefpi  # noqa: F401
 BIN = Path(sys.executable).parent
 
 
+@pytest.fixture(autouse=True)
+def _restore_logging():
+    """The CLIs' main() installs its own root handlers on the captured stderr: put pytest's back."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
+
+
 @pytest.fixture(scope="module")
 def base(tmp_path_factory) -> Path:
     return widowx_base_policy(tmp_path_factory.mktemp("cli"))

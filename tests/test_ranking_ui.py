@@ -610,8 +610,8 @@ def test_driver_waits_for_the_page_and_uses_exactly_that_selection(browser, base
         drv = browser
         drv.get(source.url)
         until(drv, "return document.querySelectorAll('#grid .card').length === 4", timeout=180)
-        vids = wait_videos_loaded(drv, 4)  # state-only policy: the recorded render() view
-        assert {v[1] for v in vids} == {"render"}
+        vids = wait_videos_loaded(drv, 8)  # state-only policy: the WidowX views recorded for people
+        assert {v[1] for v in vids} == {"side", "agentview"}
         assert (out / "iter_000" / "rollouts" / "ep_0003.render.npz").is_file()
         assert "history" not in result and "error" not in result  # the driver is waiting
         # the tiny random policy never succeeds: the person marks 0, 1, 2 succeeded -> pick ceil(1.2) = 2

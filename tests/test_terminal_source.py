@@ -92,4 +92,4 @@ def test_in_the_driver(tmp_path):
     d = out / "iter_000"
     assert json.loads((d / "selection.json").read_text())["preferred"] == [3, 1]
     assert json.loads((d / "ranking.json").read_text())["order"] == [3, 1, 0, 2]
-    assert (d / "videos" / "ep_0000.render.mp4").is_file()
+    assert (d / "videos" / "ep_0000.side.mp4").is_file() and (d / "videos" / "ep_0000.agentview.mp4").is_file()
