@@ -2,8 +2,10 @@
 # The bundled default main job, end to end on a CPU (no Hub; datasets stay local):
 #   1. scripted-expert demonstrations on the WidowX 250 sim (transport heights spread around 10 cm)
 #   2. a small base diffusion policy trained on them with LeRobot's own `lerobot-train`
-#   3. PrefPI iterations steering the transport height upward with the scripted height scorer
-#   4. summary table + plots (outputs/widowx_height/steer/{learning_curve,trajectories}.png)
+#   3. PrefPI iterations steering the transport height upward with the scripted height scorer,
+#      then rollouts of the final policy
+#   4. summary table + plots (outputs/widowx_height/steer/{learning_curve,trajectories}.png) and the
+#      time each stage took
 # Re-running skips the stages that already finished; a killed steering run resumes.
 # Sizes can be overridden from the environment, e.g. BASE_STEPS=6000 ITERATIONS=5 bash examples/widowx_height.sh
 set -euo pipefail
@@ -19,37 +21,57 @@ SCENE="${SCENE:-0.2}"   # cube/plate pose randomisation (1 = full workspace); sm
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
 [ -d "$MENAGERIE_ROOT/trossen_wx250s" ] || unset MENAGERIE_ROOT   # then mujoco_menagerie downloads it once
 export MUJOCO_GL="${MUJOCO_GL:-egl}" WANDB_MODE=disabled HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
+export HF_DATASETS_DISABLE_PROGRESS_BARS=1   # LeRobot's dataset writes: no per-episode "Map" bars
 BIN=.venv/bin
 step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
+declare -a STAGES=()
+timed() {  # timed NAME CMD...: run CMD, remember how long it took
+  local name=$1; shift; local t0=$SECONDS
+  "$@"
+  STAGES+=("$(printf '%-44s %6d s' "$name" $((SECONDS - t0)))")
+}
 
 step "1/3 scripted demonstrations: $DEMOS episodes, state observations, arcs peaking at 6-14 cm, scene randomisation $SCENE -> $OUT/demos"
-if [ ! -f "$OUT/demos/meta/info.json" ]; then
+demos() {
+  if [ -f "$OUT/demos/meta/info.json" ]; then echo "already there"; return; fi
   $BIN/lerobot-prefpi-demos --repo_id=local/widowx_height_demos --root="$OUT/demos" --overwrite=true \
     --num_episodes="$DEMOS" --cameras='[]' --height.center=0.10 --height.spread=0.08 \
     --scene_randomization="$SCENE" --mirror_scene=false --carry_path=arc
-else echo "already there"; fi
+}
+timed "1 demonstrations ($DEMOS episodes)" demos
 
 step "2/3 base diffusion policy with lerobot-train: $BASE_STEPS steps -> $OUT/base"
 BASE="$OUT/base/checkpoints/last/pretrained_model"
-if [ ! -f "$BASE/model.safetensors" ]; then
+base() {
+  if [ -f "$BASE/model.safetensors" ]; then echo "already there"; return; fi
   rm -rf "$OUT/base"
-  $BIN/lerobot-train --policy.type=diffusion --policy.device=cpu --policy.push_to_hub=false \
+  # A 1.1 M-parameter UNet (down_dims 32/64/128) at batch 64: LeRobot's data loading costs as much as
+  # the model step on two cores, so two loader workers feed one single-threaded training process
+  # (benchmarks/base_learning_curve.py; docs/benchmarks.md "The main job").
+  OMP_NUM_THREADS=1 $BIN/lerobot-train --policy.type=diffusion --policy.device=cpu --policy.push_to_hub=false \
     --dataset.repo_id=local/widowx_height_demos --dataset.root="$OUT/demos" \
-    --policy.horizon=16 --policy.n_action_steps=4 --policy.n_obs_steps=2 '--policy.down_dims=[64,128,256]' \
+    --policy.horizon=16 --policy.n_action_steps=4 --policy.n_obs_steps=2 '--policy.down_dims=[32,64,128]' \
     --policy.noise_scheduler_type=DDIM --policy.num_inference_steps=10 \
     '--policy.normalization_mapping={"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ACTION": "MIN_MAX", "ENV": "MIN_MAX"}' \
     --policy.optimizer_lr=1e-3 --policy.scheduler_warmup_steps=200 \
-    --batch_size=64 --steps="$BASE_STEPS" --save_freq="$BASE_STEPS" --log_freq=250 --num_workers=1 \
+    --batch_size=64 --steps="$BASE_STEPS" --save_freq="$BASE_STEPS" --log_freq=1000 --num_workers=2 \
     --output_dir="$OUT/base"
-else echo "already there"; fi
+}
+timed "2 base policy (lerobot-train, $BASE_STEPS steps)" base
 
 step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport, then $ROLLOUTS rollouts of the final policy -> $OUT/steer"
-RESUME=false; [ -f "$OUT/steer/state.json" ] && RESUME=true
-$BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
-  --env.scene_randomization="$SCENE" --env.mirror_scene=false \
-  --preference.type=height --iterations="$ITERATIONS" --rollouts="$ROLLOUTS" --n_envs=6 \
-  --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=3e-5 --guidance.scale=5 \
-  --eval_rollouts="$ROLLOUTS" \
-  --output_dir="$OUT/steer" --resume=$RESUME
+steer() {
+  local resume=false; [ -f "$OUT/steer/state.json" ] && resume=true
+  $BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
+    --env.scene_randomization="$SCENE" --env.mirror_scene=false \
+    --preference.type=height --iterations="$ITERATIONS" --rollouts="$ROLLOUTS" --n_envs=6 \
+    --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=3e-5 --guidance.scale=5 \
+    --eval_rollouts="$ROLLOUTS" \
+    --output_dir="$OUT/steer" --resume=$resume
+}
+timed "3 PrefPI ($ITERATIONS x $ROLLOUTS rollouts + fine-tunes, $ROLLOUTS final)" steer
 
 echo; echo "plots: $OUT/steer/learning_curve.png $OUT/steer/trajectories.png; per-iteration data: $OUT/steer/iter_*/"
+echo; echo "time per stage (this run; a stage found finished counts ~0):"
+printf '  %s\n' "${STAGES[@]}"
+echo "  $(printf '%-44s %6d s' 'total' "$SECONDS")"

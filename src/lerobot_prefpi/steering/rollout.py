@@ -195,15 +195,6 @@ def _trajectory(infos: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[st
     return out
 
 
-def _views(target) -> dict[str, np.ndarray]:
-    """What people watch of this step: the target's named views, else its ``render()`` frame."""
-    views = getattr(target, "render_views", None)
-    if callable(views):
-        return views() or {}
-    frame = target.render() if hasattr(target, "render") else None
-    return {} if frame is None else {"frames": np.asarray(frame)}
-
-
 def rollout_episodes(
     targets: Sequence[Any],
     act: Callable[[dict[str, Any]], np.ndarray],
@@ -260,7 +251,7 @@ def rollout_episodes(
                     continue
                 frames[j].append({**flatten_observation(obs[j]), "action": actions[j]})
                 if render:
-                    rendered[j].append(_views(target))
+                    rendered[j].append(target.render_views())
                 o, _, terminated, truncated, info = target.step(actions[j])
                 obs[j] = o
                 infos[j].append(info)

@@ -178,6 +178,11 @@ class GymTarget:
         """The env's ``render()`` frame (HxWx3 uint8 for ``render_mode="rgb_array"``), for people."""
         return self.env.render()
 
+    def render_views(self) -> dict[str, np.ndarray]:
+        """What people watch of this step: ``{"frames": render()}`` (nothing when the env renders none)."""
+        frame = self.render()
+        return {} if frame is None else {"frames": np.asarray(frame)}
+
     def close(self) -> None:
         self.env.close()
 

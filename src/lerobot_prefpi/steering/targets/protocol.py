@@ -64,4 +64,9 @@ class RolloutTarget(Protocol):
         """Whether the finished episode succeeded; None = no detector -> the operator marks success."""
         ...
 
+    def render_views(self) -> dict[str, np.ndarray]:
+        """What people watch of this step (recorded when the preference source wants video):
+        view name -> (H, W, 3) uint8; {} when the target renders nothing."""
+        ...
+
     def close(self) -> None: ...

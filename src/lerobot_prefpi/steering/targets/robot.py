@@ -148,6 +148,10 @@ class RobotTarget:
     def episode_success(self, infos: list[Info]) -> bool | None:
         return None if self.success_fn is None else self.success_fn(infos)
 
+    def render_views(self) -> dict[str, np.ndarray]:
+        """What people watch: the robot's cameras are in the observations already."""
+        return {}
+
     def close(self) -> None:
         if self.disconnect_on_close and self.robot.is_connected:
             self.robot.disconnect()

@@ -41,6 +41,6 @@ class WidowXSimTarget(GymTarget):
                          success_fn=success_fn or any_is_success,
                          gym_kwargs=None if env is not None else {**(gym_kwargs or {}), **kwargs}, **target_kw)
 
-    def render_views(self) -> dict[str, np.ndarray] | None:
+    def render_views(self) -> dict[str, np.ndarray]:
         """Each view people watch (the env's ``render_views``): view -> (H, W, 3) uint8."""
-        return self.env.unwrapped.render_view_frames()
+        return self.env.unwrapped.render_view_frames() or {}
