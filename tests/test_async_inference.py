@@ -50,6 +50,7 @@ def checkpoint(assets, tmp_path):  # noqa: F811
 
 
 def test_lerobots_policy_server_serves_a_guided_prefpi_checkpoint(checkpoint, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # LeRobot's server opens its log file under ./logs when its module is imported
     import grpc
     from lerobot.async_inference.configs import PolicyServerConfig
     from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
@@ -59,7 +60,6 @@ def test_lerobots_policy_server_serves_a_guided_prefpi_checkpoint(checkpoint, tm
 
     from lerobot_prefpi.scripts.serve import allow_prefpi
 
-    monkeypatch.chdir(tmp_path)  # LeRobot's server logs into ./logs
     allow_prefpi()
     port = free_port()
     policy_server = PolicyServer(PolicyServerConfig(host="127.0.0.1", port=port, fps=10, inference_latency=0.0,
