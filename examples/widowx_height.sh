@@ -21,14 +21,24 @@ SCENE="${SCENE:-0.2}"   # cube/plate pose randomisation (1 = full workspace); sm
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
 [ -d "$MENAGERIE_ROOT/trossen_wx250s" ] || unset MENAGERIE_ROOT   # then mujoco_menagerie downloads it once
 export MUJOCO_GL="${MUJOCO_GL:-egl}" WANDB_MODE=disabled HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
-export HF_DATASETS_DISABLE_PROGRESS_BARS=1   # LeRobot's dataset writes: no per-episode "Map" bars
 BIN=.venv/bin
 step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
 declare -a STAGES=()
 timed() {  # timed NAME CMD...: run CMD, remember how long it took
   local name=$1; shift; local t0=$SECONDS
   "$@"
-  STAGES+=("$(printf '%-44s %6d s' "$name" $((SECONDS - t0)))")
+  STAGES+=("$(printf '%-60s %6d s' "$name" $((SECONDS - t0)))")
+}
+# lerobot-train's output without its ~140-line config dump (kept, with everything else, in the log
+# file given as $1); progress bars pass through as they are drawn
+without_config_dump() {
+  tee "$1" | perl -e '$| = 1; my ($buf, $skip) = ("", 0);
+    while (sysread(STDIN, my $chunk, 4096)) { $buf .= $chunk;
+      while ($buf =~ s/^([^\r\n]*[\r\n])//) { my $l = $1;
+        $skip = 1 if $l =~ /_train\.py:\d+ \{/;
+        if ($skip) { $skip = 0 if $l =~ /\}\}\s*$/; next }
+        print $l } }
+    print $buf;'
 }
 
 step "1/3 scripted demonstrations: $DEMOS episodes, state observations, arcs peaking at 6-14 cm, scene randomisation $SCENE -> $OUT/demos"
@@ -55,7 +65,8 @@ base() {
     '--policy.normalization_mapping={"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ACTION": "MIN_MAX", "ENV": "MIN_MAX"}' \
     --policy.optimizer_lr=1e-3 --policy.scheduler_warmup_steps=200 \
     --batch_size=64 --steps="$BASE_STEPS" --save_freq="$BASE_STEPS" --log_freq=1000 --num_workers=2 \
-    --output_dir="$OUT/base"
+    --output_dir="$OUT/base" 2>&1 | without_config_dump "$OUT/base_train.log"
+  echo "lerobot-train's full log (its configuration included): $OUT/base_train.log"
 }
 timed "2 base policy (lerobot-train, $BASE_STEPS steps)" base
 
@@ -74,4 +85,4 @@ timed "3 PrefPI ($ITERATIONS x $ROLLOUTS rollouts + fine-tunes, $ROLLOUTS final)
 echo; echo "plots: $OUT/steer/learning_curve.png $OUT/steer/trajectories.png; per-iteration data: $OUT/steer/iter_*/"
 echo; echo "time per stage (this run; a stage found finished counts ~0):"
 printf '  %s\n' "${STAGES[@]}"
-echo "  $(printf '%-44s %6d s' 'total' "$SECONDS")"
+echo "  $(printf '%-60s %6d s' 'total' "$SECONDS")"

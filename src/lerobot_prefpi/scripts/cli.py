@@ -36,6 +36,7 @@ def init_quiet_logging() -> None:
 
     init_logging()
     datasets.disable_progress_bars()  # LeRobot's dataset writes: one "Map" bar per episode otherwise
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL: "No OpenGL_accelerate module loaded"
     for handler in logging.getLogger().handlers:
         handler.addFilter(_DropExpected())
     if int(os.environ.get("RANK", "0")) > 0:  # another process of a multi-process run: warnings only

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import io
 import logging
 import shutil
 from pathlib import Path
@@ -36,7 +38,8 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance: Guidan
         if device:
             cfg.device = device
         cfg.sync_backbone()
-        policy = PrefPIPolicy.from_pretrained(path, config=cfg)
+        with contextlib.redirect_stdout(io.StringIO()):  # LeRobot prints "Loading weights from local directory"
+            policy = PrefPIPolicy.from_pretrained(path, config=cfg)
     else:
         kw = {"device": device} if device else {}
         if config is not None:  # the plain checkpoint's config with the command line's changes

@@ -1,0 +1,35 @@
+"""The README's first command at its shortest configuration: it runs through, and its terminal
+shows the stages, progress bars and tables, with no traceback and no third-party noise."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# what a first-time user would read as "broken" or as noise
+NOISE = ("Traceback", "Warning:", "warnings.warn", "libtorchcodec", "Could not load", "OpenGL_accelerate",
+         "Loading weights from local directory", "'batch_size':")
+
+
+def test_shortest_main_job_prints_stages_and_tables_only(tmp_path):
+    env = {**os.environ, "OUT": str(tmp_path / "job"), "DEMOS": "2", "BASE_STEPS": "10", "ITERATIONS": "1",
+           "ROLLOUTS": "2", "FT_STEPS": "5"}
+    env.pop("PYTHONWARNINGS", None)
+    proc = subprocess.run(["bash", str(ROOT / "examples" / "widowx_height.sh")], capture_output=True, text=True,
+                          env=env, timeout=900)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-3000:]
+    for needle in NOISE:
+        assert needle not in out, (needle, out[-3000:])
+    for stage in ("== 1/3 scripted demonstrations", "== 2/3 base diffusion policy", "== 3/3 PrefPI",
+                  "the final policy, evaluated", "time per stage"):
+        assert stage in out, stage
+    assert re.search(r"^\s+total\s+\d+ s$", out, re.M), out[-1000:]
+    job = tmp_path / "job"
+    assert (job / "base" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    assert "'batch_size': 64" in (job / "base_train.log").read_text()  # the config dump is kept, in the log
+    assert (job / "steer" / "learning_curve.png").is_file() and (job / "steer" / "trajectories.png").is_file()
