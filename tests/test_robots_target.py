@@ -12,7 +12,7 @@ from widowx_helpers import GYM_ID
 
 from lerobot_prefpi.envs.widowx import constants as C
 from lerobot_prefpi.envs.widowx.expert import ExpertConfig, ScriptedExpert
-from lerobot_prefpi.envs.widowx.metrics import episode_metrics
+from lerobot_prefpi.envs.widowx.metrics import METRIC_KEYS, episode_metrics
 from lerobot_prefpi.steering.targets import (
     GymTarget,
     ObsMapping,
@@ -61,7 +61,7 @@ def _roll(target, policy, seed=0, max_steps=200):
 def test_gym_target_maps_goal_dict_observations():
     target = GymTarget(GoalReach(), task="reach the goal",
                        obs_mapping=ObsMapping(agent_pos=["observation"], environment_state=["desired_goal"]))
-    assert isinstance(target, RolloutTarget) and target.fps == 25
+    assert isinstance(target, RolloutTarget) and target.fps == 25 and dict(target.metric_labels) == {}
     assert set(target.observation_space.spaces) == {"agent_pos", "environment_state"}
 
     def go_to_goal(obs):
@@ -130,6 +130,9 @@ def test_widowx_id_with_a_task_keeps_the_widowx_metrics():
         _, info = target.reset(seed=0)
         _, _, _, _, step = target.step(np.zeros(7, np.float32))
         assert "max_height_grasped" in target.episode_metrics([info, step])
+        # plots name the metric with its unit
+        assert target.metric_labels[target.default_metric].endswith("[m]")
+        assert set(target.metric_labels) == set(METRIC_KEYS)
     finally:
         target.close()
 
@@ -142,6 +145,7 @@ def test_robot_bridge_drives_the_sim_end_to_end(tmp_path):
     target = make_target(robot=WidowXSimRobotConfig(calibration_dir=tmp_path, camera_names=["wrist"],
                                                     image_height=32, image_width=40))
     assert isinstance(target, RobotTarget) and isinstance(target, RolloutTarget)
+    assert target.metric_labels["completion_time"] == "completion time [s]"
     assert target.observation_space["pixels"]["wrist"].shape == (32, 40, 3)
     cfg = ExpertConfig(transport_height=0.08)
     expert = ScriptedExpert(cfg)

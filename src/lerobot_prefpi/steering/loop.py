@@ -124,8 +124,9 @@ class SteeringRun:
             history.append(read_json(self.iter_dir(k) / "metrics.json") if self.finished(k, "done")
                            else self.evaluate(k))
         if self.main:
-            report.summarize(self.out, history, metric=getattr(cfg.preference, "metric", None),
-                             path_plot=self.targets[0].path_plot)
+            metric = getattr(cfg.preference, "metric", None)
+            report.summarize(self.out, history, metric=metric, path_plot=self.targets[0].path_plot,
+                             metric_label=getattr(self.targets[0], "metric_labels", {}).get(metric))
         self.procs.wait_for_everyone()
         return history
 

@@ -66,70 +66,100 @@ def summary_table(history: list[dict[str, Any]], metric: str | None) -> str:
 
 
 def summarize(out: Path, history: list[dict[str, Any]], metric: str | None = None,
-              path_plot: PathPlot | None = None) -> None:
+              path_plot: PathPlot | None = None, metric_label: str | None = None) -> None:
     """Print the table; write ``summary.json``, ``learning_curve.png`` and (when the target says how
-    to draw its rollouts) ``trajectories.png``."""
+    to draw its rollouts) ``trajectories.png``. ``metric_label``: the metric's name with its unit
+    on the plots (default: the metric's name)."""
     out = Path(out)
     table = summary_table(history, metric)
     print("\n" + table + "\n", flush=True)
     atomic_write_json(out / "summary.json", {"metric": metric, "history": history})
-    plot_learning_curve(history, metric or "success", out / "learning_curve.png")
+    plot_learning_curve(history, metric or "success", out / "learning_curve.png", label=metric_label)
     if path_plot is not None:
         plot_trajectories(out, len(history), out / "trajectories.png", path_plot)
     logger.info("summary written to %s", out)
 
 
 def plot_metric_and_success(x, xlabel: str, metric: str, mean, std, mean_successful, success_pct,
-                            path: Path, title: str) -> None:
-    """Two panels: the metric over all rollouts (mean ± std) and over the successful ones, and the
-    success rate, against ``x`` (iterations, or guidance scales for a sweep)."""
+                            path: Path, title: str, *, xticklabels: list[str] | None = None,
+                            reference: tuple[float, str] | None = None, suptitle: str | None = None) -> None:
+    """Two panels: the metric over all rollouts (mean ± std, a failure counts as it scored) and over
+    the successful ones, and the success rate, against ``x`` (iterations, or guidance scales for a
+    sweep). ``metric``: the axis label (name and unit); ``reference``: (value, label) drawn as a
+    dashed line (e.g. the base policy's mean)."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(9, 3.5))
+    fig = Figure(figsize=(10, 3.9))
     a, b = fig.subplots(1, 2)
     a.errorbar(x, mean, yerr=std, marker="o", capsize=3, label="all rollouts (mean ± std)")
     a.plot(x, mean_successful, marker="s", ls="--", label="successful rollouts (mean)")
+    if reference is not None and np.isfinite(reference[0]):
+        a.axhline(reference[0], color="grey", ls=":", lw=1, label=reference[1])
     a.legend(fontsize=8)
-    a.set(xlabel=xlabel, ylabel=metric, title=f"{metric} {title}")
+    a.set(xlabel=xlabel, ylabel=metric, title=title)
     b.plot(x, success_pct, marker="o", color="tab:green")
-    b.set(xlabel=xlabel, ylabel="success rate [%]", ylim=(0, 105), title=f"success rate {title}")
+    b.set(xlabel=xlabel, ylabel="success rate [%]", ylim=(0, 105), title=f"success rate, {title}")
     for ax in (a, b):
-        ax.set_xticks(list(x))
+        ax.set_xticks(list(x), labels=xticklabels)
         ax.grid(alpha=0.3)
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
 
-def plot_learning_curve(history, metric: str, path: Path) -> None:
+def _iteration_label(m: dict[str, Any]) -> str:
+    k = m["iteration"]
+    if m.get("evaluation"):
+        return f"{k}\nfinal pi_{k}"
+    return f"{k}\nbase pi_0" if k == 0 else str(k)
+
+
+def plot_learning_curve(history, metric: str, path: Path, label: str | None = None) -> None:
+    """The metric and the success rate of each iteration's rollouts (iteration k rolls out pi_k; 0 is
+    the starting policy, a last "final" one the evaluation of the last fine-tune)."""
     def stat(m, key, field):
         return m.get(key, {}).get(metric, _stats([]))[field]
 
-    plot_metric_and_success([m["iteration"] for m in history], "iteration (rollouts of pi_k)", metric,
+    n = sum(1 for m in history if not m.get("evaluation"))
+    base = stat(history[0], "metrics_successful", "mean") if history else float("nan")
+    plot_metric_and_success([m["iteration"] for m in history], "iteration k (rollouts of pi_k)", label or metric,
                             [stat(m, "metrics", "mean") for m in history], [stat(m, "metrics", "std") for m in history],
                             [stat(m, "metrics_successful", "mean") for m in history],
-                            [100 * m["success_rate"] for m in history], path, "per iteration")
+                            [100 * m["success_rate"] for m in history], path, "per iteration",
+                            xticklabels=[_iteration_label(m) for m in history],
+                            reference=(base, "base policy, successful rollouts"),
+                            suptitle=f"PrefPI: {n} iteration{'s' * (n != 1)} of "
+                                     f"{history[0].get('rollouts', '?') if history else '?'} ranked rollouts")
 
 
 def plot_trajectories(out: Path, n_iterations: int, path: Path, plot: PathPlot) -> None:
     """The target's paths (side view: distance travelled vs height) of the first and last iteration."""
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
     shown = sorted({0, n_iterations - 1})
-    fig = Figure(figsize=(5 * len(shown), 3.5))
-    axes = fig.subplots(1, len(shown), squeeze=False)
+    fig = Figure(figsize=(5.2 * len(shown), 4))
+    axes = fig.subplots(1, len(shown), squeeze=False, sharey=True)
     for ax, k in zip(axes[0], shown, strict=True):
         rdir = out / f"iter_{k:03d}" / "rollouts"
+        n_ok = n_all = 0
         for p in sorted(rdir.glob("ep_*.json")):
             meta = read_json(p)
             pos = np.asarray(meta["trajectory"].get(plot.key, []), dtype=float)
             if pos.ndim != 2 or len(pos) < 2:
                 continue
+            n_all += 1
+            n_ok += bool(meta["success"])
             dist = np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)
             ax.plot(dist, pos[:, 2], color="tab:blue" if meta["success"] else "tab:red", alpha=0.5, lw=1)
         final = read_json(out / f"iter_{k:03d}" / "metrics.json", {}).get("evaluation")
-        label = f"final policy pi_{k} (evaluation)" if final else f"iteration {k}"
-        ax.set(title=f"{label}: {plot.title} (blue = success)", xlabel="horizontal distance from start [m]",
-               ylabel=plot.ylabel)
+        label = f"final policy pi_{k} (evaluation)" if final else ("base policy pi_0" if k == 0 else f"pi_{k}")
+        ax.set(title=f"{label}: {n_ok}/{n_all} successful", xlabel="horizontal distance from start [m]")
+        ax.legend(handles=[Line2D([], [], color="tab:blue", label="successful"),
+                           Line2D([], [], color="tab:red", label="failed")], fontsize=8, loc="upper right")
         ax.grid(alpha=0.3)
+    axes[0][0].set(ylabel=plot.ylabel)
+    fig.suptitle(f"{plot.title}, side view", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -56,10 +56,12 @@ def guidance_sweep(checkpoint: Path, targets: list, scales: list[float], rollout
                                            "results": [r.__dict__ for r in results]})
     print(sweep_table(results, metric))
     stat = [r.metrics.get(metric, {}) for r in results]
-    report.plot_metric_and_success([r.scale for r in results], "guidance scale w", metric,
+    label = getattr(targets[0], "metric_labels", {}).get(metric, metric)
+    report.plot_metric_and_success([r.scale for r in results], "guidance scale w", label,
                                    [m.get("mean", np.nan) for m in stat], [m.get("std", np.nan) for m in stat],
                                    [m.get("mean_successful", np.nan) for m in stat],
-                                   [100 * r.success_rate for r in results], out / "sweep.png", "vs w")
+                                   [100 * r.success_rate for r in results], out / "sweep.png", "vs guidance scale w",
+                                   suptitle=f"{rollouts} rollouts per w, the same env seeds in each")
     return results
 
 

@@ -22,6 +22,17 @@ METRIC_KEYS: tuple[str, ...] = (
     "throw_distance",
     "grasp_fraction",
 )
+# how plots and tables name them (with units)
+METRIC_LABELS: dict[str, str] = {
+    "success": "success (0/1)",
+    "completion_time": "completion time [s]",
+    "episode_time": "episode time [s]",
+    "max_height_grasped": "carry height: highest cube z while grasped [m]",
+    "lateral_displacement": "lateral displacement of the carry [m]",
+    "lateral_displacement_signed": "signed lateral displacement (> 0 left) [m]",
+    "throw_distance": "throw distance after release [m]",
+    "grasp_fraction": "fraction of steps grasped",
+}
 _REQUIRED = ("cube_pos", "cube_height", "grasped", "time", "is_success")
 
 

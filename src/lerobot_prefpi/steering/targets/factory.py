@@ -85,8 +85,10 @@ def _make_robot_target(robot: Any, **kwargs) -> RobotTarget:
         raise ValueError(f"make_target(robot=...) needs {missing} (the language task and the control rate [Hz])")
     target = RobotTarget(robot, **kwargs)
     if isinstance(robot, WidowXSimRobot):  # its infos are the sim's
-        target.default_metric, target.trajectory_keys, target.path_plot = (
-            WIDOWX_DEFAULT_METRIC, WIDOWX_TRAJECTORY_KEYS, WIDOWX_PATH_PLOT)
+        from lerobot_prefpi.envs.widowx.metrics import METRIC_LABELS
+
+        target.default_metric, target.trajectory_keys, target.path_plot, target.metric_labels = (
+            WIDOWX_DEFAULT_METRIC, WIDOWX_TRAJECTORY_KEYS, WIDOWX_PATH_PLOT, METRIC_LABELS)
     return target
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any
 
 import gymnasium as gym
@@ -106,6 +107,7 @@ class GymTarget:
     default_metric = "return"
     trajectory_keys: tuple[str, ...] = ()
     path_plot: PathPlot | None = None
+    metric_labels: Mapping[str, str] = MappingProxyType({})
 
     def __init__(
         self,

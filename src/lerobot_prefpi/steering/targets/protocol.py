@@ -7,7 +7,7 @@ reset/step in LeRobot's raw gym observation convention (``pixels`` dict, ``agent
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -36,8 +36,9 @@ class RolloutTarget(Protocol):
 
     Besides the gym-like calls, a target says what the generic driver cannot know:
     ``default_metric`` (what a sweep reports when none is named), ``trajectory_keys`` (the per-step
-    info quantities kept with each rollout for plots) and ``path_plot`` (how to draw them; None = no
-    trajectory plot).
+    info quantities kept with each rollout for plots), ``path_plot`` (how to draw them; None = no
+    trajectory plot) and ``metric_labels`` (metric name -> label with its unit, for plots; a metric
+    without one is shown by its name).
     """
 
     task: str  # the language task string recorded in datasets
@@ -47,6 +48,7 @@ class RolloutTarget(Protocol):
     default_metric: str
     trajectory_keys: tuple[str, ...]
     path_plot: PathPlot | None
+    metric_labels: Mapping[str, str]
 
     def reset(self, seed: int | None = None) -> tuple[Obs, Info]:
         """Start an episode: raw obs, info. On hardware this waits for the operator to reset the scene."""

@@ -5,7 +5,8 @@ there is no detector (default: ask y/n on the terminal). Both hooks are injectab
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -54,6 +55,7 @@ class RobotTarget:
     default_metric = "episode_time"
     trajectory_keys: tuple[str, ...] = ()
     path_plot: PathPlot | None = None
+    metric_labels: Mapping[str, str] = MappingProxyType({})
 
     def __init__(
         self,

@@ -8,6 +8,7 @@ import numpy as np
 
 import gymnasium as gym
 
+from lerobot_prefpi.envs.widowx.metrics import METRIC_LABELS
 from lerobot_prefpi.steering.targets.gym import GymTarget, any_is_success
 from lerobot_prefpi.steering.targets.protocol import MetricsFn, PathPlot, SuccessFn
 
@@ -29,6 +30,7 @@ class WidowXSimTarget(GymTarget):
     default_metric = WIDOWX_DEFAULT_METRIC
     trajectory_keys = WIDOWX_TRAJECTORY_KEYS
     path_plot = WIDOWX_PATH_PLOT
+    metric_labels = METRIC_LABELS
 
     def __init__(self, env: gym.Env | None = None, *, gym_kwargs: dict[str, Any] | None = None,
                  metrics_fn: MetricsFn | None = None, success_fn: SuccessFn | None = None, **kwargs):
