@@ -141,12 +141,19 @@ def test_sigkill_at_random_moments_then_resume(base, tmp_path):
         # late enough that episodes are on disk
         kill_times = [rng.uniform(0.45, 0.9) * duration, rng.uniform(0.2, 0.6) * duration,
                       rng.uniform(0.2, 0.6) * duration]
-        out, rankings = tmp_path / f"run_{seed}", tmp_path / f"rankings_{seed}"
-        kills, before = run_to_completion(base, out, rankings, kill_times)
+        for retry in range(4):
+            out, rankings = tmp_path / f"run_{seed}_{retry}", tmp_path / f"rankings_{seed}_{retry}"
+            kills, before = run_to_completion(base, out, rankings, kill_times)
+            if kills and before:
+                break
+            # the run's speed differs from the reference's on a busy machine: it finished before its
+            # first kill (or was killed before any episode was on disk); the schedule, moved, on a fresh run
+            kill_times = [(0.6 if not kills else 1.3) * t for t in kill_times]
+        assert kills and before, f"seed {seed}: no attempt was killed with episodes on disk"
         check_run(out, rankings)
         # what the first process rolled out before it was killed is the unfaulted run's, exactly
         assert before and all(expected[key] == m for key, m in before.items()), (seed, kills)
-        report.append({"seed": seed, "kills": kills, "episodes_before_first_kill": len(before)})
+        report.append({"seed": seed, "kills": kills, "episodes_before_first_kill": len(before), "retries": retry})
     out_file = Path(os.environ.get("FAULT_MATRIX_REPORT", tmp_path / "fault_matrix.json"))
     out_file.write_text(json.dumps(report, indent=2))
     print(json.dumps({"reference_run_s": round(duration, 1), "runs": report}))
