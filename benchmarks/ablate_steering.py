@@ -76,6 +76,28 @@ def row(history: list[dict], metric: str) -> dict:
     return {"iterations": per, "final": per[-1], "base": per[0]}
 
 
+def arm_result(out: Path, extra: list[str], args) -> dict:
+    history = json.loads((out / "summary.json").read_text())["history"]
+    return {"options": extra, **row(history, args.metric),
+            "final_rollouts": final_rollouts(out / f"iter_{len(history) - 1:03d}", args.metric, args.demos_highest)}
+
+
+def final_rollouts(iter_dir: Path, metric: str, demos_highest: float) -> dict:
+    """The final policy's failures by kind, and its successful rollouts above the demos' highest carry.
+
+    never grasped: the fingers never held the cube; holding: grasped at the last frame (never let go);
+    released: let go of it off the plate (dropped or misplaced)."""
+    eps = [json.loads(p.read_text()) for p in sorted((iter_dir / "rollouts").glob("ep_*.json"))]
+    fails = [e for e in eps if not e["success"]]
+    never = sum(e["metrics"].get("grasp_fraction", 0.0) == 0.0 for e in fails)
+    holding = sum(bool((e["trajectory"].get("grasped") or [False])[-1]) for e in fails
+                  if e["metrics"].get("grasp_fraction", 0.0) > 0.0)
+    ok = [e["metrics"][metric] for e in eps if e["success"]]
+    return {"rollouts": len(eps), "never_grasped": never, "holding": holding,
+            "released": len(fails) - never - holding, "successful_above_demos": sum(v > demos_highest for v in ok),
+            "highest_successful": max(ok, default=float("nan"))}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default=str(ROOT / "outputs/widowx_height/base/checkpoints/last/pretrained_model"))
@@ -83,12 +105,16 @@ def main() -> None:
     p.add_argument("--arm", action="append", default=[], metavar="NAME=OPTIONS",
                    help="an extra arm: a name and its driver options, e.g. 'combined=--post_success_steps=10 ...'")
     p.add_argument("--list", action="store_true", help="print the arms and exit")
+    p.add_argument("--table-only", action="store_true",
+                   help="print the table of the arms already finished under --out; run and write nothing")
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--rollouts", type=int, default=30)
     p.add_argument("--n-envs", type=int, default=6)
     p.add_argument("--scene", type=float, default=0.2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--metric", default="max_height_grasped")
+    p.add_argument("--demos-highest", type=float, default=0.14,
+                   help="the demonstrations' highest carry [m] (the main job's arcs peak at 6-14 cm)")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/ablation")
     args = p.parse_args()
     arms = {name: ARMS[name] for name in args.arms}
@@ -103,6 +129,11 @@ def main() -> None:
         sys.exit(f"no base policy at {args.policy}: run `bash examples/widowx_height.sh` first, or pass --policy")
     results_path = args.out / "ablation.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    if args.table_only:
+        done = {name: extra for name, extra in arms.items() if (args.out / name / "summary.json").is_file()}
+        print(table({name: arm_result(args.out / name, extra, args) for name, extra in done.items()},
+                    args.demos_highest))
+        return
     for name, extra in arms.items():
         out = args.out / name
         if not (out / "summary.json").is_file():
@@ -111,21 +142,26 @@ def main() -> None:
             out.mkdir(parents=True, exist_ok=True)
             with open(out / "driver.log", "a") as log:
                 subprocess.run(cmd, check=True, env=bench_env(), stdout=log, stderr=subprocess.STDOUT)
-        history = json.loads((out / "summary.json").read_text())["history"]
-        results[name] = {"options": extra, **row(history, args.metric)}
+        results[name] = arm_result(out, extra, args)
         args.out.mkdir(parents=True, exist_ok=True)
         results_path.write_text(json.dumps(results, indent=2))
-        print(table(results), flush=True)
+        print(table(results, args.demos_highest), flush=True)
 
 
-def table(results: dict) -> str:
+def table(results: dict, demos_highest: float = 0.14) -> str:
     lines = ["| arm | base success | base carry (succ. / all) | final success | final carry, successful | "
-             "final carry, all | per iteration: success, carry succ. |", "|---|---|---|---|---|---|---|"]
+             "final carry, all | per iteration: success, carry succ. | final failures: never grasped / "
+             f"holding / released | final successful above {100 * demos_highest:.0f} cm (highest) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         b, f = r["base"], r["final"]
         its = "; ".join(f"{100 * it['success']:.0f}% {100 * it['successful']:.1f}" for it in r["iterations"])
+        fr = r.get("final_rollouts")
+        modes = f"{fr['never_grasped']} / {fr['holding']} / {fr['released']}" if fr else "-"
+        above = f"{fr['successful_above_demos']} ({100 * fr['highest_successful']:.1f} cm)" if fr else "-"
         lines.append(f"| {name} | {100 * b['success']:.0f}% | {100 * b['successful']:.1f} / {100 * b['all']:.1f} cm | "
-                     f"{100 * f['success']:.0f}% | {100 * f['successful']:.1f} cm | {100 * f['all']:.1f} cm | {its} |")
+                     f"{100 * f['success']:.0f}% | {100 * f['successful']:.1f} cm | {100 * f['all']:.1f} cm | {its} | "
+                     f"{modes} | {above} |")
     return "\n".join(lines)
 
 
