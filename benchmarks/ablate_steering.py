@@ -46,6 +46,8 @@ ARMS: dict[str, list[str]] = {
     "condition_mlp": [*POST, "--condition_path=mlp"],
     "mix_episode": [*POST, "--mix=episode"],
     "paper_budget": [*POST, "--train.steps=3000", "--train.batch_size=12", "--train.lr=5e-5"],
+    # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
+    "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }
 
 

@@ -69,8 +69,12 @@ def main() -> None:
     p.add_argument("--extra", action="append", default=[], metavar="OPTION",
                    help="one more lerobot-prefpi-steer option for every run (repeatable), e.g. --extra=--guidance.type=apg")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
+    p.add_argument("--demos-highest", type=float, default=0.14,
+                   help="the demonstrations' highest value of --metric (the main job's arcs peak at 6-14 cm)")
+    p.add_argument("--table-only", action="store_true",
+                   help="tables of the runs already finished under --out (others left out); run nothing")
     args = p.parse_args()
-    if not Path(args.policy, "model.safetensors").is_file():
+    if not args.table_only and not Path(args.policy, "model.safetensors").is_file():
         sys.exit(f"no base policy at {args.policy}: run `bash examples/widowx_height.sh` first, or pass --policy")
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1"}
     menagerie = ROOT.parent / "shared" / "menagerie"
@@ -80,23 +84,33 @@ def main() -> None:
     tag = f"{args.preference}_K{args.iterations}_N{args.rollouts}"
     results: dict[str, list[list[dict]]] = {}
     for method in args.methods:
-        results[method] = [run_method(args, method, s, args.out / tag / f"{method}_seed{s}") for s in args.seeds]
+        dirs = [args.out / tag / f"{method}_seed{s}" for s in args.seeds]
+        if args.table_only:
+            dirs = [d for d in dirs if (d / "summary.json").is_file()]
+            if dirs:
+                print(f"{method}: {len(dirs)} finished run(s): {', '.join(d.name for d in dirs)}")
+            else:
+                continue
+        results[method] = [run_method(args, method, s, d) for s, d in
+                           zip([int(d.name.rsplit("seed", 1)[1]) for d in dirs], dirs, strict=True)]
 
     m = args.metric
     views = (("metrics", "", "all rollouts"), ("metrics_successful", "_successful", "successful rollouts"))
-    summary = {method: {"success": np.mean([[h["success_rate"] for h in run] for run in runs], axis=0).tolist()}
+    summary = {method: {"success": np.mean([[h["success_rate"] for h in run] for run in runs], axis=0).tolist(),
+                        "success_std": np.std([[h["success_rate"] for h in run] for run in runs], axis=0).tolist(),
+                        "seeds": len(runs)}
                for method, runs in results.items()}
     for key, suffix, label in views:
         print(f"\n== {tag}: {m}, mean over {label} (± std over seeds), and success per policy ==")
-        print(f"{'method':>8} " + " ".join(f"{'pi_' + str(k):>20}" for k in range(args.iterations + 1))
+        print(f"{'method':>8} " + " ".join(f"{'pi_' + str(k):>24}" for k in range(args.iterations + 1))
               + f" {'ratio vs base':>14}")
         for method, runs in results.items():
             vals = np.array([[h[key][m]["mean"] for h in run] for run in runs])  # (seeds, K + 1)
-            succ = summary[method]["success"]
-            cells = [f"{vals[:, k].mean():8.4f}±{vals[:, k].std():.3f} {100 * succ[k]:3.0f}%"
+            succ, succ_sd = summary[method]["success"], summary[method]["success_std"]
+            cells = [f"{vals[:, k].mean():7.4f}±{vals[:, k].std():.3f} {100 * succ[k]:3.0f}±{100 * succ_sd[k]:.0f}%"
                      for k in range(vals.shape[1])]
             ratio = vals[:, -1].mean() / vals[:, 0].mean() if vals[:, 0].mean() else float("nan")
-            print(f"{method:>8} " + " ".join(f"{c:>20}" for c in cells) + f" {ratio:>14.2f}")
+            print(f"{method:>8} " + " ".join(f"{c:>24}" for c in cells) + f" {ratio:>14.2f}")
             summary[method].update({f"metric_mean{suffix}": vals.mean(0).tolist(),
                                     f"metric_std{suffix}": vals.std(0).tolist(),
                                     f"ratio_last_vs_first{suffix}": float(ratio)})
@@ -113,10 +127,54 @@ def main() -> None:
                                                  for n, v in (("prefpi", pa), ("ifbc", pb)) if v <= 0))
             print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f} "
                   f"(preferred: {'lower' if sign < 0 else 'higher'}), {ratio}")
+    for method, runs in results.items():  # the final policies against the demonstrations' highest value
+        finals = [final_values(d, m) for d in _run_dirs(args, tag, method, runs)]
+        above = [sum(v > args.demos_highest for v in f) for f in finals]
+        n_ok = [len(f) for f in finals]
+        summary[method]["final_successful_above_demos"] = above
+        print(f"{method}: final policy's successful rollouts above the demos' highest {m} ({args.demos_highest:g}): "
+              + ", ".join(f"{a}/{n}" for a, n in zip(above, n_ok, strict=True))
+              + f" per seed; highest {max((max(f) for f in finals if f), default=float('nan')):.4f}")
+    if "prefpi" in summary and sign > 0:
+        goals(summary, args)
     (args.out / tag).mkdir(parents=True, exist_ok=True)
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
     _plot(summary, m, args.out / tag / "headline.png")
     print(f"wrote {args.out / tag / 'headline.json'} and headline.png")
+
+
+def _run_dirs(args, tag: str, method: str, runs: list) -> list[Path]:
+    dirs = [args.out / tag / f"{method}_seed{s}" for s in args.seeds]
+    return [d for d in dirs if (d / "summary.json").is_file()][:len(runs)]
+
+
+def final_values(run_dir: Path, metric: str) -> list[float]:
+    """The metric of each successful rollout of the run's last iteration (the final policy)."""
+    last = max(run_dir.glob("iter_*"), key=lambda p: p.name)
+    eps = [json.loads(p.read_text()) for p in sorted((last / "rollouts").glob("ep_*.json"))]
+    return [e["metrics"][metric] for e in eps if e["success"]]
+
+
+def goals(summary: dict, args) -> None:
+    """Issue 13's goal, each part met or missed and by how much (higher preferred)."""
+    pre = summary["prefpi"]
+    print("\n== goal: prefpi >= 2.0x the base with >= 90% success at the final policy; shift >= 1.5x ifbc's "
+          "and larger than dpo's ==")
+    for suffix, label in (("", "all rollouts"), ("_successful", "successful rollouts")):
+        base, final = pre[f"metric_mean{suffix}"][0], pre[f"metric_mean{suffix}"][-1]
+        parts = [f"ratio {final / base:.2f} (goal 2.0: {'met' if final >= 2 * base else 'missed'})"]
+        shift = final - base
+        for other, factor in (("ifbc", 1.5), ("dpo", 1.0)):
+            if other in summary:
+                o = summary[other][f"metric_mean{suffix}"]
+                oshift = o[-1] - o[0]
+                ok = shift > 0 and (shift >= factor * oshift if factor > 1 else shift > oshift)
+                parts.append(f"shift {shift:+.4f} vs {other} {oshift:+.4f} "
+                             f"(goal {'>= 1.5x' if factor > 1 else '>'}: {'met' if ok else 'missed'})")
+        print(f"  over {label}: " + "; ".join(parts))
+    succ = pre["success"][-1]
+    print(f"  final success {100 * succ:.0f}% ± {100 * pre['success_std'][-1]:.0f} over {pre['seeds']} seed(s) "
+          f"(goal >= 90%: {'met' if succ >= 0.9 else 'missed'})")
 
 
 def _plot(summary: dict, metric: str, path: Path) -> None:

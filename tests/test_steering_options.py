@@ -189,3 +189,41 @@ def test_widowx_rollouts_record_the_side_and_front_views_for_people(tmp_path):
     assert set(views) == {"side", "agentview"}
     with np.load(views["side"][0]) as data:
         assert data["side"].shape == (3, 32, 32, 3)
+
+
+def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, monkeypatch):
+    """--train.anchor_dataset: its episodes are drawn in the uncond branch beside D_acc (prefpi);
+    ifbc ignores it; a dir that is no dataset is refused naming the field."""
+    from helpers import features_of, tiny_diffusion_backbone
+
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+    from lerobot_prefpi.steering import train as train_mod
+    from lerobot_prefpi.steering.buffers import Buffers
+    from lerobot_prefpi.steering.train import ANCHOR, TrainSettings
+
+    rollouts = tiny_dataset(tmp_path / "iter_000", n_episodes=3, episode_len=8, cond_episodes=())
+    tiny_dataset(tmp_path / "demos", n_episodes=2, episode_len=8, cond_episodes=(), seed=1)
+    inp, out = features_of(rollouts)
+    policy = PrefPIPolicy(PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=inp,
+                                       output_features=out, device="cpu"))
+    seen = {}
+
+    def spy(policy, preprocessor, episodes, uncond, cond, settings, **kw):
+        seen["uncond"], seen["cond"] = list(uncond), list(cond)
+        seen["tasks"] = {episodes[Draw(r, 0, False)]["task"] for r in uncond}
+        return train_mod.TrainResult(steps=0)
+
+    monkeypatch.setattr(train_mod, "finetune", spy)
+    buffers = Buffers(40, 40, accumulated=[EpisodeRef(0, 0), EpisodeRef(0, 2)], preferred=[EpisodeRef(0, 2)])
+    cfg = type("Cfg", (), {})()
+    cfg.dataset = type("D", (), {"repo_id": "local/tiny"})()
+    cfg.train = TrainSettings(steps=1, batch_size=2, anchor_dataset=str(tmp_path / "demos"))
+    cfg.uncond_ratio, cfg.mix, cfg.progress = 0.4, "branch", False
+    train_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
+    assert seen["uncond"] == [EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(ANCHOR, 0), EpisodeRef(ANCHOR, 1)]
+    assert seen["cond"] == [EpisodeRef(0, 2)] and all(not t.startswith("[cfg]") for t in seen["tasks"])
+    train_mod.finetune_method("ifbc", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
+    assert seen["uncond"] == [EpisodeRef(0, 2)]
+    with pytest.raises(ValueError, match=r"train.anchor_dataset.*meta/info.json"):
+        TrainSettings(anchor_dataset=str(tmp_path / "nowhere"))

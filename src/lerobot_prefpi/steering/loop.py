@@ -345,7 +345,7 @@ _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ra
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
                  "env", "gym", "robot", "dpo")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
-                   "seed")
+                   "seed", "anchor_dataset")
 
 
 def run_settings(cfg: SteerConfig) -> dict[str, Any]:

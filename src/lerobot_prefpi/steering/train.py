@@ -38,6 +38,7 @@ logger = logging.getLogger(__name__)
 
 
 PEFT_CHOICES = ("auto", "paper", "none")
+ANCHOR = -1  # the iteration key of --train.anchor_dataset's episodes
 
 
 @dataclass
@@ -61,6 +62,9 @@ class TrainSettings:
     peft: str = "auto"
     bf16: bool = True  # with the LoRA preset: PaliGemma + expert weights in bfloat16 (LeRobot's dtype=bfloat16)
     gradient_checkpointing: bool = False  # pi0 / pi05: recompute activations in the backward pass (less memory)
+    # a local LeRobot dataset dir (e.g. the base policy's demonstrations) whose episodes join D_acc in the
+    # unconditional branch of every prefpi fine-tune: an anchor to the data the base was trained on
+    anchor_dataset: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size"):
@@ -73,6 +77,9 @@ class TrainSettings:
                 raise ValueError(f"`train.{name}` must be >= 0, got {getattr(self, name)}.")
         if self.peft not in PEFT_CHOICES:
             raise ValueError(f"`train.peft` must be one of {PEFT_CHOICES}, got {self.peft!r}.")
+        if self.anchor_dataset is not None and not (Path(self.anchor_dataset) / "meta" / "info.json").is_file():
+            raise ValueError(f"`train.anchor_dataset` must be a local LeRobot dataset dir (with meta/info.json), "
+                             f"got {self.anchor_dataset!r}, which has none.")
 
 
 class BranchedEpisodes(torch.utils.data.Dataset):
@@ -154,19 +161,25 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     delta = resolve_delta_timestamps(policy.config, first.meta)
     datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
                 for it, root in dataset_roots.items()}
+    anchor: list[EpisodeRef] = []
+    if cfg.train.anchor_dataset is not None and method == "prefpi":
+        root = Path(cfg.train.anchor_dataset)
+        check_dataset_features(policy.config, LeRobotDataset(cfg.dataset.repo_id, root=root).meta.features, root)
+        datasets[ANCHOR] = LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
+        anchor = [EpisodeRef(ANCHOR, e) for e in range(datasets[ANCHOR].meta.total_episodes)]
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb)
     with training_view(policy, cfg.train, desc) as model:
-        return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc)
+        return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor)
 
 
-def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc) -> TrainResult:
+def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc, anchor=()) -> TrainResult:
     if method == "dpo" and buffers.preferred and buffers.negative:
         from lerobot_prefpi.steering.dpo import dpo_finetune
 
         return dpo_finetune(policy, preprocessor, episodes, list(buffers.preferred), list(buffers.negative),
                             cfg.train, cfg.dpo, progress=cfg.progress, desc=desc)
     if method == "prefpi":
-        uncond, cond = buffers.accumulated, list(buffers.preferred)
+        uncond, cond = [*buffers.accumulated, *anchor], list(buffers.preferred)
     else:
         uncond, cond = list(buffers.preferred) or buffers.accumulated, []
     return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
