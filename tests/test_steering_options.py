@@ -74,6 +74,29 @@ def test_post_success_window_ends_early_when_the_target_ends_it(tmp_path):
         rollout_episodes([target], _act, 1, tmp_path / "x", seed=0, max_steps=5, post_success_steps=-1)
 
 
+def _noisy_act(obs):  # a stochastic policy: its samples come from torch's global generator
+    return torch.randn(obs["agent_pos"].shape[0], 1).numpy()
+
+
+def test_rollouts_draw_the_same_policy_noise_in_a_new_process_and_on_resume(tmp_path):
+    def roll(out, n=5):
+        targets = [GymTarget(SucceedsAt(at=4), metrics_fn=_metrics) for _ in range(2)]
+        return rollout_episodes(targets, _noisy_act, n, out, seed=7, max_steps=6, progress=False)
+
+    torch.manual_seed(123)
+    first = {r.episode: r.frames["action"] for r in roll(tmp_path / "a")}
+    torch.manual_seed(456)  # whatever the generator's state before, the episodes are the same
+    again = {r.episode: r.frames["action"] for r in roll(tmp_path / "b")}
+    assert all(np.array_equal(first[e], again[e]) for e in range(5))
+    assert not np.array_equal(first[0], first[2])  # each batch has its own noise
+    # a resumed run: episodes 2 and 3 (one whole batch) missing, re-drawn as the unfaulted run drew them
+    for e in (2, 3):
+        for f in (tmp_path / "b").glob(f"ep_{e:04d}.*"):
+            f.unlink()
+    resumed = {r.episode: r.frames["action"] for r in roll(tmp_path / "b")}
+    assert all(np.array_equal(first[e], resumed[e]) for e in range(5))
+
+
 def test_driver_turns_the_widowx_terminate_on_success_off(tmp_path):
     from lerobot.envs.configs import EnvConfig
 

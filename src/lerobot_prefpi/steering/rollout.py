@@ -3,7 +3,9 @@
 Episodes run ``len(targets)`` at a time in lockstep (one batched policy call per control step).
 Each finished episode is written atomically to ``rollouts/ep_XXXX.npz`` + ``.json`` as soon as
 its batch ends, so a killed run resumes without losing or duplicating episodes: episodes
-already on disk are skipped, and episode ``i`` always uses seed ``seed + i``.
+already on disk are skipped, and episode ``i`` always uses env seed ``seed + i``. Batches are the
+fixed blocks ``[jB, (j+1)B)``; torch's global generator (the policy's sampling noise) is seeded with
+``seed + jB`` before each, so the same run with the same ``B`` rolls out the same episodes.
 
 Past the first successful step (``info["is_success"]``) an episode goes on for
 ``post_success_steps`` more frames (the release and the retreat, as the demonstrations record
@@ -226,14 +228,20 @@ def rollout_episodes(
     rollout_dir.mkdir(parents=True, exist_ok=True)
     for stale in rollout_dir.glob(".ep_*.tmp"):  # a write killed half-way: never read, now removed
         stale.unlink(missing_ok=True)
-    todo = [e for e in range(n_episodes) if e not in set(finished_episodes(rollout_dir))]
-    bar = tqdm(total=n_episodes, initial=n_episodes - len(todo), desc=desc, disable=not progress, unit="ep")
+    done_before = set(finished_episodes(rollout_dir))
+    bar = tqdm(total=n_episodes, initial=len(done_before & set(range(n_episodes))), desc=desc,
+               disable=not progress, unit="ep")
     b = len(targets)
-    for start in range(0, len(todo), b):
-        chunk = todo[start : start + b]
+    # batches are fixed blocks of episodes [start, start + B), each with its own sampling seed, so
+    # a run (or a resumed one) draws the same policy noise for the same episodes given the same B
+    for start in range(0, n_episodes, b):
+        chunk = [e for e in range(start, min(start + b, n_episodes)) if e not in done_before]
+        if not chunk:
+            continue
         active_targets = targets[: len(chunk)]
         if reset_act is not None:
             reset_act()
+        torch.manual_seed(seed + start)  # the policy's sampling noise (torch's global generator)
         obs, infos = [], []
         for target, ep in zip(active_targets, chunk, strict=True):
             o, info = target.reset(seed=seed + ep)
