@@ -153,20 +153,17 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
       both buffers hold episodes.
     """
     from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    first = LeRobotDataset(cfg.dataset.repo_id, root=dataset_roots[min(dataset_roots)])
-    for it, root in dataset_roots.items():
-        check_dataset_features(policy.config, LeRobotDataset(cfg.dataset.repo_id, root=root).meta.features, root)
-    delta = resolve_delta_timestamps(policy.config, first.meta)
-    datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
-                for it, root in dataset_roots.items()}
-    anchor: list[EpisodeRef] = []
+    roots = dict(dataset_roots)
     if cfg.train.anchor_dataset is not None and method == "prefpi":
-        root = Path(cfg.train.anchor_dataset)
-        check_dataset_features(policy.config, LeRobotDataset(cfg.dataset.repo_id, root=root).meta.features, root)
-        datasets[ANCHOR] = LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
-        anchor = [EpisodeRef(ANCHOR, e) for e in range(datasets[ANCHOR].meta.total_episodes)]
+        roots[ANCHOR] = Path(cfg.train.anchor_dataset)
+    metas = {it: LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root) for it, root in roots.items()}
+    for it, meta in metas.items():
+        check_dataset_features(policy.config, meta.features, roots[it])
+    delta = resolve_delta_timestamps(policy.config, metas[min(dataset_roots)])
+    datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta) for it, root in roots.items()}
+    anchor = [EpisodeRef(ANCHOR, e) for e in range(metas[ANCHOR].total_episodes)] if ANCHOR in roots else []
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb)
     with training_view(policy, cfg.train, desc) as model:
         return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor)
