@@ -250,3 +250,55 @@ def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, 
     assert seen["uncond"] == [EpisodeRef(0, 2)]
     with pytest.raises(ValueError, match=r"train.anchor_dataset.*meta/info.json"):
         TrainSettings(anchor_dataset=str(tmp_path / "nowhere"))
+
+
+def test_weight_ema_formula_and_bad_decay():
+    from lerobot_prefpi.steering.train import WeightEMA
+
+    p = torch.nn.Parameter(torch.tensor([1.0, -2.0]))
+    ema = WeightEMA([p], 0.5)
+    with torch.no_grad():
+        p.copy_(torch.tensor([3.0, 2.0]))
+    ema.update()  # 0.5 * [1, -2] + 0.5 * [3, 2]
+    with torch.no_grad():
+        p.copy_(torch.tensor([5.0, 0.0]))
+    ema.update()  # 0.5 * [2, 0] + 0.5 * [5, 0]
+    ema.copy_to_params()
+    assert torch.allclose(p.detach(), torch.tensor([3.5, 0.0]))
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        WeightEMA([p], 1.0)
+
+
+class _LinearOnState(torch.nn.Module):
+    """A stand-in policy for ``finetune``: squared error of a linear map of the state to the action."""
+
+    def __init__(self):
+        super().__init__()
+        self.config = type("C", (), {"device": "cpu"})()
+        self.lin = torch.nn.Linear(4, 2)
+
+    def forward(self, batch):
+        return ((self.lin(batch["observation.state"]) - batch["action"]) ** 2).mean(), {}
+
+
+def test_ema_decay_deploys_the_average_of_the_trained_weights(tmp_path):
+    """--train.ema_decay: the fine-tune deploys the EMA, closer to the start than the last step;
+    off (0) the last step's weights; a decay outside [0, 1) is refused naming the field."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_prefpi.steering.train import TrainSettings, finetune
+
+    tiny_dataset(tmp_path / "ds", n_episodes=2, episode_len=10, cond_episodes=())
+    episodes = BranchedEpisodes({0: LeRobotDataset("local/tiny", root=tmp_path / "ds")}, "[cfg]")
+    refs = [EpisodeRef(0, 0), EpisodeRef(0, 1)]
+    moved = {}
+    for decay in (0.0, 0.9):
+        torch.manual_seed(0)
+        model = _LinearOnState()
+        start = model.lin.weight.detach().clone()
+        finetune(model, lambda b: b, episodes, refs, [], TrainSettings(steps=30, batch_size=4, lr=0.05, warmup_steps=0,
+                 ema_decay=decay), uncond_ratio=0.4, progress=False)
+        moved[decay] = (model.lin.weight.detach() - start).norm().item()
+    assert moved[0.0] > 0 and 0 < moved[0.9] < moved[0.0]
+    with pytest.raises(ValueError, match=r"train.ema_decay.*\[0, 1\).*got 1.0"):
+        TrainSettings(ema_decay=1.0)

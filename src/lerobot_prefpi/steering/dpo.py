@@ -28,10 +28,8 @@ from tqdm import tqdm
 
 from lerobot.utils.random_utils import set_seed
 
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-
 from lerobot_prefpi.steering.buffers import BranchMixSampler, EpisodeRef
-from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, TrainSettings, build_optimizer
+from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, TrainSettings, WeightEMA, build_optimizer
 
 logger = logging.getLogger(__name__)
 
@@ -78,8 +76,7 @@ def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Se
     winners, losers = loader(preferred, settings.seed), loader(negative, settings.seed + 1)
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer, scheduler = build_optimizer(params, settings)
-    ema = AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(dpo.ema_decay), use_buffers=False)
-    ema.update_parameters(policy)  # starts from pi_k's weights
+    ema = WeightEMA(params, dpo.ema_decay)  # starts from pi_k's weights
     model = policy.backbone.diffusion
     num_t = model.noise_scheduler.config.num_train_timesteps
     set_seed(settings.seed)
@@ -101,11 +98,9 @@ def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Se
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad()
-        ema.update_parameters(policy)
+        ema.update()
         result.losses.append(float(loss.item()))
-    with torch.no_grad():
-        for p, e in zip(policy.parameters(), ema.module.parameters(), strict=True):
-            p.copy_(e)
+    ema.copy_to_params()
     policy.eval()
     return result
 

@@ -53,6 +53,9 @@ class TrainSettings:
     weight_decay: float = PAPER_FINETUNE.weight_decay  # AdamW weight decay (paper: 1e-10)
     warmup_steps: int = PAPER_FINETUNE.warmup_steps  # linear lr warmup [steps] (paper: 20)
     grad_clip_norm: float = PAPER_FINETUNE.grad_clip_norm  # gradient-norm clip; 0 = none (paper: 1.0)
+    # exponential moving average of the trained weights, deployed as pi_{k+1}: shadow <- d shadow + (1-d) w
+    # after each step, starting from pi_k's weights; 0 = off (the last step's weights)
+    ema_decay: float = 0.0
     num_workers: int = 0  # DataLoader worker processes
     # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
     cache_mb: int = 2048
@@ -75,6 +78,8 @@ class TrainSettings:
         for name in ("warmup_steps", "num_workers", "cache_mb"):
             if getattr(self, name) < 0:
                 raise ValueError(f"`train.{name}` must be >= 0, got {getattr(self, name)}.")
+        if not (0.0 <= self.ema_decay < 1.0):
+            raise ValueError(f"`train.ema_decay` must be in [0, 1) (0 = off), got {self.ema_decay}.")
         if self.peft not in PEFT_CHOICES:
             raise ValueError(f"`train.peft` must be one of {PEFT_CHOICES}, got {self.peft!r}.")
         if self.anchor_dataset is not None and not (Path(self.anchor_dataset) / "meta" / "info.json").is_file():
@@ -260,8 +265,10 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
         episodes, batch_size=settings.batch_size, sampler=sampler, num_workers=settings.num_workers,
         pin_memory=device.startswith("cuda"), persistent_workers=False,
     )
-    optimizer, scheduler = build_optimizer([p for p in policy.parameters() if p.requires_grad], settings)
+    trained = [p for p in policy.parameters() if p.requires_grad]
+    optimizer, scheduler = build_optimizer(trained, settings)
     model, optimizer, scheduler = accelerator.prepare(policy, optimizer, scheduler)
+    ema = WeightEMA(trained, settings.ema_decay) if settings.ema_decay > 0 else None
     set_seed(settings.seed)
     model.train()
     result = TrainResult(steps=settings.steps)
@@ -278,16 +285,46 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad()
+        if ema is not None:
+            ema.update()
         result.losses.append(float(loss.item()))
         cond_seen += info.get("cond_fraction", 0.0)
         if step % settings.log_freq == 0 or step == settings.steps - 1:
             bar.set_postfix(loss=f"{result.final_loss:.4f}", lr=f"{scheduler.get_last_lr()[0]:.1e}")
     result.cond_fraction = cond_seen / settings.steps
+    if ema is not None:
+        ema.copy_to_params()
     accelerator.unwrap_model(model).eval()
     accelerator.wait_for_everyone()
     if accelerator.num_processes > 1:
         check_synchronised(accelerator, [p for p in policy.parameters() if p.requires_grad])
     return result
+
+
+class WeightEMA:
+    """Exponential moving average of some parameters, kept beside them (no copy of the module).
+
+    ``shadow <- decay * shadow + (1 - decay) * param`` at each :meth:`update`, starting from the
+    parameters' values at construction; :meth:`copy_to_params` writes the averages into the
+    parameters (the deployed weights). After n updates the starting weights keep ``decay ** n`` of
+    the average: with 0.995 and 300 steps, 22%.
+    """
+
+    def __init__(self, params: Sequence[torch.nn.Parameter], decay: float):
+        if not (0.0 <= decay < 1.0):
+            raise ValueError(f"EMA decay must be in [0, 1), got {decay}.")
+        self.params, self.decay = list(params), float(decay)
+        self.shadow = [p.detach().clone() for p in self.params]
+
+    @torch.no_grad()
+    def update(self) -> None:
+        for s, p in zip(self.shadow, self.params, strict=True):
+            s.lerp_(p.detach(), 1.0 - self.decay)
+
+    @torch.no_grad()
+    def copy_to_params(self) -> None:
+        for s, p in zip(self.shadow, self.params, strict=True):
+            p.copy_(s)
 
 
 def check_synchronised(accelerator, params) -> None:
