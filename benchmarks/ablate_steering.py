@@ -46,6 +46,9 @@ ARMS: dict[str, list[str]] = {
     "condition_mlp": [*POST, "--condition_path=mlp"],
     "mix_episode": [*POST, "--mix=episode"],
     "paper_budget": [*POST, "--train.steps=3000", "--train.batch_size=12", "--train.lr=5e-5"],
+    "ft_steps1000": [*POST, "--train.steps=1000"],
+    # the deployed weights are the EMA of the fine-tune's (shadow <- 0.995 shadow + 0.005 w per step)
+    "ema995": [*POST, "--train.ema_decay=0.995"],
     # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
     "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }
@@ -103,7 +106,8 @@ def final_rollouts(iter_dir: Path, metric: str, demos_highest: float) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default=str(ROOT / "outputs/widowx_height/base/checkpoints/last/pretrained_model"))
-    p.add_argument("--arms", nargs="+", default=list(ARMS))
+    p.add_argument("--arms", nargs="+", default=None, choices=list(ARMS),
+                   help="built-in arms to run (default: all of them, or none when --arm is given)")
     p.add_argument("--arm", action="append", default=[], metavar="NAME=OPTIONS",
                    help="an extra arm: a name and its driver options, e.g. 'combined=--post_success_steps=10 ...'")
     p.add_argument("--list", action="store_true", help="print the arms and exit")
@@ -119,7 +123,8 @@ def main() -> None:
                    help="the demonstrations' highest carry [m] (the main job's arcs peak at 6-14 cm)")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/ablation")
     args = p.parse_args()
-    arms = {name: ARMS[name] for name in args.arms}
+    chosen = args.arms if args.arms is not None else ([] if args.arm else list(ARMS))
+    arms = {name: ARMS[name] for name in chosen}
     for spec in args.arm:
         name, _, options = spec.partition("=")
         arms[name] = options.split()
