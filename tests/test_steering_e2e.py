@@ -311,6 +311,38 @@ def test_guidance_condition_path_and_action_margin_reach_every_checkpoint(base, 
     assert torch_bounds.shape == (7, 2) and float(torch_bounds[0, 0]) == bounds[0][0]
 
 
+def test_reference_weight_and_ema_in_the_driver(base, tmp_path, monkeypatch):
+    """--train.reference_weight holds every iteration's fine-tune to pi_0 (the start policy, frozen,
+    not pi_k); --train.ema_decay reaches the fine-tune."""
+    import torch
+
+    from lerobot_prefpi.steering import train as train_mod
+    from lerobot_prefpi.steering.checkpoints import load_policy
+
+    real, seen = train_mod.finetune, []
+
+    def spy(policy, pre, episodes, uncond, cond, settings, **kw):
+        ref = kw["reference"]
+        seen.append((settings.ema_decay, settings.reference_weight, ref is not None and not any(
+            p.requires_grad for p in ref.parameters()), {k: v.clone() for k, v in ref.state_dict().items()}))
+        return real(policy, pre, episodes, uncond, cond, settings, **kw)
+
+    monkeypatch.setattr(train_mod, "finetune", spy)
+    src = FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+    cfg = make_cfg(base, out)
+    cfg.train.reference_weight, cfg.train.ema_decay = 1.0, 0.9
+    run(cfg, src)
+    assert [s[:3] for s in seen] == [(0.9, 1.0, True)] * K
+    # pi_0 each time (the condition embedding of a plain checkpoint is new at each load and reaches
+    # nothing: its FiLM columns are zero)
+    start = {k: v for k, v in load_policy(base)[0].state_dict().items() if "condition_embedding" not in k}
+    for *_, ref in seen:
+        assert all(torch.equal(ref[k], v) for k, v in start.items())
+    pi_1 = load_policy(out / "iter_000" / "pretrained_model")[0].state_dict()
+    assert not all(torch.equal(pi_1[k], v) for k, v in start.items())
+
+
 def test_policy_overrides_on_the_command_line_reach_the_deployed_policy(base, tmp_path):
     """--policy.path=<plain checkpoint> --policy.n_action_steps=2: the change is in every pi_k."""
     src = FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))

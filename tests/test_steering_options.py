@@ -302,3 +302,47 @@ def test_ema_decay_deploys_the_average_of_the_trained_weights(tmp_path):
     assert moved[0.0] > 0 and 0 < moved[0.9] < moved[0.0]
     with pytest.raises(ValueError, match=r"train.ema_decay.*\[0, 1\).*got 1.0"):
         TrainSettings(ema_decay=1.0)
+
+
+def test_reference_penalty_is_zero_at_the_reference_and_holds_the_uncond_branch(tmp_path):
+    """--train.reference_weight: the penalty is 0 for the policy against its own copy and > 0 once
+    the weights moved; a fine-tune with it ends nearer the reference than one without; a negative
+    weight is refused naming the field."""
+    import copy
+
+    from helpers import features_of, tiny_diffusion_backbone
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.factory import resolve_delta_timestamps
+
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+    from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
+    from lerobot_prefpi.steering.train import TrainSettings, finetune, reference_penalty
+
+    ds = tiny_dataset(tmp_path / "ds", n_episodes=3, episode_len=12, cond_episodes=(1,))
+    inp, out = features_of(ds)
+    torch.manual_seed(0)
+    policy = PrefPIPolicy(PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=inp,
+                                       output_features=out, device="cpu"))
+    pre, _ = make_prefpi_pre_post_processors(policy.config, dataset_stats=ds.meta.stats)
+    reference = copy.deepcopy(policy).eval().requires_grad_(False)
+    data = LeRobotDataset("local/tiny", root=tmp_path / "ds",
+                          delta_timestamps=resolve_delta_timestamps(policy.config, ds.meta))
+    episodes = BranchedEpisodes({0: data}, "[cfg]")
+    batch = pre(next(iter(torch.utils.data.DataLoader(episodes, batch_size=4, sampler=BranchMixSampler(
+        [EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 1)], {EpisodeRef(0, e): 12 for e in range(3)}, seed=0)))))
+    assert reference_penalty(policy, reference, batch).item() == 0.0
+
+    def distance(weight):
+        torch.manual_seed(1)
+        p = copy.deepcopy(reference).train().requires_grad_(True)
+        settings = TrainSettings(steps=15, batch_size=4, lr=1e-2, warmup_steps=0, reference_weight=weight)
+        finetune(p, pre, episodes, [EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 1)], settings,
+                 uncond_ratio=0.4, progress=False, reference=reference)
+        torch.manual_seed(2)
+        return reference_penalty(p, reference, batch).item()
+
+    free, held = distance(0.0), distance(100.0)
+    assert free > 0 and held < 0.5 * free
+    with pytest.raises(ValueError, match=r"train.reference_weight.*>= 0.*got -1"):
+        TrainSettings(reference_weight=-1.0)

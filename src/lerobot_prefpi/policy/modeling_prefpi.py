@@ -101,15 +101,16 @@ class PrefPIPolicy(PreTrainedPolicy):
         info["cond_fraction"] = condition.float().mean().item()
         return loss, info
 
-    def denoising_error(self, batch: dict[str, Any], noise: Tensor, timesteps: Tensor) -> Tensor:
-        """Per-sample denoising MSE of the unconditional branch, (B,), for given noise and timesteps.
-
-        The quantity Diffusion-DPO compares between the policy and a frozen reference (same noise,
-        same timesteps); padded action steps are masked. Diffusion backbone only.
+    def denoising_prediction(self, batch: dict[str, Any], noise: Tensor, timesteps: Tensor,
+                             condition: Tensor | None = None) -> Tensor:
+        """The UNet's prediction, (B, T, action_dim), for the batch's actions noised with ``noise``
+        (B, T, action_dim) at ``timesteps`` (B,), in the branch ``condition`` ((B,) long: 0
+        unconditional, 1 preferred; default all unconditional). Diffusion backbone only.
         """
         if self.config.backbone_type != "diffusion":
             raise NotImplementedError(
-                f"denoising_error (used by --method=dpo) supports the diffusion backbone, not {self.config.backbone_type!r}."
+                f"denoising_prediction (--method=dpo, --train.reference_weight) supports the diffusion backbone, "
+                f"not {self.config.backbone_type!r}."
             )
         model = self.backbone.diffusion
         batch = dict(batch)
@@ -119,11 +120,21 @@ class PrefPIPolicy(PreTrainedPolicy):
                     batch[key] = batch[key].unsqueeze(1)
             batch[OBS_IMAGES] = torch.stack([batch[key] for key in self.config.image_features], dim=-4)
         actions = batch["action"]
-        batch[CONDITION_KEY] = torch.zeros(actions.shape[0], dtype=torch.long, device=actions.device)
+        if condition is None:
+            condition = torch.zeros(actions.shape[0], dtype=torch.long, device=actions.device)
+        batch[CONDITION_KEY] = condition
         global_cond = model._prepare_global_conditioning(batch)
         noisy = model.noise_scheduler.add_noise(actions, noise, timesteps)
-        pred = model.unet(noisy, timesteps, global_cond=global_cond)
-        target = noise if self.config.backbone.prediction_type == "epsilon" else actions
+        return model.unet(noisy, timesteps, global_cond=global_cond)
+
+    def denoising_error(self, batch: dict[str, Any], noise: Tensor, timesteps: Tensor) -> Tensor:
+        """Per-sample denoising MSE of the unconditional branch, (B,), for given noise and timesteps.
+
+        The quantity Diffusion-DPO compares between the policy and a frozen reference (same noise,
+        same timesteps); padded action steps are masked. Diffusion backbone only.
+        """
+        pred = self.denoising_prediction(batch, noise, timesteps)
+        target = noise if self.config.backbone.prediction_type == "epsilon" else batch["action"]
         err = ((pred - target) ** 2).mean(-1)  # (B, T)
         valid = (~batch["action_is_pad"]).float() if "action_is_pad" in batch else torch.ones_like(err)
         return (err * valid).sum(1) / valid.sum(1).clamp_min(1.0)

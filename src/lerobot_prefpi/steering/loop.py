@@ -198,6 +198,16 @@ class SteeringRun:
                            guidance=self._deployed_guidance() if first else None,
                            condition_path=self.cfg.condition_path, config=self.cfg.policy if first else None)
 
+    def _reference(self):
+        """pi_0 frozen, for --train.reference_weight (prefpi); None when that is off."""
+        if self.cfg.train.reference_weight <= 0 or self.cfg.method != "prefpi":
+            return None
+        reference = self._load(0)[0]
+        if reference.config.backbone_type != "diffusion":
+            raise ValueError(f"`train.reference_weight` applies to the diffusion backbone, the policy's is "
+                             f"{reference.config.backbone_type!r}; set it to 0.")
+        return reference.eval().requires_grad_(False)
+
     def _rollouts(self, k: int, policy, pre, post, n: int) -> list[EpisodeRecord]:
         """N episodes of pi_k; episodes already on disk are kept (the phase resumes episode by episode)."""
         cfg, rollout_dir = self.cfg, self.iter_dir(k) / "rollouts"
@@ -262,7 +272,7 @@ class SteeringRun:
         else:
             result = finetune_method(cfg.method, policy, pre, {it: self.iter_dir(it) / "dataset" for it in
                                                               buffers.iterations()}, buffers, cfg,
-                                     desc=f"iter {k} {cfg.method}")
+                                     desc=f"iter {k} {cfg.method}", reference=self._reference())
             set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s guidance (baselines: the uncond branch)
             if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)

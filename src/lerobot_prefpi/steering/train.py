@@ -56,6 +56,10 @@ class TrainSettings:
     # exponential moving average of the trained weights, deployed as pi_{k+1}: shadow <- d shadow + (1-d) w
     # after each step, starting from pi_k's weights; 0 = off (the last step's weights)
     ema_decay: float = 0.0
+    # prefpi, diffusion backbone: weight of a penalty keeping the unconditional branch near the starting
+    # policy pi_0, the mean squared difference of their noise predictions on the batch's frames (same noise
+    # and timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
+    reference_weight: float = 0.0
     num_workers: int = 0  # DataLoader worker processes
     # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
     cache_mb: int = 2048
@@ -80,6 +84,8 @@ class TrainSettings:
                 raise ValueError(f"`train.{name}` must be >= 0, got {getattr(self, name)}.")
         if not (0.0 <= self.ema_decay < 1.0):
             raise ValueError(f"`train.ema_decay` must be in [0, 1) (0 = off), got {self.ema_decay}.")
+        if self.reference_weight < 0:
+            raise ValueError(f"`train.reference_weight` must be >= 0 (0 = off), got {self.reference_weight}.")
         if self.peft not in PEFT_CHOICES:
             raise ValueError(f"`train.peft` must be one of {PEFT_CHOICES}, got {self.peft!r}.")
         if self.anchor_dataset is not None and not (Path(self.anchor_dataset) / "meta" / "info.json").is_file():
@@ -149,13 +155,15 @@ class TrainResult:
 
 
 def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, Path], buffers: Buffers,
-                    cfg: SteerConfig, *, desc: str = "train") -> TrainResult:
+                    cfg: SteerConfig, *, desc: str = "train", reference=None) -> TrainResult:
     """pi_{k+1} from pi_k (in place) by ``method``, on the iteration datasets at ``dataset_roots``.
 
     - ``prefpi``: uncond branch on D_acc, ``[cfg]`` branch on D+, mixed ``cfg.uncond_ratio`` : 1;
     - ``ifbc``: behaviour cloning of D+ alone, no condition (D_acc while D+ is empty);
     - ``dpo``: Diffusion-DPO of D+ against the negative FIFO (``steering/dpo.py``); like ifbc until
       both buffers hold episodes.
+
+    ``reference``: the frozen starting policy for ``--train.reference_weight`` (prefpi only).
     """
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
@@ -171,10 +179,10 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     anchor = [EpisodeRef(ANCHOR, e) for e in range(metas[ANCHOR].total_episodes)] if ANCHOR in roots else []
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb)
     with training_view(policy, cfg.train, desc) as model:
-        return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor)
+        return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor, reference)
 
 
-def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc, anchor=()) -> TrainResult:
+def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc, anchor=(), reference=None) -> TrainResult:
     if method == "dpo" and buffers.preferred and buffers.negative:
         from lerobot_prefpi.steering.dpo import dpo_finetune
 
@@ -185,7 +193,7 @@ def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc,
     else:
         uncond, cond = list(buffers.preferred) or buffers.accumulated, []
     return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
-                    mix=cfg.mix, progress=cfg.progress, desc=desc)
+                    mix=cfg.mix, progress=cfg.progress, desc=desc, reference=reference if method == "prefpi" else None)
 
 
 def uses_lora(policy, settings: TrainSettings) -> bool:
@@ -251,8 +259,12 @@ def build_optimizer(params, settings: TrainSettings):
 
 def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[EpisodeRef],
              cond: Sequence[EpisodeRef], settings: TrainSettings, *, uncond_ratio: float,
-             mix: str = "branch", progress: bool = True, desc: str = "train") -> TrainResult:
-    """Fine-tune ``policy`` in place on the two branches; returns the loss curve."""
+             mix: str = "branch", progress: bool = True, desc: str = "train", reference=None) -> TrainResult:
+    """Fine-tune ``policy`` in place on the two branches; returns the loss curve.
+
+    ``reference``: a frozen policy; with ``settings.reference_weight > 0`` each step's loss adds that
+    weight times :func:`reference_penalty` of the policy against it.
+    """
     from accelerate import Accelerator, DistributedDataParallelKwargs
 
     device = str(policy.config.device or "cpu")
@@ -269,6 +281,10 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
     optimizer, scheduler = build_optimizer(trained, settings)
     model, optimizer, scheduler = accelerator.prepare(policy, optimizer, scheduler)
     ema = WeightEMA(trained, settings.ema_decay) if settings.ema_decay > 0 else None
+    regularised = reference is not None and settings.reference_weight > 0
+    if regularised and accelerator.num_processes > 1:
+        raise ValueError("`train.reference_weight` runs in one process; it got "
+                         f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
     set_seed(settings.seed)
     model.train()
     result = TrainResult(steps=settings.steps)
@@ -279,6 +295,8 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
         batch = preprocessor(next(batches))
         with accelerator.autocast():
             loss, info = model(batch)
+            if regularised:
+                loss = loss + settings.reference_weight * reference_penalty(policy, reference, batch)
         accelerator.backward(loss)
         if settings.grad_clip_norm > 0:
             accelerator.clip_grad_norm_(model.parameters(), settings.grad_clip_norm)
@@ -299,6 +317,24 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
     if accelerator.num_processes > 1:
         check_synchronised(accelerator, [p for p in policy.parameters() if p.requires_grad])
     return result
+
+
+def reference_penalty(policy, reference, batch: dict) -> torch.Tensor:
+    """Mean squared difference, over the batch, of the unconditional noise predictions of ``policy``
+    and of the frozen ``reference`` for the same noised actions (one noise draw and timestep per
+    sample, as in training). Scalar; gradients reach ``policy`` only.
+
+    DPOK (Fan et al. 2023) bounds the KL between two diffusion models' denoising processes by this
+    squared difference summed over the steps; here it holds the unconditional branch near pi_0 while
+    D_acc fills with the policy's own rollouts. Diffusion backbone only.
+    """
+    actions = batch["action"]
+    noise = torch.randn_like(actions)
+    num_t = policy.backbone.diffusion.noise_scheduler.config.num_train_timesteps
+    t = torch.randint(0, num_t, (actions.shape[0],), device=actions.device)
+    with torch.no_grad():
+        target = reference.denoising_prediction(batch, noise, t)
+    return ((policy.denoising_prediction(batch, noise, t) - target) ** 2).mean()
 
 
 class WeightEMA:
