@@ -78,6 +78,10 @@ def test_resume_with_other_settings_is_refused(base, tmp_path):  # noqa: F811
     run(one_iteration(base, out), src)
     with pytest.raises(ValueError, match=r"other settings \(rollouts: was 4, now 6.*top_fraction: was 0\.4, now 0\.5"):
         run(_with(one_iteration(base, out, resume=True, top_fraction=0.5), rollouts=6), src)
+    changed = one_iteration(base, out, resume=True)
+    changed.train.reference_weight = 1.0
+    with pytest.raises(ValueError, match=r"other settings \(train.reference_weight: was 0.0, now 1.0"):
+        run(changed, src)
     run(_with(one_iteration(base, out, resume=True, eval_rollouts=0), n_envs=1), src)  # these may change
 
 

@@ -355,7 +355,7 @@ _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ra
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
                  "env", "gym", "robot", "dpo")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
-                   "seed", "anchor_dataset")
+                   "seed", "anchor_dataset", "ema_decay", "reference_weight")
 
 
 def run_settings(cfg: SteerConfig) -> dict[str, Any]:
