@@ -49,7 +49,7 @@ ARMS: dict[str, list[str]] = {
     "ft_steps1000": [*POST, "--train.steps=1000"],
     # the deployed weights are the EMA of the fine-tune's (shadow <- 0.995 shadow + 0.005 w per step)
     "ema995": [*POST, "--train.ema_decay=0.995"],
-    # the unconditional branch held near pi_0: + 1.0 x the squared difference of their noise predictions
+    # both branches held near pi_0: + 1.0 x the squared difference of their noise predictions
     "reference1": [*POST, "--train.reference_weight=1.0"],
     # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
     "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],

@@ -27,7 +27,8 @@ from lerobot.utils.random_utils import set_seed
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
-from lerobot_prefpi.policy.condition import add_condition, strip_condition
+from lerobot_prefpi.policy.condition import add_condition, condition_from_tasks, strip_condition
+from lerobot_prefpi.policy.condition_prompt import TASK_AS_GIVEN_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PAPER_FINETUNE
 from lerobot_prefpi.steering.buffers import BranchMixSampler, Buffers, Draw, EpisodeRef
 
@@ -56,9 +57,9 @@ class TrainSettings:
     # exponential moving average of the trained weights, deployed as pi_{k+1}: shadow <- d shadow + (1-d) w
     # after each step, starting from pi_k's weights; 0 = off (the last step's weights)
     ema_decay: float = 0.0
-    # prefpi, diffusion backbone: weight of a penalty keeping the unconditional branch near the starting
-    # policy pi_0, the mean squared difference of their noise predictions on the batch's frames (same noise
-    # and timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
+    # prefpi, diffusion backbone: weight of a penalty keeping both branches near the starting policy pi_0,
+    # the mean squared difference of their noise predictions on the batch's frames (same noise and
+    # timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
     reference_weight: float = 0.0
     num_workers: int = 0  # DataLoader worker processes
     # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
@@ -320,21 +321,26 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
 
 
 def reference_penalty(policy, reference, batch: dict) -> torch.Tensor:
-    """Mean squared difference, over the batch, of the unconditional noise predictions of ``policy``
-    and of the frozen ``reference`` for the same noised actions (one noise draw and timestep per
-    sample, as in training). Scalar; gradients reach ``policy`` only.
+    """Mean squared difference, over the batch, between each sample's branch of ``policy`` (its
+    ``task``: unconditional or ``[cfg]``) and the unconditional branch of the frozen ``reference``,
+    for the same noised actions (one noise draw and timestep per sample, as in training). Scalar;
+    gradients reach ``policy`` only.
 
     DPOK (Fan et al. 2023) bounds the KL between two diffusion models' denoising processes by this
-    squared difference summed over the steps; here it holds the unconditional branch near pi_0 while
-    D_acc fills with the policy's own rollouts. Diffusion backbone only.
+    squared difference summed over the steps. Both branches are held to pi_0 alike, so their
+    difference (what guidance multiplies) stays what D+ and D_acc differ in. Holding the
+    unconditional branch alone collapsed the WidowX job (pi_1 3% success, docs/benchmarks.md): the
+    conditional branch then carries all of the fine-tune's drift, multiplied by w. Diffusion only.
     """
+    tasks = batch[TASK_AS_GIVEN_KEY] if TASK_AS_GIVEN_KEY in batch else batch["task"]
     actions = batch["action"]
+    condition = condition_from_tasks(tasks, policy.config.condition_token, device=actions.device)
     noise = torch.randn_like(actions)
     num_t = policy.backbone.diffusion.noise_scheduler.config.num_train_timesteps
     t = torch.randint(0, num_t, (actions.shape[0],), device=actions.device)
     with torch.no_grad():
         target = reference.denoising_prediction(batch, noise, t)
-    return ((policy.denoising_prediction(batch, noise, t) - target) ** 2).mean()
+    return ((policy.denoising_prediction(batch, noise, t, condition) - target) ** 2).mean()
 
 
 class WeightEMA:
