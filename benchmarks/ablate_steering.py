@@ -51,6 +51,11 @@ ARMS: dict[str, list[str]] = {
     "ema995": [*POST, "--train.ema_decay=0.995"],
     # both branches held near pi_0: + 1.0 x the squared difference of their noise predictions
     "reference1": [*POST, "--train.reference_weight=1.0"],
+    "ema998": [*POST, "--train.ema_decay=0.998"],
+    "ema995_ref1": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0"],
+    "ref1_w8": [*POST, "--train.reference_weight=1.0", "--guidance.scale=8"],
+    "ema995_ref1_w8": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8"],
+    "ema995_ref1_w12": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=12"],
     # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
     "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }
