@@ -16,6 +16,7 @@ BASE_STEPS="${BASE_STEPS:-4000}"
 ITERATIONS="${ITERATIONS:-3}"
 ROLLOUTS="${ROLLOUTS:-30}"
 FT_STEPS="${FT_STEPS:-300}"
+GUIDANCE="${GUIDANCE:-8}"   # w; with the two regularisers below (docs/benchmarks.md, issue 13's ablation)
 SCENE="${SCENE:-0.2}"   # cube/plate pose randomisation (1 = full workspace); small suits a CPU-sized demo set
 # and the cube always starts on the same side (--mirror_scene=false).
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
@@ -70,13 +71,14 @@ base() {
 }
 timed "2 base policy (lerobot-train, $BASE_STEPS steps)" base
 
-step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport, then $ROLLOUTS rollouts of the final policy -> $OUT/steer"
+step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport, w = $GUIDANCE, fine-tunes held near the base (EMA 0.995, reference penalty 1), then $ROLLOUTS rollouts of the final policy -> $OUT/steer"
 steer() {
   local resume=false; [ -f "$OUT/steer/state.json" ] && resume=true
   $BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
     --env.scene_randomization="$SCENE" --env.mirror_scene=false \
     --preference.type=height --iterations="$ITERATIONS" --rollouts="$ROLLOUTS" --n_envs=6 \
-    --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=3e-5 --guidance.scale=5 \
+    --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=3e-5 --guidance.scale="$GUIDANCE" \
+    --train.ema_decay=0.995 --train.reference_weight=1.0 \
     --eval_rollouts="$ROLLOUTS" \
     --output_dir="$OUT/steer" --resume=$resume
 }
