@@ -317,7 +317,7 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_uncond_branch(
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
     from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
-    from lerobot_prefpi.steering.train import TrainSettings, finetune, reference_penalty
+    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings, finetune
 
     ds = tiny_dataset(tmp_path / "ds", n_episodes=3, episode_len=12, cond_episodes=(1,))
     inp, out = features_of(ds)
@@ -331,7 +331,17 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_uncond_branch(
     episodes = BranchedEpisodes({0: data}, "[cfg]")
     batch = pre(next(iter(torch.utils.data.DataLoader(episodes, batch_size=4, sampler=BranchMixSampler(
         [EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 1)], {EpisodeRef(0, e): 12 for e in range(3)}, seed=0)))))
-    assert reference_penalty(policy, reference, batch).item() == 0.0
+    def penalty_of(p):  # after one training forward of p on the batch, as in finetune
+        pen = ReferencePenalty(p, reference)
+        try:
+            p(batch)
+            return pen(batch).item()
+        finally:
+            pen.close()
+
+    assert penalty_of(policy) == 0.0
+    with pytest.raises(RuntimeError, match="no UNet forward"):
+        ReferencePenalty(policy, reference)(batch)
 
     def distance(weight):
         torch.manual_seed(1)
@@ -339,8 +349,9 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_uncond_branch(
         settings = TrainSettings(steps=15, batch_size=4, lr=1e-2, warmup_steps=0, reference_weight=weight)
         finetune(p, pre, episodes, [EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 1)], settings,
                  uncond_ratio=0.4, progress=False, reference=reference)
+        assert not p.backbone.diffusion.unet._forward_hooks  # the penalty's hook is removed
         torch.manual_seed(2)
-        return reference_penalty(p, reference, batch).item()
+        return penalty_of(p)
 
     free, held = distance(0.0), distance(100.0)
     assert free > 0 and held < 0.5 * free

@@ -107,25 +107,32 @@ class PrefPIPolicy(PreTrainedPolicy):
         (B, T, action_dim) at ``timesteps`` (B,), in the branch ``condition`` ((B,) long: 0
         unconditional, 1 preferred; default all unconditional). Diffusion backbone only.
         """
-        if self.config.backbone_type != "diffusion":
-            raise NotImplementedError(
-                f"denoising_prediction (--method=dpo, --train.reference_weight) supports the diffusion backbone, "
-                f"not {self.config.backbone_type!r}."
-            )
-        model = self.backbone.diffusion
+        noisy = self._diffusion().noise_scheduler.add_noise(batch["action"], noise, timesteps)
+        return self.unet_prediction(batch, noisy, timesteps, condition)
+
+    def unet_prediction(self, batch: dict[str, Any], noisy: Tensor, timesteps: Tensor,
+                        condition: Tensor | None = None) -> Tensor:
+        """The UNet's prediction, (B, T, action_dim), for noised action chunks ``noisy`` at
+        ``timesteps`` (B,), given the batch's observations, in the branch ``condition`` (as above)."""
+        model = self._diffusion()
         batch = dict(batch)
         if self.config.image_features:
             for key in self.config.image_features:
                 if self.config.n_obs_steps == 1 and batch[key].ndim == 4:
                     batch[key] = batch[key].unsqueeze(1)
             batch[OBS_IMAGES] = torch.stack([batch[key] for key in self.config.image_features], dim=-4)
-        actions = batch["action"]
         if condition is None:
-            condition = torch.zeros(actions.shape[0], dtype=torch.long, device=actions.device)
+            condition = torch.zeros(noisy.shape[0], dtype=torch.long, device=noisy.device)
         batch[CONDITION_KEY] = condition
-        global_cond = model._prepare_global_conditioning(batch)
-        noisy = model.noise_scheduler.add_noise(actions, noise, timesteps)
-        return model.unet(noisy, timesteps, global_cond=global_cond)
+        return model.unet(noisy, timesteps, global_cond=model._prepare_global_conditioning(batch))
+
+    def _diffusion(self):
+        if self.config.backbone_type != "diffusion":
+            raise NotImplementedError(
+                f"denoising predictions (--method=dpo, --train.reference_weight) need the diffusion backbone, "
+                f"not {self.config.backbone_type!r}."
+            )
+        return self.backbone.diffusion
 
     def denoising_error(self, batch: dict[str, Any], noise: Tensor, timesteps: Tensor) -> Tensor:
         """Per-sample denoising MSE of the unconditional branch, (B,), for given noise and timesteps.

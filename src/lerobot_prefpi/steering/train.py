@@ -27,8 +27,7 @@ from lerobot.utils.random_utils import set_seed
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
-from lerobot_prefpi.policy.condition import add_condition, condition_from_tasks, strip_condition
-from lerobot_prefpi.policy.condition_prompt import TASK_AS_GIVEN_KEY
+from lerobot_prefpi.policy.condition import add_condition, strip_condition
 from lerobot_prefpi.policy.configuration_prefpi import PAPER_FINETUNE
 from lerobot_prefpi.steering.buffers import BranchMixSampler, Buffers, Draw, EpisodeRef
 
@@ -264,7 +263,7 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
     """Fine-tune ``policy`` in place on the two branches; returns the loss curve.
 
     ``reference``: a frozen policy; with ``settings.reference_weight > 0`` each step's loss adds that
-    weight times :func:`reference_penalty` of the policy against it.
+    weight times :class:`ReferencePenalty` of the policy against it.
     """
     from accelerate import Accelerator, DistributedDataParallelKwargs
 
@@ -282,10 +281,20 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
     optimizer, scheduler = build_optimizer(trained, settings)
     model, optimizer, scheduler = accelerator.prepare(policy, optimizer, scheduler)
     ema = WeightEMA(trained, settings.ema_decay) if settings.ema_decay > 0 else None
-    regularised = reference is not None and settings.reference_weight > 0
-    if regularised and accelerator.num_processes > 1:
+    if reference is not None and settings.reference_weight > 0 and accelerator.num_processes > 1:
         raise ValueError("`train.reference_weight` runs in one process; it got "
                          f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
+    penalty = ReferencePenalty(policy, reference) if reference is not None and settings.reference_weight > 0 else None
+    try:
+        return _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, accelerator, settings,
+                            ema, penalty, progress, desc)
+    finally:
+        if penalty is not None:
+            penalty.close()
+
+
+def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, accelerator, settings: TrainSettings,
+                 ema: WeightEMA | None, penalty: ReferencePenalty | None, progress: bool, desc: str) -> TrainResult:
     set_seed(settings.seed)
     model.train()
     result = TrainResult(steps=settings.steps)
@@ -296,8 +305,8 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
         batch = preprocessor(next(batches))
         with accelerator.autocast():
             loss, info = model(batch)
-            if regularised:
-                loss = loss + settings.reference_weight * reference_penalty(policy, reference, batch)
+            if penalty is not None:
+                loss = loss + settings.reference_weight * penalty(batch)
         accelerator.backward(loss)
         if settings.grad_clip_norm > 0:
             accelerator.clip_grad_norm_(model.parameters(), settings.grad_clip_norm)
@@ -320,27 +329,42 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
     return result
 
 
-def reference_penalty(policy, reference, batch: dict) -> torch.Tensor:
-    """Mean squared difference, over the batch, between each sample's branch of ``policy`` (its
-    ``task``: unconditional or ``[cfg]``) and the unconditional branch of the frozen ``reference``,
-    for the same noised actions (one noise draw and timestep per sample, as in training). Scalar;
-    gradients reach ``policy`` only.
+class ReferencePenalty:
+    """DPOK-style penalty toward a frozen reference for a diffusion policy's training steps.
+
+    Hooks the policy's UNet: after a training forward (``policy(batch)``), ``penalty(batch)`` is the
+    mean squared difference between that forward's noise predictions — each sample in its own
+    branch, unconditional or ``[cfg]`` — and the unconditional predictions of ``reference`` for the
+    same noised actions and timesteps. Scalar; gradients reach the policy only; the reference's
+    call is the only extra network pass. :meth:`close` removes the hook.
 
     DPOK (Fan et al. 2023) bounds the KL between two diffusion models' denoising processes by this
     squared difference summed over the steps. Both branches are held to pi_0 alike, so their
-    difference (what guidance multiplies) stays what D+ and D_acc differ in. Holding the
+    difference (what guidance multiplies) stays what D+ and D_acc differ in; holding the
     unconditional branch alone collapsed the WidowX job (pi_1 3% success, docs/benchmarks.md): the
-    conditional branch then carries all of the fine-tune's drift, multiplied by w. Diffusion only.
+    conditional branch then carried all of the fine-tune's drift, multiplied by w.
     """
-    tasks = batch[TASK_AS_GIVEN_KEY] if TASK_AS_GIVEN_KEY in batch else batch["task"]
-    actions = batch["action"]
-    condition = condition_from_tasks(tasks, policy.config.condition_token, device=actions.device)
-    noise = torch.randn_like(actions)
-    num_t = policy.backbone.diffusion.noise_scheduler.config.num_train_timesteps
-    t = torch.randint(0, num_t, (actions.shape[0],), device=actions.device)
-    with torch.no_grad():
-        target = reference.denoising_prediction(batch, noise, t)
-    return ((policy.denoising_prediction(batch, noise, t, condition) - target) ** 2).mean()
+
+    def __init__(self, policy, reference):
+        self.reference = reference
+        unet = policy._diffusion().unet
+        self._last = None
+        self._handle = unet.register_forward_hook(self._record, with_kwargs=True)
+
+    def _record(self, module, args, kwargs, output) -> None:
+        self._last = (args[0], args[1], output)  # noisy actions (B, T, A), timesteps (B,), prediction
+
+    def __call__(self, batch: dict) -> torch.Tensor:
+        if self._last is None:
+            raise RuntimeError("ReferencePenalty: no UNet forward since the last call (call policy(batch) first).")
+        noisy, timesteps, pred = self._last
+        self._last = None
+        with torch.no_grad():
+            target = self.reference.unet_prediction(batch, noisy, timesteps)
+        return ((pred - target) ** 2).mean()
+
+    def close(self) -> None:
+        self._handle.remove()
 
 
 class WeightEMA:
