@@ -267,6 +267,23 @@ def test_weight_ema_formula_and_bad_decay():
     assert torch.allclose(p.detach(), torch.tensor([3.5, 0.0]))
     with pytest.raises(ValueError, match=r"\[0, 1\)"):
         WeightEMA([p], 1.0)
+    # the same average as torch's own EMA (what the DPO baseline used before)
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 2)
+    theirs = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(0.9), use_buffers=False)
+    theirs.update_parameters(net)
+    ours = WeightEMA(list(net.parameters()), 0.9)
+    for _ in range(5):
+        with torch.no_grad():
+            for q in net.parameters():
+                q.add_(torch.randn_like(q))
+        theirs.update_parameters(net)
+        ours.update()
+    ours.copy_to_params()
+    for a, b in zip(net.parameters(), theirs.module.parameters(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
 
 
 class _LinearOnState(torch.nn.Module):
