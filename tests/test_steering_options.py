@@ -321,7 +321,7 @@ def test_ema_decay_deploys_the_average_of_the_trained_weights(tmp_path):
         TrainSettings(ema_decay=1.0)
 
 
-def test_reference_penalty_is_zero_at_the_reference_and_holds_the_uncond_branch(tmp_path):
+def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_it(tmp_path):
     """--train.reference_weight: the penalty is 0 for the policy against its own copy and > 0 once
     the weights moved; a fine-tune with it ends nearer the reference than one without; a negative
     weight is refused naming the field."""
@@ -348,6 +348,7 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_uncond_branch(
     episodes = BranchedEpisodes({0: data}, "[cfg]")
     batch = pre(next(iter(torch.utils.data.DataLoader(episodes, batch_size=4, sampler=BranchMixSampler(
         [EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 1)], {EpisodeRef(0, e): 12 for e in range(3)}, seed=0)))))
+
     def penalty_of(p):  # after one training forward of p on the batch, as in finetune
         pen = ReferencePenalty(p, reference)
         try:

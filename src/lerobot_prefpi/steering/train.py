@@ -281,10 +281,12 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
     optimizer, scheduler = build_optimizer(trained, settings)
     model, optimizer, scheduler = accelerator.prepare(policy, optimizer, scheduler)
     ema = WeightEMA(trained, settings.ema_decay) if settings.ema_decay > 0 else None
-    if reference is not None and settings.reference_weight > 0 and accelerator.num_processes > 1:
-        raise ValueError("`train.reference_weight` runs in one process; it got "
-                         f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
-    penalty = ReferencePenalty(policy, reference) if reference is not None and settings.reference_weight > 0 else None
+    penalty = None
+    if reference is not None and settings.reference_weight > 0:
+        if accelerator.num_processes > 1:
+            raise ValueError("`train.reference_weight` runs in one process; it got "
+                             f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
+        penalty = ReferencePenalty(policy, reference)
     try:
         return _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, accelerator, settings,
                             ema, penalty, progress, desc)
@@ -385,7 +387,7 @@ class WeightEMA:
     @torch.no_grad()
     def update(self) -> None:
         for s, p in zip(self.shadow, self.params, strict=True):
-            s.lerp_(p.detach(), 1.0 - self.decay)
+            s.lerp_(p, 1.0 - self.decay)
 
     @torch.no_grad()
     def copy_to_params(self) -> None:
