@@ -343,6 +343,34 @@ def test_reference_weight_and_ema_in_the_driver(base, tmp_path, monkeypatch):
     assert not all(torch.equal(pi_1[k], v) for k, v in start.items())
 
 
+def test_reference_previous_holds_each_fine_tune_to_pi_k(base, tmp_path, monkeypatch):
+    """--train.reference=previous: iteration k's penalty is against pi_k (its start), frozen."""
+    import torch
+
+    from lerobot_prefpi.steering import train as train_mod
+    from lerobot_prefpi.steering.checkpoints import load_policy
+
+    real, seen = train_mod.finetune, []
+
+    def spy(policy, pre, episodes, uncond, cond, settings, **kw):
+        ref = kw["reference"]
+        assert not any(p.requires_grad for p in ref.parameters())
+        seen.append({k: v.clone() for k, v in ref.state_dict().items()})
+        return real(policy, pre, episodes, uncond, cond, settings, **kw)
+
+    monkeypatch.setattr(train_mod, "finetune", spy)
+    out = tmp_path / "run"
+    cfg = make_cfg(base, out)
+    cfg.train.reference_weight, cfg.train.reference = 1.0, "previous"
+    run(cfg, FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json")))
+    assert len(seen) == K >= 2
+    starts = [base] + [out / f"iter_{k:03d}" / "pretrained_model" for k in range(K - 1)]
+    for k, (ref, path) in enumerate(zip(seen, starts, strict=True)):
+        pi_k = {n: v for n, v in load_policy(path)[0].state_dict().items() if k or "condition_embedding" not in n}
+        assert all(torch.equal(ref[n], v) for n, v in pi_k.items()), f"iteration {k}'s reference is not pi_{k}"
+    assert not all(torch.equal(seen[1][n], v) for n, v in seen[0].items() if "condition_embedding" not in n)
+
+
 def test_policy_overrides_on_the_command_line_reach_the_deployed_policy(base, tmp_path):
     """--policy.path=<plain checkpoint> --policy.n_action_steps=2: the change is in every pi_k."""
     src = FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))

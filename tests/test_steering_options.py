@@ -375,3 +375,5 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_i
     assert free > 0 and held < 0.5 * free
     with pytest.raises(ValueError, match=r"train.reference_weight.*>= 0.*got -1"):
         TrainSettings(reference_weight=-1.0)
+    with pytest.raises(ValueError, match=r"train.reference.*\('start', 'previous'\).*got 'last'"):
+        TrainSettings(reference="last")

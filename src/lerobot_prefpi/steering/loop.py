@@ -198,11 +198,12 @@ class SteeringRun:
                            guidance=self._deployed_guidance() if first else None,
                            condition_path=self.cfg.condition_path, config=self.cfg.policy if first else None)
 
-    def _reference(self):
-        """pi_0 frozen, for --train.reference_weight (prefpi); None when that is off."""
+    def _reference(self, k: int):
+        """The frozen policy --train.reference_weight holds iteration k's fine-tune to (prefpi): pi_0, or pi_k
+        with --train.reference=previous; None when the penalty is off."""
         if self.cfg.train.reference_weight <= 0 or self.cfg.method != "prefpi":
             return None
-        reference = self._load(0)[0]
+        reference = self._load(0 if self.cfg.train.reference == "start" else k)[0]
         if reference.config.backbone_type != "diffusion":
             raise ValueError(f"`train.reference_weight` applies to the diffusion backbone, the policy's is "
                              f"{reference.config.backbone_type!r}; set it to 0.")
@@ -272,7 +273,7 @@ class SteeringRun:
         else:
             result = finetune_method(cfg.method, policy, pre, {it: self.iter_dir(it) / "dataset" for it in
                                                               buffers.iterations()}, buffers, cfg,
-                                     desc=f"iter {k} {cfg.method}", reference=self._reference())
+                                     desc=f"iter {k} {cfg.method}", reference=self._reference(k))
             set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s guidance (baselines: the uncond branch)
             if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)
@@ -355,7 +356,7 @@ _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ra
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
                  "env", "gym", "robot", "dpo")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
-                   "seed", "anchor_dataset", "ema_decay", "reference_weight")
+                   "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference")
 
 
 def run_settings(cfg: SteerConfig) -> dict[str, Any]:

@@ -38,6 +38,7 @@ logger = logging.getLogger(__name__)
 
 
 PEFT_CHOICES = ("auto", "paper", "none")
+REFERENCE_CHOICES = ("start", "previous")
 ANCHOR = -1  # the iteration key of --train.anchor_dataset's episodes
 
 
@@ -60,6 +61,9 @@ class TrainSettings:
     # the mean squared difference of their noise predictions on the batch's frames (same noise and
     # timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
     reference_weight: float = 0.0
+    # the policy that penalty holds the fine-tune to: start = pi_0 (every iteration) | previous = pi_k (a trust
+    # region per iteration: the shift may compound over iterations, the drift too)
+    reference: str = "start"
     num_workers: int = 0  # DataLoader worker processes
     # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
     cache_mb: int = 2048
@@ -86,6 +90,8 @@ class TrainSettings:
             raise ValueError(f"`train.ema_decay` must be in [0, 1) (0 = off), got {self.ema_decay}.")
         if self.reference_weight < 0:
             raise ValueError(f"`train.reference_weight` must be >= 0 (0 = off), got {self.reference_weight}.")
+        if self.reference not in REFERENCE_CHOICES:
+            raise ValueError(f"`train.reference` must be one of {REFERENCE_CHOICES}, got {self.reference!r}.")
         if self.peft not in PEFT_CHOICES:
             raise ValueError(f"`train.peft` must be one of {PEFT_CHOICES}, got {self.peft!r}.")
         if self.anchor_dataset is not None and not (Path(self.anchor_dataset) / "meta" / "info.json").is_file():
