@@ -56,6 +56,12 @@ ARMS: dict[str, list[str]] = {
     "ref1_w8": [*POST, "--train.reference_weight=1.0", "--guidance.scale=8"],
     "ema995_ref1_w8": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8"],
     "ema995_ref1_w12": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=12"],
+    # a weaker hold on pi_0
+    "ref03_w8": [*POST, "--train.reference_weight=0.3", "--guidance.scale=8"],
+    # each fine-tune held to its start pi_k instead of pi_0 (a trust region per iteration)
+    "ref1prev_w8": [*POST, "--train.reference_weight=1.0", "--train.reference=previous", "--guidance.scale=8"],
+    "ema995_ref1prev_w8": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--train.reference=previous",
+                           "--guidance.scale=8"],
     # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
     "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }
