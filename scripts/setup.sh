@@ -3,11 +3,14 @@
 #
 # Works on a fresh machine: finds Python 3.12 (PATH, then pyenv), creates the venv, installs
 # the dependencies and the project (editable, with the test extra). To skip the ~10 minute
-# dependency install on a machine that has done it before, the dependency venv lives in a cache
+# dependency install on a machine that has done it before, the dependencies live in a venv cached
 # outside the clone, keyed by a hash of what it installs from pyproject.toml (dependencies + the
-# test extra), and .venv links to it:
+# test extra). The clone's .venv is a small venv of its own layered on that cache (a .pth file
+# adds the cache's site-packages; the dependencies' commands get .venv/bin wrappers), and the
+# project is installed into .venv only: several clones share one cache without any of them
+# pointing another's commands at its sources.
 #   PREFPI_VENV_CACHE   cache folder (default: ~/.cache/lerobot-prefpi); set to "off" to build
-#                       a plain .venv in the project root instead.
+#                       a plain, complete .venv in the project root instead.
 # Idempotent: when the dependencies are unchanged it only re-installs the project itself (seconds).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -57,11 +60,30 @@ PY
   "$venv/bin/python" -m pip install -r "$venv/requirements.txt"
   echo "$key" > "$venv/.deps-key"
 fi
-if [ "$venv" != "$root/.venv" ] && [ "$(readlink .venv 2>/dev/null)" != "$venv" ]; then
-  rm -rf .venv; ln -s "$venv" .venv
+if [ "$venv" != "$root/.venv" ]; then
+  # An older setup installed the project into the cache itself (and linked .venv to it): undo that.
+  if "$venv/bin/python" -m pip show -q lerobot_policy_prefpi >/dev/null 2>&1; then
+    "$venv/bin/python" -m pip uninstall -y -q lerobot_policy_prefpi
+  fi
+  site_of() { "$1" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])'; }
+  deps_site="$(site_of "$venv/bin/python")"
+  layer="import site; site.addsitedir('$deps_site')"
+  if [ -L .venv ] || [ ! -f .venv/pyvenv.cfg ] || [ "$(cat "$(site_of .venv/bin/python 2>/dev/null || echo /nonexistent)/_prefpi_deps.pth" 2>/dev/null)" != "$layer" ]; then
+    rm -rf .venv
+    "$py" -m venv .venv
+    echo "$layer" > "$(site_of .venv/bin/python)/_prefpi_deps.pth"
+  fi
+  # The dependencies' commands (lerobot-train, torchrun, accelerate, pytest, ...) run on .venv's python.
+  for f in "$venv"/bin/*; do
+    name="$(basename "$f")"
+    case "$name" in python*|pip*|activate*|Activate*) continue ;; esac
+    [ -f "$f" ] && head -n 1 "$f" | grep -q "^#!$venv/bin/python" || continue
+    { echo "#!$root/.venv/bin/python"; tail -n +2 "$f"; } > ".venv/bin/$name.tmp"
+    chmod +x ".venv/bin/$name.tmp"; mv ".venv/bin/$name.tmp" ".venv/bin/$name"
+  done
 fi
 .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e "$root" 2>/dev/null \
   || .venv/bin/python -m pip install -q --no-deps -e "$root"
 # FFmpeg's shared libraries for LeRobot's video decoding (torchcodec); one line if not possible.
 bash scripts/install_ffmpeg.sh
-echo "setup: ready ($(readlink -f .venv))"
+echo "setup: ready ($root/.venv$([ "$venv" != "$root/.venv" ] && echo ", dependencies from $venv"))"
