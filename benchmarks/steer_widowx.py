@@ -69,8 +69,10 @@ def main() -> None:
     p.add_argument("--extra", action="append", default=[], metavar="OPTION",
                    help="one more lerobot-prefpi-steer option for every run (repeatable), e.g. --extra=--guidance.type=apg")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
-    p.add_argument("--demos-highest", type=float, default=0.14,
-                   help="the demonstrations' highest value of --metric (the main job's arcs peak at 6-14 cm)")
+    p.add_argument("--demos-highest", type=float, default=None,
+                   help="the demonstrations' highest value of --metric, for the count of final rollouts above it "
+                        "(default: 0.14 m for max_height_grasped, where the main job's arcs peak at 6-14 cm; "
+                        "none for other metrics)")
     p.add_argument("--table-only", action="store_true",
                    help="tables of the runs already finished under --out (others left out); run nothing")
     args = p.parse_args()
@@ -127,7 +129,10 @@ def main() -> None:
                                                  for n, v in (("prefpi", pa), ("ifbc", pb)) if v <= 0))
             print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f} "
                   f"(preferred: {'lower' if sign < 0 else 'higher'}), {ratio}")
-    for method, runs in results.items():  # the final policies against the demonstrations' highest value
+    if args.demos_highest is None and args.metric == "max_height_grasped":
+        args.demos_highest = 0.14
+    for method, runs in results.items() if args.demos_highest is not None else ():
+        # the final policies against the demonstrations' highest value
         finals = [final_values(d, m) for d in _run_dirs(args, tag, method, runs)]
         above = [sum(v > args.demos_highest for v in f) for f in finals]
         n_ok = [len(f) for f in finals]
