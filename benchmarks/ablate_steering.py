@@ -62,6 +62,10 @@ ARMS: dict[str, list[str]] = {
     "ref1prev_w8": [*POST, "--train.reference_weight=1.0", "--train.reference=previous", "--guidance.scale=8"],
     "ema995_ref1prev_w8": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--train.reference=previous",
                            "--guidance.scale=8"],
+    # the hold with the observation-dependent condition path
+    "ref1_w8_mlp": [*POST, "--train.reference_weight=1.0", "--guidance.scale=8", "--condition_path=mlp"],
+    "ema995_ref1_w8_mlp": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
+                           "--condition_path=mlp"],
     # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
     "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }
