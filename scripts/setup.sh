@@ -44,6 +44,8 @@ PY
 )"
 cache="${PREFPI_VENV_CACHE:-$HOME/.cache/lerobot-prefpi}"
 if [ "$cache" = off ]; then venv="$root/.venv"; else venv="$cache/venv-$key"; fi
+# A plain .venv replaces an older setup's link into the cache (never install into the cache through it).
+if [ "$cache" = off ] && [ -L .venv ]; then rm .venv; fi
 
 if [ "$(cat "$venv/.deps-key" 2>/dev/null)" != "$key" ]; then
   echo "setup: creating $venv with $py (first time for these dependencies: LeRobot 0.6.1 + torch, ~10 min)"
