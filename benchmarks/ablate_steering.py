@@ -66,6 +66,14 @@ ARMS: dict[str, list[str]] = {
     "ref1_w8_mlp": [*POST, "--train.reference_weight=1.0", "--guidance.scale=8", "--condition_path=mlp"],
     "ema995_ref1_w8_mlp": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
                            "--condition_path=mlp"],
+    # the main job's settings with more room or a stronger selection (2026-12-18, third session)
+    "ema995_ref1_w8_margin01": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
+                                "--action_margin=0.1"],
+    # D+ holds only the latest iteration's preferred rollouts (12 = 0.4 x 30), not the last ~3.5 iterations'
+    "ema995_ref1_w8_buf12": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
+                             "--buffer_size=12"],
+    "ema995_ref1_w8_top02": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
+                             "--top_fraction=0.2"],
     # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
     "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }
@@ -135,6 +143,9 @@ def main() -> None:
     p.add_argument("--n-envs", type=int, default=6)
     p.add_argument("--scene", type=float, default=0.2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-seed", type=int, default=None,
+                   help="each arm with --train.seed=T as arm `<name>_tsT` (the same base, env seeds and rollout "
+                        "noise at pi_0: how far one recipe's fine-tunes spread)")
     p.add_argument("--metric", default="max_height_grasped")
     p.add_argument("--demos-highest", type=float, default=0.14,
                    help="the demonstrations' highest carry [m] (the main job's arcs peak at 6-14 cm)")
@@ -145,6 +156,8 @@ def main() -> None:
     for spec in args.arm:
         name, _, options = spec.partition("=")
         arms[name] = options.split()
+    if args.train_seed is not None:
+        arms = {f"{name}_ts{args.train_seed}": [*extra, f"--train.seed={args.train_seed}"] for name, extra in arms.items()}
     if args.list:
         for name, extra in arms.items():
             print(f"{name:22s} {' '.join(BEFORE)} {' '.join(extra)}")
