@@ -74,6 +74,9 @@ ARMS: dict[str, list[str]] = {
                              "--buffer_size=12"],
     "ema995_ref1_w8_top02": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
                              "--top_fraction=0.2"],
+    # guidance on the first half of the denoising steps only, with a larger w for it
+    "ema995_ref1_w12_stop05": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=12",
+                               "--guidance.stop=0.5"],
     # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
     "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }
