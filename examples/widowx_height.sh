@@ -3,7 +3,7 @@
 #   1. scripted-expert demonstrations on the WidowX 250 sim (transport heights spread around 10 cm)
 #   2. a small base diffusion policy trained on them with LeRobot's own `lerobot-train`
 #   3. PrefPI iterations steering the transport height upward with the scripted height scorer,
-#      then rollouts of the final policy
+#      then rollouts of the final policy, and of the base policy on the same env seeds
 #   4. summary table + plots (outputs/widowx_height/steer/{learning_curve,trajectories}.png) and the
 #      time each stage took
 # Re-running skips the stages that already finished; a killed steering run resumes.
@@ -71,7 +71,7 @@ base() {
 }
 timed "2 base policy (lerobot-train, $BASE_STEPS steps)" base
 
-step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport, w = $GUIDANCE, fine-tunes held near the base (EMA 0.995, reference penalty 1), then $ROLLOUTS rollouts of the final policy -> $OUT/steer"
+step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport, w = $GUIDANCE, fine-tunes held near the base (EMA 0.995, reference penalty 1), then $ROLLOUTS rollouts of the final policy and $ROLLOUTS of the base on the same scenes -> $OUT/steer"
 steer() {
   local resume=false; [ -f "$OUT/steer/state.json" ] && resume=true
   $BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
@@ -79,10 +79,10 @@ steer() {
     --preference.type=height --iterations="$ITERATIONS" --rollouts="$ROLLOUTS" --n_envs=6 \
     --train.steps="$FT_STEPS" --train.batch_size=64 --train.lr=3e-5 --guidance.scale="$GUIDANCE" \
     --train.ema_decay=0.995 --train.reference_weight=1.0 \
-    --eval_rollouts="$ROLLOUTS" \
+    --eval_rollouts="$ROLLOUTS" --eval_base=true \
     --output_dir="$OUT/steer" --resume=$resume
 }
-timed "3 PrefPI ($ITERATIONS x $ROLLOUTS rollouts + fine-tunes, $ROLLOUTS final)" steer
+timed "3 PrefPI ($ITERATIONS x $ROLLOUTS rollouts + fine-tunes, $ROLLOUTS final, $ROLLOUTS base)" steer
 
 echo; echo "plots: $OUT/steer/learning_curve.png $OUT/steer/trajectories.png; per-iteration data: $OUT/steer/iter_*/"
 echo; echo "time per stage (this run; a stage found finished counts ~0):"

@@ -191,6 +191,55 @@ def test_final_evaluation_rollouts_and_resume(base, tmp_path, monkeypatch):
         make_cfg(base, tmp_path / "bad", eval_rollouts=-1)
 
 
+def test_base_on_the_final_evaluation_scenes_and_resume(base, tmp_path, monkeypatch, capsys):
+    """--eval_base: pi_0 rolled out on the final evaluation's env seeds into iter_K/base_rollouts/
+    (resumable, episode by episode); the summary keeps it beside an unchanged history."""
+    import numpy as np
+
+    import lerobot_prefpi.steering.rollout as ro
+
+    src = CountingSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+
+    def cfg_(resume):
+        c = make_cfg(base, out, resume=resume, eval_rollouts=3, eval_base=True)
+        c.iterations = 1
+        return c
+
+    with monkeypatch.context() as m:  # die on the base's third episode: after N + 3 evaluation + 2 base episodes
+        _crash_once(m, ro, "_save_episode", after_calls=N + 3 + 2)
+        with pytest.raises(Crash):
+            run(cfg_(False), src)
+    d = out / "iter_001"
+    assert not (d / "base_metrics.json").exists()
+    kept = {p.name: p.stat().st_mtime_ns for p in (d / "base_rollouts").glob("ep_*.npz")}
+    assert sorted(kept) == ["ep_0000.npz", "ep_0001.npz"]
+    history = run(cfg_(True), src)
+    assert src.calls == 1 and [h["iteration"] for h in history] == [0, 1]
+    assert {p.name: p.stat().st_mtime_ns for p in (d / "base_rollouts").glob("ep_*.npz") if p.name in kept} == kept
+
+    def episodes(sub):
+        return [(json.loads(p.read_text()), np.load(p.with_suffix(".npz"))["action"])
+                for p in sorted((d / sub).glob("ep_*.json"))]
+
+    final, base_eps = episodes("rollouts"), episodes("base_rollouts")
+    assert len(base_eps) == 3
+    assert [e["seed"] for e, _ in base_eps] == [e["seed"] for e, _ in final]  # the same scenes ...
+    # ... and the same noise draws, so identical actions would mean the same policy: pi_0 is not pi_1
+    assert any(a.shape != b.shape or not np.array_equal(a, b) for (_, a), (_, b) in zip(base_eps, final))
+    summary = json.loads((out / "summary.json").read_text())
+    same = summary["base_on_final_scenes"]
+    assert same["iteration"] == 0 and same["scenes_of_iteration"] == 1 and same["rollouts"] == 3
+    assert same == json.loads((d / "base_metrics.json").read_text())
+    assert [h["iteration"] for h in summary["history"]] == [0, 1]
+    printed = capsys.readouterr().out
+    assert "  0+ " in printed and "final / base on the same scenes" in printed
+    run(cfg_(True), src)  # finished: nothing rolled out again
+    assert len(list((d / "base_rollouts").glob("ep_*.npz"))) == 3
+    with pytest.raises(ValueError, match="eval_base=true.*eval_rollouts` > 0, got 0"):
+        make_cfg(base, tmp_path / "bad", eval_base=True)
+
+
 def test_bad_ranking_is_rejected_and_nothing_lost(base, tmp_path):
     d = tmp_path / "rankings"
     d.mkdir()

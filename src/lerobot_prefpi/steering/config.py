@@ -107,6 +107,9 @@ class SteerConfig:
     guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))
     condition_path: str = "embedding"  # embedding | mlp: the condition path when --policy.path is a plain checkpoint
     eval_rollouts: int = 0  # rollouts of the final policy pi_K into iter_K/ (no ranking, no training); 0 = none
+    # with eval_rollouts: also roll out the starting policy pi_0 on the final evaluation's env seeds
+    # (iter_K/base_rollouts/), so the summary compares pi_K with pi_0 on the same scenes
+    eval_base: bool = False
     train: TrainSettings = field(default_factory=TrainSettings)  # the fine-tune per iteration (--train.*)
     dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only (--dpo.*)
     # diffusion: pi_{k+1} may sample this far (normalised units) beyond what any successful rollout reached, per action dimension; null: the starting box
@@ -156,6 +159,9 @@ class SteerConfig:
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
         if self.eval_rollouts < 0:
             raise ValueError(f"`eval_rollouts` must be >= 0, got {self.eval_rollouts}.")
+        if self.eval_base and self.eval_rollouts == 0:
+            raise ValueError("`eval_base=true` rolls out pi_0 on the final evaluation's env seeds and needs "
+                             "`eval_rollouts` > 0, got 0.")
         if self.uncond_ratio < 0:
             raise ValueError(f"`uncond_ratio` must be >= 0, got {self.uncond_ratio}.")
         if self.mix not in MIXES:

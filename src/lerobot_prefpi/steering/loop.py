@@ -12,6 +12,8 @@
         metrics                                             # iter_k/metrics.json
     if eval_rollouts:                                       # iter_K/: rollouts of pi_K + metrics.json
         D_K = rollout(pi_K, eval_rollouts)                  # (no ranking, no training)
+        if eval_base:                                       # iter_K/base_rollouts/ + base_metrics.json:
+            rollout(pi_0, eval_rollouts, D_K's env seeds)   # the base on the final evaluation's scenes
 
 Resume has one rule: a phase is finished when its artefact exists (``ARTEFACTS``; the rollouts
 when every episode file does), and every artefact is written atomically, the phase's last act.
@@ -67,6 +69,7 @@ ARTEFACTS = {
     "push": "push.json",
     "done": "metrics.json",
 }
+BASE_EVAL = "base_metrics.json"  # iter_K/: pi_0 on the final evaluation's env seeds (--eval_base)
 
 
 class PushError(RuntimeError):
@@ -123,10 +126,12 @@ class SteeringRun:
             k = cfg.iterations
             history.append(read_json(self.iter_dir(k) / "metrics.json") if self.finished(k, "done")
                            else self.evaluate(k))
+        base_same_scenes = self.evaluate_base(cfg.iterations) if cfg.eval_base and self.main else None
         if self.main:
             metric = getattr(cfg.preference, "metric", None)
             report.summarize(self.out, history, metric=metric, path_plot=self.targets[0].path_plot,
-                             metric_label=getattr(self.targets[0], "metric_labels", {}).get(metric))
+                             metric_label=getattr(self.targets[0], "metric_labels", {}).get(metric),
+                             base_same_scenes=base_same_scenes)
         self.procs.wait_for_everyone()
         return history
 
@@ -180,6 +185,26 @@ class SteeringRun:
         report.log_iteration(metrics)
         return metrics
 
+    def evaluate_base(self, k: int) -> dict[str, Any]:  # the main process only
+        """Roll out the starting policy pi_0 on the final evaluation's env seeds (``iter_K/base_rollouts/``),
+        deployed as iteration 0 deployed it, so pi_K and pi_0 are compared on the same scenes."""
+        path = self.iter_dir(k) / BASE_EVAL
+        if path.is_file():
+            return read_json(path)
+        logger.info("=== the starting policy pi_0 on the final evaluation's %d env seeds -> %s",
+                    self.cfg.eval_rollouts, self.iter_dir(k) / "base_rollouts")
+        clock = _PhaseClock()
+        with clock("load"):
+            policy, pre, post = self._load(0)
+        with clock("rollout"):
+            records = self._rollouts(k, policy, pre, post, self.cfg.eval_rollouts, subdir="base_rollouts")
+        success = {r.episode: bool(r.success) for r in records}
+        empty = Buffers(preferred_size=self.cfg.buffer_size, negative_size=self.cfg.dpo.negative_buffer_size)
+        metrics = report.iteration_metrics(0, records, success, None, [], empty, None)
+        metrics.update(evaluation=True, scenes_of_iteration=k, timing_s=clock.seconds)
+        atomic_write_json(path, metrics)
+        return metrics
+
     # ---- phases ----------------------------------------------------------------------------
 
     def _finish(self, k: int, phase: str, artefact: Any) -> None:
@@ -209,9 +234,10 @@ class SteeringRun:
                              f"{reference.config.backbone_type!r}; set it to 0.")
         return reference.eval().requires_grad_(False)
 
-    def _rollouts(self, k: int, policy, pre, post, n: int) -> list[EpisodeRecord]:
-        """N episodes of pi_k; episodes already on disk are kept (the phase resumes episode by episode)."""
-        cfg, rollout_dir = self.cfg, self.iter_dir(k) / "rollouts"
+    def _rollouts(self, k: int, policy, pre, post, n: int, subdir: str = "rollouts") -> list[EpisodeRecord]:
+        """N episodes of ``policy`` on iteration k's env seeds into ``iter_k/<subdir>/``; episodes already on
+        disk are kept (the phase resumes episode by episode)."""
+        cfg, rollout_dir = self.cfg, self.iter_dir(k) / subdir
         if len(set(finished_episodes(rollout_dir)) & set(range(n))) < n:
             _check_features(policy, self.targets[0])
         runner = PolicyRunner(policy, pre, post, self.targets[0].task)
@@ -219,7 +245,8 @@ class SteeringRun:
                                    max_steps=cfg.max_steps or max_episode_steps(self.targets[0]),
                                    reset_act=runner.reset, progress=cfg.progress, desc=f"iter {k} rollouts",
                                    render=self.preference.wants_video, post_success_steps=cfg.post_success_steps)
-        self._note(k, "rollout")
+        if subdir == "rollouts":
+            self._note(k, "rollout")
         return records
 
     def _rank(self, k: int, records: list[EpisodeRecord], success: dict[int, bool]) -> Ranking:

@@ -46,34 +46,60 @@ def log_iteration(m: dict[str, Any]) -> None:
                 100 * m["success_rate"], m["buffers"]["accumulated"], m["buffers"]["preferred"], loss)
 
 
-def summary_table(history: list[dict[str, Any]], metric: str | None) -> str:
+def summary_table(history: list[dict[str, Any]], metric: str | None,
+                  base_same_scenes: dict[str, Any] | None = None) -> str:
     """One row per iteration: success, the metric over all rollouts and over the successful ones
-    (a failed rollout's metric is often not the behaviour: a cube never grasped has height 0)."""
+    (a failed rollout's metric is often not the behaviour: a cube never grasped has height 0).
+    ``base_same_scenes``: pi_0 on the final evaluation's env seeds (``--eval_base``), a last row
+    and the final policy's ratios to it."""
     metric = metric or "success"
     lines = [f"{'iter':>4} {'success':>8} {metric + ' mean':>24} {'std':>8} {'max':>8} {'mean (succ.)':>12} "
              f"{'D_acc':>6} {'D+':>4} {'loss':>8}"]
-    for m in history:
+
+    def row(m: dict[str, Any], label: str) -> str:
         s = m["metrics"].get(metric, _stats([]))
         ok = m.get("metrics_successful", {}).get(metric, _stats([]))
         loss = m["train"]["final_loss"] if m.get("train") else math.nan
-        it = f"{m['iteration']}*" if m.get("evaluation") else str(m["iteration"])
-        lines.append(f"{it:>4} {100 * m['success_rate']:>7.0f}% {s['mean']:>24.4f} {s['std']:>8.4f} "
-                     f"{s['max']:>8.4f} {ok['mean']:>12.4f} {m['buffers']['accumulated']:>6} "
-                     f"{m['buffers']['preferred']:>4} {loss:>8.4f}")
+        return (f"{label:>4} {100 * m['success_rate']:>7.0f}% {s['mean']:>24.4f} {s['std']:>8.4f} "
+                f"{s['max']:>8.4f} {ok['mean']:>12.4f} {m['buffers']['accumulated']:>6} "
+                f"{m['buffers']['preferred']:>4} {loss:>8.4f}")
+
+    for m in history:
+        lines.append(row(m, f"{m['iteration']}*" if m.get("evaluation") else str(m["iteration"])))
+    if base_same_scenes is not None:
+        lines.append(row(base_same_scenes, "0+"))
     if any(m.get("evaluation") for m in history):
         lines.append("   * the final policy, evaluated (no ranking, no training)")
+    if base_same_scenes is not None:
+        lines.append("   + the starting policy pi_0 on the final evaluation's env seeds (--eval_base)")
+        final = next((m for m in reversed(history) if m.get("evaluation")), None)
+        if final is not None and metric in final["metrics"]:
+            ratios = [f"{name} {_ratio(final, base_same_scenes, key, metric)}"
+                      for name, key in (("successful", "metrics_successful"), ("all", "metrics"))]
+            lines.append(f"     final / base on the same scenes, {metric}: " + ", ".join(ratios))
     return "\n".join(lines)
 
 
+def _ratio(final: dict[str, Any], base: dict[str, Any], key: str, metric: str) -> str:
+    a = final.get(key, {}).get(metric, _stats([]))["mean"]
+    b = base.get(key, {}).get(metric, _stats([]))["mean"]
+    return f"{a / b:.2f}x" if np.isfinite(a) and np.isfinite(b) and b != 0 else "n/a"
+
+
 def summarize(out: Path, history: list[dict[str, Any]], metric: str | None = None,
-              path_plot: PathPlot | None = None, metric_label: str | None = None) -> None:
+              path_plot: PathPlot | None = None, metric_label: str | None = None,
+              base_same_scenes: dict[str, Any] | None = None) -> None:
     """Print the table; write ``summary.json``, ``learning_curve.png`` and (when the target says how
     to draw its rollouts) ``trajectories.png``. ``metric_label``: the metric's name with its unit
-    on the plots (default: the metric's name)."""
+    on the plots (default: the metric's name). ``base_same_scenes``: pi_0 on the final evaluation's
+    env seeds (``--eval_base``), kept in ``summary.json`` as ``base_on_final_scenes``."""
     out = Path(out)
-    table = summary_table(history, metric)
+    table = summary_table(history, metric, base_same_scenes)
     print("\n" + table + "\n", flush=True)
-    atomic_write_json(out / "summary.json", {"metric": metric, "history": history})
+    summary = {"metric": metric, "history": history}
+    if base_same_scenes is not None:
+        summary["base_on_final_scenes"] = base_same_scenes
+    atomic_write_json(out / "summary.json", summary)
     plot_learning_curve(history, metric or "success", out / "learning_curve.png", label=metric_label)
     if path_plot is not None:
         plot_trajectories(out, len(history), out / "trajectories.png", path_plot)
