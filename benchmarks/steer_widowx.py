@@ -118,6 +118,22 @@ def main() -> None:
                                     f"ratio_last_vs_first{suffix}": float(ratio)})
     print(f"(column pi_k = rollouts of pi_k: pi_0 is the shared base policy, pi_{args.iterations} the final policy "
           "evaluated after the last iteration; ratio = final / base)")
+    for method, runs in results.items():
+        # --extra=--eval_base=true: the base re-rolled on the final evaluation's env seeds (the same scenes)
+        same = [base_on_final_scenes(d) for d in _run_dirs(args, tag, method, runs)]
+        if not same or any(b is None for b in same):
+            continue
+        parts = []
+        for key, suffix, label in views:
+            b = np.array([x[key][m]["mean"] for x in same])
+            f = np.array([run[-1][key][m]["mean"] for run in runs])
+            ratio = float(f.mean() / b.mean()) if b.mean() else float("nan")
+            summary[method].update({f"base_same_scenes_mean{suffix}": float(b.mean()),
+                                    f"ratio_same_scenes{suffix}": ratio})
+            parts.append(f"{label} {b.mean():.4f} -> {f.mean():.4f} ({ratio:.2f}x)")
+        summary[method]["base_same_scenes_success"] = float(np.mean([x["success_rate"] for x in same]))
+        print(f"{method}: the base on the final evaluation's scenes (--eval_base), {m}: " + "; ".join(parts)
+              + f"; base success there {100 * summary[method]['base_same_scenes_success']:.0f}%")
     sign = -1.0 if args.lower_is_better or args.preference == "time" else 1.0
     if "prefpi" in summary and "ifbc" in summary:
         for _, suffix, label in views:
@@ -153,6 +169,11 @@ def _run_dirs(args, tag: str, method: str, runs: list) -> list[Path]:
     return [d for d in dirs if (d / "summary.json").is_file()][:len(runs)]
 
 
+def base_on_final_scenes(run_dir: Path) -> dict | None:
+    """The run's ``base_on_final_scenes`` (the driver's ``--eval_base``), or None."""
+    return json.loads((run_dir / "summary.json").read_text()).get("base_on_final_scenes")
+
+
 def final_values(run_dir: Path, metric: str) -> list[float]:
     """The metric of each successful rollout of the run's last iteration (the final policy)."""
     last = max(run_dir.glob("iter_*"), key=lambda p: p.name)
@@ -168,6 +189,9 @@ def goals(summary: dict, args) -> None:
     for suffix, label in (("", "all rollouts"), ("_successful", "successful rollouts")):
         base, final = pre[f"metric_mean{suffix}"][0], pre[f"metric_mean{suffix}"][-1]
         parts = [f"ratio {final / base:.2f} (goal 2.0: {'met' if final >= 2 * base else 'missed'})"]
+        if f"ratio_same_scenes{suffix}" in pre:
+            same = pre[f"ratio_same_scenes{suffix}"]
+            parts.append(f"on the same scenes {same:.2f} (goal 2.0: {'met' if same >= 2 else 'missed'})")
         shift = final - base
         for other, factor in (("ifbc", 1.5), ("dpo", 1.0)):
             if other in summary:
