@@ -74,6 +74,12 @@ ARMS: dict[str, list[str]] = {
                              "--buffer_size=12"],
     "ema995_ref1_w8_top02": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
                              "--top_fraction=0.2"],
+    # the two that steered furthest, combined
+    "ema995_ref1_w8_mlp_margin01": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0",
+                                    "--guidance.scale=8", "--condition_path=mlp", "--action_margin=0.1"],
+    # projected guidance (APG, w = 8, the guidance term's norm capped at 1, its parallel part dropped) with the hold
+    "ema995_ref1_apg8": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.type=apg",
+                         "--guidance.scale=8", "--guidance.norm_threshold=1.0", "--guidance.eta=0.0"],
     # guidance on the first half of the denoising steps only, with a larger w for it
     "ema995_ref1_w12_stop05": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=12",
                                "--guidance.stop=0.5"],
