@@ -378,7 +378,7 @@ class SteeringRun:
 
 
 # SteerConfig fields that shape what a run collects and trains: a resumed run must keep them
-# (--iterations may grow, --eval_rollouts, --dataset.*, --device, --progress and --n_envs may change)
+# (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
 _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
                  "env", "gym", "robot", "dpo")
