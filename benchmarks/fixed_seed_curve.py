@@ -18,13 +18,12 @@ evaluation.
 from __future__ import annotations
 
 import argparse
-import ast
 import json
-import os
 import sys
 from pathlib import Path
 
-import numpy as np
+sys.path.insert(0, str(Path(__file__).parent))
+from guidance_variants import rollout_stats, widowx_process_env  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,10 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def run_settings(run: Path) -> dict:
     """The run's ``state.json``: its start policy and the settings recorded for resume."""
     state = json.loads((run / "state.json").read_text())
-    settings = state.get("settings")
-    if isinstance(settings, str):
-        settings = ast.literal_eval(settings)
-    return {"start_policy": state["start_policy"], **(settings or {})}
+    return {"start_policy": state["start_policy"], **state.get("settings", {})}
 
 
 def checkpoints(run: Path, start_policy: str) -> list[tuple[str, Path]]:
@@ -59,10 +55,7 @@ def main() -> None:
     p.add_argument("--metric", default="max_height_grasped")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    menagerie = ROOT.parent / "shared" / "menagerie"
-    if "MENAGERIE_ROOT" not in os.environ and (menagerie / "trossen_wx250s").is_dir():
-        os.environ["MENAGERIE_ROOT"] = str(menagerie)
+    widowx_process_env()
     if not (args.run / "state.json").is_file():
         sys.exit(f"`--run` {args.run}: no state.json (not a steering run's output_dir)")
     settings = run_settings(args.run)
@@ -70,7 +63,7 @@ def main() -> None:
     if not start.is_absolute() and not start.is_dir():
         start = ROOT / start  # recorded relative to where the driver ran (the repository, for the main job)
     ckpts = checkpoints(args.run, str(start))
-    iterations = len(sorted(args.run.glob("iter_[0-9][0-9][0-9]")))
+    iterations = len(list(args.run.glob("iter_[0-9][0-9][0-9]")))
     seed = args.seed if args.seed is not None else int(settings.get("seed", 1000)) + 100000 * (iterations - 1)
     rollouts = args.rollouts or int(settings.get("rollouts", 30))
     out = args.out or args.run / "fixed_seed_curve"
@@ -79,7 +72,6 @@ def main() -> None:
     from lerobot_prefpi.envs.widowx.env_config import WidowXEnvConfig
     from lerobot_prefpi.policy.guidance import CFGConfig
     from lerobot_prefpi.steering.checkpoints import load_policy, set_guidance
-    from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
     from lerobot_prefpi.steering.targets import closing_all, make_target
 
     env_cfg = WidowXEnvConfig(obs_type="state", scene_randomization=args.scene, mirror_scene=False)
@@ -91,13 +83,8 @@ def main() -> None:
             policy, pre, post = load_policy(ckpt, device="cpu")
             if name == "pi_0":
                 set_guidance(policy, CFGConfig(scale=1.0))  # the starting policy's one branch
-            runner = PolicyRunner(policy, pre, post, targets[0].task)
-            recs = rollout_episodes(targets, runner, rollouts, out / name, seed=seed,
-                                    max_steps=env_cfg.episode_length, reset_act=runner.reset, progress=False)
-            ok = np.array([bool(r.success) for r in recs])
-            v = np.array([r.metrics[args.metric] for r in recs])
-            rows[name] = {"checkpoint": str(ckpt), "success_rate": float(ok.mean()), "mean": float(v.mean()),
-                          "mean_successful": float(v[ok].mean()) if ok.any() else float("nan")}
+            rows[name] = {"checkpoint": str(ckpt), **rollout_stats(targets, policy, pre, post, rollouts, out / name,
+                                                                   seed, env_cfg.episode_length, args.metric)}
             out.mkdir(parents=True, exist_ok=True)
             (out / "curve.json").write_text(json.dumps({"run": str(args.run), "metric": args.metric, "seed": seed,
                                                         "rollouts": rollouts, "policies": rows}, indent=2))

@@ -39,6 +39,29 @@ def parse_variant(spec: str):
     return draccus.decode(GuidanceConfig, fields)
 
 
+def widowx_process_env() -> None:
+    """MuJoCo's offscreen backend and, offline, the shared Menagerie copy (unless already set)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    menagerie = ROOT.parent / "shared" / "menagerie"
+    if "MENAGERIE_ROOT" not in os.environ and (menagerie / "trossen_wx250s").is_dir():
+        os.environ["MENAGERIE_ROOT"] = str(menagerie)
+
+
+def rollout_stats(targets, policy, pre, post, rollouts: int, out: Path, seed: int, max_steps: int,
+                  metric: str) -> dict:
+    """``rollouts`` episodes of ``policy`` into ``out`` (kept and reused), env seeds from ``seed``:
+    success rate and ``metric``'s mean over all and over the successful rollouts."""
+    from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
+
+    runner = PolicyRunner(policy, pre, post, targets[0].task)
+    recs = rollout_episodes(targets, runner, rollouts, out, seed=seed, max_steps=max_steps,
+                            reset_act=runner.reset, progress=False)
+    ok = np.array([bool(r.success) for r in recs])
+    v = np.array([r.metrics[metric] for r in recs])
+    return {"success_rate": float(ok.mean()), "mean": float(v.mean()),
+            "mean_successful": float(v[ok].mean()) if ok.any() else float("nan"), "rollouts": len(recs)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", type=Path, required=True, help="a prefpi checkpoint (pretrained_model/)")
@@ -50,17 +73,13 @@ def main() -> None:
     p.add_argument("--metric", default="max_height_grasped")
     p.add_argument("--out", type=Path, default=None, help="default: <policy>/../guidance_variants")
     args = p.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    menagerie = ROOT.parent / "shared" / "menagerie"
-    if "MENAGERIE_ROOT" not in os.environ and (menagerie / "trossen_wx250s").is_dir():
-        os.environ["MENAGERIE_ROOT"] = str(menagerie)
+    widowx_process_env()
     if not (args.policy / "model.safetensors").is_file():
         sys.exit(f"no checkpoint at {args.policy}")
 
     import lerobot_prefpi  # noqa: F401
     from lerobot_prefpi.envs.widowx.env_config import WidowXEnvConfig
     from lerobot_prefpi.steering.checkpoints import load_policy, set_guidance
-    from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
     from lerobot_prefpi.steering.targets import closing_all, make_target
 
     out = args.out or args.policy.parent / "guidance_variants"
@@ -70,17 +89,11 @@ def main() -> None:
     policy, pre, post = load_policy(args.policy, device="cpu")
     env_cfg = WidowXEnvConfig(obs_type="state", scene_randomization=args.scene, mirror_scene=False)
     with closing_all([make_target(env_cfg) for _ in range(args.n_envs)]) as targets:
-        runner = PolicyRunner(policy, pre, post, targets[0].task)
         for spec, guidance in variants.items():
             set_guidance(policy, guidance)
-            recs = rollout_episodes(targets, runner, args.rollouts, out / spec.replace(":", "_").replace(",", "_"),
-                                    seed=args.seed, max_steps=env_cfg.episode_length, reset_act=runner.reset,
-                                    progress=False)
-            ok = np.array([bool(r.success) for r in recs])
-            v = np.array([r.metrics[args.metric] for r in recs])
-            results[spec] = {"success_rate": float(ok.mean()), "mean": float(v.mean()),
-                             "mean_successful": float(v[ok].mean()) if ok.any() else float("nan"),
-                             "rollouts": len(recs)}
+            results[spec] = rollout_stats(targets, policy, pre, post, args.rollouts,
+                                          out / spec.replace(":", "_").replace(",", "_"), args.seed,
+                                          env_cfg.episode_length, args.metric)
             out.mkdir(parents=True, exist_ok=True)
             results_path.write_text(json.dumps({"checkpoint": str(args.policy), "metric": args.metric,
                                                 "seed": args.seed, "variants": results}, indent=2))
