@@ -321,12 +321,9 @@ def test_ema_decay_deploys_the_average_of_the_trained_weights(tmp_path):
         TrainSettings(ema_decay=1.0)
 
 
-def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_it(tmp_path):
-    """--train.reference_weight: the penalty is 0 for the policy against its own copy and > 0 once
-    the weights moved; a fine-tune with it ends nearer the reference than one without; a negative
-    weight is refused naming the field."""
-    import copy
-
+def _tiny_branched_policy(tmp_path):
+    """A tiny prefpi diffusion policy, its preprocessor, a 3-episode dataset (episode 1 in D+, 0 and 2 in
+    D_acc) and one preprocessed mixed batch of 4 from it: (policy, pre, episodes, uncond, cond, batch)."""
     from helpers import features_of, tiny_diffusion_backbone
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -334,7 +331,6 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_i
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
     from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
-    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings, finetune
 
     ds = tiny_dataset(tmp_path / "ds", n_episodes=3, episode_len=12, cond_episodes=(1,))
     inp, out = features_of(ds)
@@ -342,12 +338,25 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_i
     policy = PrefPIPolicy(PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=inp,
                                        output_features=out, device="cpu"))
     pre, _ = make_prefpi_pre_post_processors(policy.config, dataset_stats=ds.meta.stats)
-    reference = copy.deepcopy(policy).eval().requires_grad_(False)
     data = LeRobotDataset("local/tiny", root=tmp_path / "ds",
                           delta_timestamps=resolve_delta_timestamps(policy.config, ds.meta))
     episodes = BranchedEpisodes({0: data}, "[cfg]")
+    uncond, cond = [EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 1)]
     batch = pre(next(iter(torch.utils.data.DataLoader(episodes, batch_size=4, sampler=BranchMixSampler(
-        [EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 1)], {EpisodeRef(0, e): 12 for e in range(3)}, seed=0)))))
+        uncond, cond, {EpisodeRef(0, e): 12 for e in range(3)}, seed=0)))))
+    return policy, pre, episodes, uncond, cond, batch
+
+
+def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_it(tmp_path):
+    """--train.reference_weight: the penalty is 0 for the policy against its own copy and > 0 once
+    the weights moved; a fine-tune with it ends nearer the reference than one without; a negative
+    weight is refused naming the field."""
+    import copy
+
+    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings, finetune
+
+    policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
+    reference = copy.deepcopy(policy).eval().requires_grad_(False)
 
     def penalty_of(p):  # after one training forward of p on the batch, as in finetune
         pen = ReferencePenalty(p, reference)
@@ -365,8 +374,7 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_i
         torch.manual_seed(1)
         p = copy.deepcopy(reference).train().requires_grad_(True)
         settings = TrainSettings(steps=15, batch_size=4, lr=1e-2, warmup_steps=0, reference_weight=weight)
-        finetune(p, pre, episodes, [EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 1)], settings,
-                 uncond_ratio=0.4, progress=False, reference=reference)
+        finetune(p, pre, episodes, uncond, cond, settings, uncond_ratio=0.4, progress=False, reference=reference)
         assert not p.backbone.diffusion.unet._forward_hooks  # the penalty's hook is removed
         torch.manual_seed(2)
         return penalty_of(p)
@@ -377,3 +385,65 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_i
         TrainSettings(reference_weight=-1.0)
     with pytest.raises(ValueError, match=r"train.reference.*\('start', 'previous'\).*got 'last'"):
         TrainSettings(reference="last")
+
+
+def test_branch_difference_penalty_measures_the_guidance_term_and_shrinks_it(tmp_path):
+    """--train.branch_difference_weight: the penalty is mean |eps_cond - eps_uncond| on the batch's noised
+    actions (0 when the branches coincide), its gradient reaches the conditional side only; a fine-tune with
+    it ends with branches nearer each other than one without; with the reference penalty too both hooks
+    work; a fine-tune without a conditional branch (ifbc) runs with it set; a negative or non-finite weight is
+    refused naming the field."""
+    import copy
+
+    from lerobot_prefpi.steering.train import BranchDifferencePenalty, TrainSettings, finetune
+
+    policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
+
+    def penalty_of(p, backward=False):  # after one training forward of p on the batch, as in finetune
+        pen = BranchDifferencePenalty(p)
+        try:
+            p(batch)
+            value = pen(batch)
+            if backward:
+                value.backward()
+            return value.item()
+        finally:
+            pen.close()
+
+    assert penalty_of(policy) == 0.0  # a fresh prefpi policy: both branches are the plain policy, no guidance term
+    unused = BranchDifferencePenalty(policy)
+    with pytest.raises(RuntimeError, match="no UNet forward"):
+        unused(batch)
+    unused.close()
+
+    def after_finetune(weight, reference=None, start=policy):
+        torch.manual_seed(1)
+        p = copy.deepcopy(start).train().requires_grad_(True)
+        settings = TrainSettings(steps=15, batch_size=4, lr=1e-2, warmup_steps=0, branch_difference_weight=weight,
+                                 reference_weight=0.0 if reference is None else 1.0)
+        finetune(p, pre, episodes, uncond, cond, settings, uncond_ratio=0.4, progress=False, reference=reference)
+        assert not p.backbone.diffusion.unet._forward_hooks  # the penalties' hooks are removed
+        return p
+
+    moved = after_finetune(0.0)
+    torch.manual_seed(2)
+    assert penalty_of(moved) > 0
+    moved.zero_grad()
+    penalty_of(moved, backward=True)
+    emb = moved.backbone.diffusion.condition_embedding.weight
+    assert emb.grad[1].abs().sum() > 0 and emb.grad[0].abs().sum() == 0  # the conditional side only
+
+    def difference_after(weight, reference=None):
+        p = after_finetune(weight, reference, start=moved)
+        torch.manual_seed(2)
+        return penalty_of(p)
+
+    free, held = difference_after(0.0), difference_after(1.0)
+    assert free > 0 and held < 0.5 * free
+    assert difference_after(1.0, reference=copy.deepcopy(moved).eval().requires_grad_(False)) < free
+    p = copy.deepcopy(policy).train()
+    finetune(p, pre, episodes, uncond, [], TrainSettings(steps=2, batch_size=4, warmup_steps=0, branch_difference_weight=1.0),
+             uncond_ratio=0.4, progress=False)  # ifbc-style: one branch, nothing to penalise
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match=r"train.branch_difference_weight.*>= 0.*got"):
+            TrainSettings(branch_difference_weight=bad)

@@ -92,14 +92,18 @@ class PrefPIPolicy(PreTrainedPolicy):
                 "PrefPIPolicy.forward needs the batch's `task` field (list[str], one prompt per sample) "
                 f"to choose each sample's branch; got keys {sorted(batch)}."
             )
-        # Flow backbones' prompt steps rewrite `task` (pi0.5: "Task: ..., State: ..."); PrefPI's
-        # prompt step keeps the task as given under TASK_AS_GIVEN_KEY.
-        tasks = batch[TASK_AS_GIVEN_KEY] if TASK_AS_GIVEN_KEY in batch else batch["task"]
-        condition = condition_from_tasks(tasks, self.config.condition_token, device=get_device_from_parameters(self))
+        condition = self.batch_condition(batch)
         loss, output = self.backbone.forward({**batch, CONDITION_KEY: condition})
         info = dict(output or {})
         info["cond_fraction"] = condition.float().mean().item()
         return loss, info
+
+    def batch_condition(self, batch: dict[str, Any]) -> Tensor:
+        """Each sample's branch from its ``task`` string, (B,) long: 1 = preference, 0 = unconditional."""
+        # Flow backbones' prompt steps rewrite `task` (pi0.5: "Task: ..., State: ..."); PrefPI's
+        # prompt step keeps the task as given under TASK_AS_GIVEN_KEY.
+        tasks = batch[TASK_AS_GIVEN_KEY] if TASK_AS_GIVEN_KEY in batch else batch["task"]
+        return condition_from_tasks(tasks, self.config.condition_token, device=get_device_from_parameters(self))
 
     def denoising_prediction(self, batch: dict[str, Any], noise: Tensor, timesteps: Tensor,
                              condition: Tensor | None = None) -> Tensor:

@@ -144,7 +144,7 @@ class SteeringRun:
         if not self.main:  # another process of a multi-process run: the fine-tune only
             self.procs.wait_for_everyone()
             buffers = Buffers.from_json(read_json(self.iter_dir(k) / ARTEFACTS["select"]))
-            self._train(k, policy, pre, post, buffers)
+            self._train(k, *self._train_start(k, policy, pre, post), buffers)
             self.procs.wait_for_everyone()
             return {}
         with clock("rollout"):
@@ -157,7 +157,7 @@ class SteeringRun:
             self._dataset(k, records, ranking, preferred, success)            # -> LeRobot dataset
         self.procs.wait_for_everyone()
         with clock("train"):
-            train = self._train(k, policy, pre, post, buffers)               # pi_{k+1}
+            train = self._train(k, *self._train_start(k, policy, pre, post), buffers)  # pi_{k+1}
         with clock("push"):
             self._push(k)                                                     # -> Hub
         metrics = report.iteration_metrics(k, records, success, ranking, preferred, buffers, train)
@@ -222,6 +222,12 @@ class SteeringRun:
         return load_policy(self._policy_path(k), device=self.cfg.device,
                            guidance=self._deployed_guidance() if first else None,
                            condition_path=self.cfg.condition_path, config=self.cfg.policy if first else None)
+
+    def _train_start(self, k: int, policy, pre, post):
+        """The policy iteration k's fine-tune starts from: pi_k (loaded), or pi_0 with --train.init=start."""
+        if k > 0 and self.cfg.train.init == "start" and not self.finished(k, "train"):
+            return self._load(0)
+        return policy, pre, post
 
     def _reference(self, k: int):
         """The frozen policy --train.reference_weight holds iteration k's fine-tune to (prefpi): pi_0, or pi_k
@@ -383,7 +389,8 @@ _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ra
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
                  "env", "gym", "robot", "dpo")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
-                   "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference")
+                   "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference", "branch_difference_weight",
+                   "init")
 
 
 def run_settings(cfg: SteerConfig) -> dict[str, Any]:

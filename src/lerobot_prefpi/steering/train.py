@@ -39,6 +39,7 @@ logger = logging.getLogger(__name__)
 
 PEFT_CHOICES = ("auto", "paper", "none")
 REFERENCE_CHOICES = ("start", "previous")
+INIT_CHOICES = ("previous", "start")
 ANCHOR = -1  # the iteration key of --train.anchor_dataset's episodes
 
 
@@ -64,6 +65,15 @@ class TrainSettings:
     # the policy that penalty holds the fine-tune to: start = pi_0 (every iteration) | previous = pi_k (a trust
     # region per iteration: the shift may compound over iterations, the drift too)
     reference: str = "start"
+    # the weights each fine-tune starts from: previous = pi_k (the paper's warm start) | start = pi_0 every
+    # iteration (pi_{k+1} is one fine-tune of the starting policy on D_acc and D+: the data compound, the weights'
+    # drift does not)
+    init: str = "previous"
+    # prefpi, diffusion backbone: weight of an L1 penalty on the two branches' difference on every training
+    # frame, mean |eps_cond - eps_uncond| (the term guidance multiplies; the unconditional side held fixed),
+    # meant to keep the branches apart only where the preferred data pull them apart; 0 = off. On the WidowX
+    # sim it shrank the difference everywhere rather than confining it (docs/benchmarks.md)
+    branch_difference_weight: float = 0.0
     num_workers: int = 0  # DataLoader worker processes
     # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
     cache_mb: int = 2048
@@ -90,6 +100,11 @@ class TrainSettings:
             raise ValueError(f"`train.ema_decay` must be in [0, 1) (0 = off), got {self.ema_decay}.")
         if self.reference_weight < 0:
             raise ValueError(f"`train.reference_weight` must be >= 0 (0 = off), got {self.reference_weight}.")
+        if not (math.isfinite(self.branch_difference_weight) and self.branch_difference_weight >= 0):
+            raise ValueError(f"`train.branch_difference_weight` must be a finite number >= 0 (0 = off), "
+                             f"got {self.branch_difference_weight}.")
+        if self.init not in INIT_CHOICES:
+            raise ValueError(f"`train.init` must be one of {INIT_CHOICES}, got {self.init!r}.")
         if self.reference not in REFERENCE_CHOICES:
             raise ValueError(f"`train.reference` must be one of {REFERENCE_CHOICES}, got {self.reference!r}.")
         if self.peft not in PEFT_CHOICES:
@@ -293,16 +308,27 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
             raise ValueError("`train.reference_weight` runs in one process; it got "
                              f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
         penalty = ReferencePenalty(policy, reference)
+    difference = None
+    if settings.branch_difference_weight > 0 and cond:
+        if getattr(policy.config, "backbone_type", None) != "diffusion":
+            raise ValueError(f"`train.branch_difference_weight` applies to the diffusion backbone, the policy's is "
+                             f"{getattr(policy.config, 'backbone_type', None)!r}; set it to 0.")
+        if accelerator.num_processes > 1:
+            raise ValueError("`train.branch_difference_weight` runs in one process; it got "
+                             f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
+        difference = BranchDifferencePenalty(policy)
     try:
         return _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, accelerator, settings,
-                            ema, penalty, progress, desc)
+                            ema, penalty, progress, desc, difference)
     finally:
-        if penalty is not None:
-            penalty.close()
+        for hook in (penalty, difference):
+            if hook is not None:
+                hook.close()
 
 
 def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, accelerator, settings: TrainSettings,
-                 ema: WeightEMA | None, penalty: ReferencePenalty | None, progress: bool, desc: str) -> TrainResult:
+                 ema: WeightEMA | None, penalty: ReferencePenalty | None, progress: bool, desc: str,
+                 difference: BranchDifferencePenalty | None = None) -> TrainResult:
     set_seed(settings.seed)
     model.train()
     result = TrainResult(steps=settings.steps)
@@ -315,6 +341,8 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
             loss, info = model(batch)
             if penalty is not None:
                 loss = loss + settings.reference_weight * penalty(batch)
+            if difference is not None:  # after the reference penalty: its extra UNet pass is the policy's own
+                loss = loss + settings.branch_difference_weight * difference(batch)
         accelerator.backward(loss)
         if settings.grad_clip_norm > 0:
             accelerator.clip_grad_norm_(model.parameters(), settings.grad_clip_norm)
@@ -337,7 +365,41 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
     return result
 
 
-class ReferencePenalty:
+class UNetForwardRecord:
+    """Hooks a diffusion policy's UNet and keeps its last training forward: (noisy actions (B, T, A),
+    timesteps (B,), prediction (B, T, A)), for a penalty computed after ``policy(batch)``. Passes the
+    penalty itself runs inside :meth:`own_pass` are not recorded. :meth:`close` removes the hook."""
+
+    def __init__(self, policy):
+        self._last = None
+        self._own_pass = False
+        self._handle = policy._diffusion().unet.register_forward_hook(self._record, with_kwargs=True)
+
+    def _record(self, module, args, kwargs, output) -> None:
+        if not self._own_pass:
+            self._last = (args[0], args[1], output)
+
+    def take(self) -> tuple:
+        """The last recorded forward, consumed (a second call before the next forward raises)."""
+        if self._last is None:
+            raise RuntimeError(f"{type(self).__name__}: no UNet forward since the last call "
+                               "(call policy(batch) first).")
+        last, self._last = self._last, None
+        return last
+
+    @contextlib.contextmanager
+    def own_pass(self):
+        self._own_pass = True
+        try:
+            yield
+        finally:
+            self._own_pass = False
+
+    def close(self) -> None:
+        self._handle.remove()
+
+
+class ReferencePenalty(UNetForwardRecord):
     """DPOK-style penalty toward a frozen reference for a diffusion policy's training steps.
 
     Hooks the policy's UNet: after a training forward (``policy(batch)``), ``penalty(batch)`` is the
@@ -354,25 +416,44 @@ class ReferencePenalty:
     """
 
     def __init__(self, policy, reference):
+        super().__init__(policy)
         self.reference = reference
-        unet = policy._diffusion().unet
-        self._last = None
-        self._handle = unet.register_forward_hook(self._record, with_kwargs=True)
-
-    def _record(self, module, args, kwargs, output) -> None:
-        self._last = (args[0], args[1], output)  # noisy actions (B, T, A), timesteps (B,), prediction
 
     def __call__(self, batch: dict) -> torch.Tensor:
-        if self._last is None:
-            raise RuntimeError("ReferencePenalty: no UNet forward since the last call (call policy(batch) first).")
-        noisy, timesteps, pred = self._last
-        self._last = None
+        noisy, timesteps, pred = self.take()
         with torch.no_grad():
             target = self.reference.unet_prediction(batch, noisy, timesteps)
         return ((pred - target) ** 2).mean()
 
-    def close(self) -> None:
-        self._handle.remove()
+
+class BranchDifferencePenalty(UNetForwardRecord):
+    """L1 penalty on the guidance term at the training frames: ``mean |eps_cond - sg(eps_uncond)|``.
+
+    Hooks the policy's UNet like :class:`ReferencePenalty`: after a training forward
+    (``policy(batch)``), ``penalty(batch)`` runs the UNet once more on the same noised actions and
+    timesteps in the *other* branch of each sample (``[cfg]`` for D_acc's, unconditional for D+'s)
+    and returns the mean absolute difference of the two branches' noise predictions, (B, T, A) ->
+    scalar. Gradients reach the conditional predictions only (the unconditional side is detached), so
+    the penalty pulls the ``[cfg]`` branch onto the unconditional one wherever the preferred data do not
+    pull it away: an L1 (soft-threshold) fit of ``v_cond - v_uncond``, meant to replace a constant offset
+    shared by every phase of the task, which guidance multiplies into the approach and the place. (On the
+    WidowX sim the offset shrank with it but stayed shared: docs/benchmarks.md, issue 13.) Padded action
+    steps count like the others. :meth:`close` removes the hook.
+    """
+
+    def __init__(self, policy):
+        super().__init__(policy)
+        self.policy = policy
+
+    def __call__(self, batch: dict) -> torch.Tensor:
+        noisy, timesteps, pred = self.take()
+        condition = self.policy.batch_condition(batch).to(noisy.device)
+        with self.own_pass():
+            other = self.policy.unet_prediction(batch, noisy, timesteps, condition=1 - condition)
+        is_cond = condition.bool().view(-1, *(1,) * (pred.ndim - 1))
+        pred_cond = torch.where(is_cond, pred, other)
+        pred_uncond = torch.where(is_cond, other, pred).detach()
+        return (pred_cond - pred_uncond).abs().mean()
 
 
 class WeightEMA:
