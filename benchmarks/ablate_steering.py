@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BEFORE = ["--post_success_steps=0", "--guidance.type=cfg", "--guidance.scale=5"]
 # name -> the driver options that replace / extend BEFORE's
 POST = ["--post_success_steps=10"]
+HOLD = [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0"]  # the main job's fine-tune held near pi_0
 ARMS: dict[str, list[str]] = {
     "before": [],
     "post_success": POST,
@@ -83,6 +84,18 @@ ARMS: dict[str, list[str]] = {
     # guidance on the first half of the denoising steps only, with a larger w for it
     "ema995_ref1_w12_stop05": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=12",
                                "--guidance.stop=0.5"],
+    # 2026-12-18, fourth session: a longer fine-tune without the hold
+    "ft1000_w8": [*POST, "--train.steps=1000", "--guidance.scale=8"],
+    "ft1000_w12": [*POST, "--train.steps=1000", "--guidance.scale=12"],
+    # the hold with a larger w, warm-started or each fine-tune from pi_0 (--train.init=start)
+    "ema995_ref1_w16": [*HOLD, "--guidance.scale=16"],
+    "ema995_ref1_w16_init0": [*HOLD, "--guidance.scale=16", "--train.init=start"],
+    "ema995_ref1_w16_init0_margin01": [*HOLD, "--guidance.scale=16", "--train.init=start", "--action_margin=0.1"],
+    # an L1 penalty on the branches' difference (run with --iterations 1: one fine-tune, pi_1 evaluated)
+    "ema995_ref1_w8_bd002": [*HOLD, "--guidance.scale=8", "--train.branch_difference_weight=0.02"],
+    "ema995_ref1_w8_bd01": [*HOLD, "--guidance.scale=8", "--train.branch_difference_weight=0.1"],
+    "ema995_ref1_w8_mlp_bd01": [*HOLD, "--guidance.scale=8", "--condition_path=mlp",
+                                "--train.branch_difference_weight=0.1"],
     # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
     "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }

@@ -7,7 +7,18 @@ Each variant is ``TYPE[:key=value,...]`` with the fields of ``--policy.guidance.
         apg:scale=5,norm_threshold=1,eta=0 cfg_zero_star:scale=5 --rollouts 30
 
 No retraining: the checkpoint's weights, its processors, its action bounds; only the guidance
-object changes. Rollouts are kept per variant under ``--out`` (a rerun reuses them: resumable);
+object changes. Three diagnostics patch the sampling in-process (not policy options; each adds a
+suffix to the variant's name):
+
+- ``--guided-dims 1,2,3,4,5,6``: guidance on these action dimensions only, the conditional branch
+  alone (w = 1) on the others;
+- ``--gate-gripper-below 0.9``: guidance only for the samples whose observed gripper opening (the
+  WidowX state's last entry, 1 = open) is below the value, i.e. while the fingers are closed; the
+  conditional branch alone elsewhere; with ``--gate-cube-above 0.06`` also only while the observed
+  cube's height (the environment state's third entry) is above that [m] (the high part of the carry);
+- ``--box-margin 0.3``: the sampler's clip box widened to ``[-1 - m, 1 + m]`` in every dimension.
+
+Rollouts are kept per variant under ``--out`` (a rerun reuses them: resumable);
 ``variants.json`` holds success and the metric over successful and over all rollouts (a failure
 counts its own value: 0 for a never-grasped cube's height).
 """
@@ -62,6 +73,56 @@ def rollout_stats(targets, policy, pre, post, rollouts: int, out: Path, seed: in
             "mean_successful": float(v[ok].mean()) if ok.any() else float("nan"), "rollouts": len(recs)}
 
 
+def patch_sampling(policy, guided_dims: str | None, gate_below: float | None, box_margin: float | None,
+                   cube_above: float | None = None) -> str:
+    """The module docstring's diagnostics, patched into this process; returns the variants' name suffix."""
+    import torch
+
+    from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
+    from lerobot_prefpi.steering.rollout import PolicyRunner
+
+    suffix = ""
+    if box_margin is not None:
+        diffusion = policy.backbone.diffusion
+        dim = policy.config.output_features["action"].shape[0]
+        diffusion.action_bounds = torch.tensor([[-1.0 - box_margin, 1.0 + box_margin]] * dim)
+        diffusion.noise_scheduler.register_to_config(clip_sample=False)
+        suffix += f"|box_margin={box_margin}"
+    if guided_dims is None and gate_below is None:
+        return suffix
+    dims = None if guided_dims is None else [int(d) for d in guided_dims.split(",")]
+    gate: dict = {"open": None}  # per sample of the current chunk: True = guide
+    if gate_below is not None:
+        call = PolicyRunner.__call__
+
+        def gated_call(self, raw_batch):
+            open_ = np.asarray(raw_batch["agent_pos"])[:, -1] < gate_below
+            if cube_above is not None:
+                open_ &= np.asarray(raw_batch["environment_state"])[:, 2] > cube_above
+            gate["open"] = torch.from_numpy(open_)
+            return call(self, raw_batch)
+
+        PolicyRunner.__call__ = gated_call
+        suffix += f"|gripper_below={gate_below}" + ("" if cube_above is None else f"|cube_above={cube_above}")
+    if dims is not None:
+        suffix += f"|dims={guided_dims}"
+    combine = ClassifierFreeGuidance.combine
+
+    def masked_combine(self, pred_uncond, pred_cond, step, num_steps):
+        guided = combine(self, pred_uncond, pred_cond, step, num_steps)
+        if pred_cond is None:
+            return guided
+        keep = torch.ones(guided.shape[0], 1, guided.shape[-1], dtype=torch.bool)
+        if dims is not None:
+            keep[..., [d for d in range(guided.shape[-1]) if d not in dims]] = False
+        if gate["open"] is not None and gate["open"].shape[0] == guided.shape[0]:
+            keep = keep & gate["open"].view(-1, 1, 1)
+        return torch.where(keep, guided, pred_cond)
+
+    ClassifierFreeGuidance.combine = masked_combine
+    return suffix
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", type=Path, required=True, help="a prefpi checkpoint (pretrained_model/)")
@@ -72,6 +133,12 @@ def main() -> None:
     p.add_argument("--scene", type=float, default=0.2)
     p.add_argument("--metric", default="max_height_grasped")
     p.add_argument("--out", type=Path, default=None, help="default: <policy>/../guidance_variants")
+    p.add_argument("--guided-dims", default=None, help="diagnostic: guide these action dimensions only, e.g. 1,2,3")
+    p.add_argument("--gate-gripper-below", type=float, default=None,
+                   help="diagnostic: guide only while the observed gripper opening is below this")
+    p.add_argument("--gate-cube-above", type=float, default=None,
+                   help="diagnostic, with --gate-gripper-below: guide only while the observed cube is above this [m]")
+    p.add_argument("--box-margin", type=float, default=None, help="diagnostic: widen the sampler's box by this")
     args = p.parse_args()
     widowx_process_env()
     if not (args.policy / "model.safetensors").is_file():
@@ -86,13 +153,17 @@ def main() -> None:
     results_path = out / "variants.json"
     results = json.loads(results_path.read_text())["variants"] if results_path.is_file() else {}
     variants = {spec: parse_variant(spec) for spec in args.variants}  # bad specs fail before any rollout
+    if args.gate_cube_above is not None and args.gate_gripper_below is None:
+        sys.exit("--gate-cube-above goes with --gate-gripper-below (the gate is: fingers closed and cube above)")
     policy, pre, post = load_policy(args.policy, device="cpu")
+    suffix = patch_sampling(policy, args.guided_dims, args.gate_gripper_below, args.box_margin, args.gate_cube_above)
     env_cfg = WidowXEnvConfig(obs_type="state", scene_randomization=args.scene, mirror_scene=False)
     with closing_all([make_target(env_cfg) for _ in range(args.n_envs)]) as targets:
-        for spec, guidance in variants.items():
+        for name, guidance in variants.items():
             set_guidance(policy, guidance)
+            spec = name + suffix
             results[spec] = rollout_stats(targets, policy, pre, post, args.rollouts,
-                                          out / spec.replace(":", "_").replace(",", "_"), args.seed,
+                                          out / spec.replace(":", "_").replace(",", "_").replace("|", "_"), args.seed,
                                           env_cfg.episode_length, args.metric)
             out.mkdir(parents=True, exist_ok=True)
             results_path.write_text(json.dumps({"checkpoint": str(args.policy), "metric": args.metric,
