@@ -16,6 +16,8 @@ suffix to the variant's name):
   WidowX state's last entry, 1 = open) is below the value, i.e. while the fingers are closed; the
   conditional branch alone elsewhere; with ``--gate-cube-above 0.06`` also only while the observed
   cube's height (the environment state's third entry) is above that [m] (the high part of the carry);
+  with ``--gate-plate-beyond 0.08`` also only while the cube is farther than that [m] from the plate
+  horizontally (the environment state's entries 0-1 against 7-8): off over the plate, for the place;
 - ``--box-margin 0.3``: the sampler's clip box widened to ``[-1 - m, 1 + m]`` in every dimension.
 
 Rollouts are kept per variant under ``--out`` (a rerun reuses them: resumable);
@@ -73,8 +75,23 @@ def rollout_stats(targets, policy, pre, post, rollouts: int, out: Path, seed: in
             "mean_successful": float(v[ok].mean()) if ok.any() else float("nan"), "rollouts": len(recs)}
 
 
+def guidance_gate(agent_pos, environment_state, gripper_below: float, cube_above: float | None = None,
+                  plate_beyond: float | None = None) -> np.ndarray:
+    """Which samples of a WidowX batch ``--gate-*`` guides, (B,) bool: the observed gripper opening
+    (``agent_pos`` (B, 7), last entry) below ``gripper_below``, and where given the cube
+    (``environment_state`` (B, 10): cube xyz, quaternion, plate xyz) above ``cube_above`` [m] and
+    farther than ``plate_beyond`` [m] from the plate in the horizontal plane."""
+    agent_pos, env = np.asarray(agent_pos), np.asarray(environment_state)
+    gate = agent_pos[:, -1] < gripper_below
+    if cube_above is not None:
+        gate &= env[:, 2] > cube_above
+    if plate_beyond is not None:
+        gate &= np.linalg.norm(env[:, 0:2] - env[:, 7:9], axis=1) > plate_beyond
+    return gate
+
+
 def patch_sampling(policy, guided_dims: str | None, gate_below: float | None, box_margin: float | None,
-                   cube_above: float | None = None) -> str:
+                   cube_above: float | None = None, plate_beyond: float | None = None) -> str:
     """The module docstring's diagnostics, patched into this process; returns the variants' name suffix."""
     import torch
 
@@ -96,14 +113,13 @@ def patch_sampling(policy, guided_dims: str | None, gate_below: float | None, bo
         call = PolicyRunner.__call__
 
         def gated_call(self, raw_batch):
-            open_ = np.asarray(raw_batch["agent_pos"])[:, -1] < gate_below
-            if cube_above is not None:
-                open_ &= np.asarray(raw_batch["environment_state"])[:, 2] > cube_above
-            gate["open"] = torch.from_numpy(open_)
+            gate["open"] = torch.from_numpy(guidance_gate(raw_batch["agent_pos"], raw_batch["environment_state"],
+                                                          gate_below, cube_above, plate_beyond))
             return call(self, raw_batch)
 
         PolicyRunner.__call__ = gated_call
         suffix += f"|gripper_below={gate_below}" + ("" if cube_above is None else f"|cube_above={cube_above}")
+        suffix += "" if plate_beyond is None else f"|plate_beyond={plate_beyond}"
     if dims is not None:
         suffix += f"|dims={guided_dims}"
     combine = ClassifierFreeGuidance.combine
@@ -138,6 +154,9 @@ def main() -> None:
                    help="diagnostic: guide only while the observed gripper opening is below this")
     p.add_argument("--gate-cube-above", type=float, default=None,
                    help="diagnostic, with --gate-gripper-below: guide only while the observed cube is above this [m]")
+    p.add_argument("--gate-plate-beyond", type=float, default=None,
+                   help="diagnostic, with --gate-gripper-below: guide only while the cube is farther than this from "
+                        "the plate horizontally [m]")
     p.add_argument("--box-margin", type=float, default=None, help="diagnostic: widen the sampler's box by this")
     args = p.parse_args()
     widowx_process_env()
@@ -153,10 +172,12 @@ def main() -> None:
     results_path = out / "variants.json"
     results = json.loads(results_path.read_text())["variants"] if results_path.is_file() else {}
     variants = {spec: parse_variant(spec) for spec in args.variants}  # bad specs fail before any rollout
-    if args.gate_cube_above is not None and args.gate_gripper_below is None:
-        sys.exit("--gate-cube-above goes with --gate-gripper-below (the gate is: fingers closed and cube above)")
+    if (args.gate_cube_above is not None or args.gate_plate_beyond is not None) and args.gate_gripper_below is None:
+        sys.exit("--gate-cube-above and --gate-plate-beyond go with --gate-gripper-below "
+                 "(the gate is: fingers closed, and the cube above / away from the plate)")
     policy, pre, post = load_policy(args.policy, device="cpu")
-    suffix = patch_sampling(policy, args.guided_dims, args.gate_gripper_below, args.box_margin, args.gate_cube_above)
+    suffix = patch_sampling(policy, args.guided_dims, args.gate_gripper_below, args.box_margin, args.gate_cube_above,
+                            args.gate_plate_beyond)
     env_cfg = WidowXEnvConfig(obs_type="state", scene_randomization=args.scene, mirror_scene=False)
     with closing_all([make_target(env_cfg) for _ in range(args.n_envs)]) as targets:
         for name, guidance in variants.items():
