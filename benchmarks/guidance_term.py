@@ -19,6 +19,13 @@ Rollouts are kept under ``--out`` (the same env seeds and noise as ``guidance_va
 ``guidance_term.json`` holds the numbers. The measurement re-runs the rollouts (the terms are not
 stored with them).
 
+``--by-height`` adds the carry's profile over the cube's height at the env step that asked for the
+chunk (its lowest point above the table, as the metric; 2 cm bins): chunks, mean |g|, and the
+component of g along the carry's mean g over the last steps (how far the term still pushes the way
+it pushes on average). A term learned from the rollouts' D+ and D_acc exists where they have
+frames: above the highest preferred carry it may fade, which bounds how far a larger w can
+extrapolate.
+
 What the data would have: ``--data RUN`` (no rollouts) prints, for each iteration of a finished
 steering run, the mean action of D+ minus that of D_acc per phase and dimension, in the policy's
 normalised units (the checkpoint trained on that selection gives the units).
@@ -77,6 +84,25 @@ def summarize(samples: list[dict], last_steps: int) -> dict:
     return out
 
 
+def height_profile(samples: list[dict], last_steps: int, bin_m: float = 0.02) -> list[dict]:
+    """The carry's samples (with ``"height"`` [m], the cube's at the chunk's env step) in bins of
+    ``bin_m``: per bin ``chunks``, ``abs`` (mean |g|) and ``along`` (mean of g's projection on the
+    unit vector of the carry's mean g, all bins together), over the last ``last_steps`` sampling steps."""
+    carry = [s for s in samples if s["phase"] == "carry"]
+    if not carry:
+        return []
+    n_steps = max(s["step"] for s in carry) + 1
+    late = [s for s in carry if s["step"] >= n_steps - last_steps]
+    direction = np.mean([s["g"] for s in late], axis=0).ravel()
+    direction = direction / (np.linalg.norm(direction) + 1e-12)
+    bins: dict[int, list] = defaultdict(list)
+    for s in late:
+        bins[int(np.floor(s["height"] / bin_m))].append(s["g"])
+    return [{"from": k * bin_m, "to": (k + 1) * bin_m, "chunks": len(v) // last_steps,
+             "abs": float(np.mean([np.abs(g).mean() for g in v])),
+             "along": float(np.mean([g.ravel() @ direction for g in v]))} for k, v in sorted(bins.items())]
+
+
 def data_difference(run: Path) -> None:
     """Per iteration of ``run``: mean action of D+ minus D_acc's, approach and carry, normalised units."""
     from safetensors.numpy import load_file
@@ -121,6 +147,7 @@ def main() -> None:
     p.add_argument("--scene", type=float, default=0.2)
     p.add_argument("--last-steps", type=int, default=3, help="sampling steps (the last ones) for the per-dimension means")
     p.add_argument("--out", type=Path, default=None, help="default: <policy>/../guidance_term/<variant>")
+    p.add_argument("--by-height", action="store_true", help="also the carry's guidance term by the cube's height")
     args = p.parse_args()
     if args.data is not None:
         return data_difference(args.data)
@@ -181,13 +208,16 @@ def main() -> None:
             if ep >= len(recs) or t >= recs[ep].length:
                 continue  # no such episode in a short last batch, or it had ended
             phase = phase_of(np.asarray(recs[ep].trajectory["grasped"], dtype=bool), t)
+            height = float(recs[ep].trajectory["cube_height"][t])  # the cube's lowest point, as max_height_grasped
             for step, g in terms[first:end]:
-                samples.append({"phase": phase, "success": bool(recs[ep].success), "step": step, "g": g[j]})
+                samples.append({"phase": phase, "success": bool(recs[ep].success), "step": step, "g": g[j],
+                                "height": height})
     result = summarize(samples, args.last_steps)
+    profile = height_profile(samples, args.last_steps) if args.by_height else None
     success = float(np.mean([bool(r.success) for r in recs]))
     (out / "guidance_term.json").write_text(json.dumps({"checkpoint": str(args.policy), "variant": args.variant,
                                                         "seed": args.seed, "success_rate": success,
-                                                        "phases": result}, indent=2))
+                                                        "phases": result, "carry_by_height": profile}, indent=2))
     print(f"{args.policy}  {args.variant}  {len(recs)} rollouts, success {100 * success:.0f}%")
     for key, v in result.items():
         if key == "approach_vs_carry":
@@ -198,6 +228,9 @@ def main() -> None:
         r = result["approach_vs_carry"]
         print(f"approach vs carry, mean g over the last {args.last_steps} steps: cosine {r['cosine']:.2f}, "
               f"norm ratio {r['norm_ratio']:.2f}")
+    for b in profile or []:
+        print(f"carry, cube at {100 * b['from']:4.0f}-{100 * b['to']:2.0f} cm: chunks {b['chunks']:4d}  |g| {b['abs']:.3f}"
+              f"  along the carry's mean g {b['along']:+.3f}")
 
 
 if __name__ == "__main__":

@@ -39,3 +39,21 @@ def test_summary_of_a_term_that_vanishes_in_the_approach():
     out = summarize(_samples(np.zeros((3, 2)), g), last_steps=2)
     assert out["approach_vs_carry"]["norm_ratio"] == 0.0 and out["approach_vs_carry"]["cosine"] == 0.0
     assert "after/success" not in out  # no samples in that phase
+
+
+def test_height_profile_bins_the_carry_and_measures_the_term_along_its_mean():
+    from guidance_term import height_profile
+
+    rng = np.random.default_rng(0)
+    push = rng.normal(size=(4, 2))
+    samples = []
+    for step in range(3):  # the last two sampling steps count
+        for height, scale in ((0.05, 1.0), (0.07, 1.0), (0.15, 0.25)):  # the term fades high up
+            samples.append({"phase": "carry", "success": True, "step": step, "g": scale * push, "height": height})
+        samples.append({"phase": "approach", "success": True, "step": step, "g": 9 * push, "height": 0.0})
+    profile = height_profile(samples, last_steps=2)
+    assert [(round(b["from"], 2), b["chunks"]) for b in profile] == [(0.04, 1), (0.06, 1), (0.14, 1)]
+    norm = np.linalg.norm(push)
+    assert profile[0]["along"] == pytest.approx(norm) and profile[2]["along"] == pytest.approx(0.25 * norm)
+    assert profile[2]["abs"] == pytest.approx(0.25 * np.abs(push).mean())
+    assert height_profile([s for s in samples if s["phase"] == "approach"], 2) == []
