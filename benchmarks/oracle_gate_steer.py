@@ -1,0 +1,50 @@
+"""A steering run whose every rollout is guided through `guidance_variants.py`'s diagnostic gate.
+
+A diagnostic, not a product option: the gate reads the WidowX sim's own state (the observed gripper
+opening, the cube's pose, the plate's), which a real robot does not observe. It asks whether the
+carry height compounds over iterations when each iteration's rollouts are guided hard only where the
+preference lives, so that they keep the grasp and the place (docs/benchmarks.md, issue 13, fifth
+session: one fine-tune's policy, guided, tops out 1-1.5 cm above its D+'s highest carry).
+
+    .venv/bin/python benchmarks/oracle_gate_steer.py --gate-gripper-below 0.9 --gate-cube-above 0.06 \\
+        --gate-plate-beyond 0.10 --guided-dims 1,2,3,4,5 -- \\
+        --policy.path=outputs/widowx_height/base/checkpoints/last/pretrained_model --env.type=prefpi_widowx ...
+
+Everything after ``--`` goes to ``lerobot-prefpi-steer`` unchanged (resumable with its
+``--resume=true``); the patch applies to every rollout of the run (the final evaluation and
+``--eval_base`` included; pi_0's two branches are equal, so its rollouts do not change) and to
+none of the fine-tunes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from guidance_variants import patch_sampling, widowx_process_env  # noqa: E402
+
+
+def main() -> None:
+    argv = sys.argv[1:]
+    if "--" not in argv:
+        sys.exit("usage: oracle_gate_steer.py [gate options] -- [lerobot-prefpi-steer options]")
+    split = argv.index("--")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--guided-dims", default=None)
+    p.add_argument("--gate-gripper-below", type=float, required=True)
+    p.add_argument("--gate-cube-above", type=float, default=None)
+    p.add_argument("--gate-plate-beyond", type=float, default=None)
+    args = p.parse_args(argv[:split])
+    widowx_process_env()
+    print("oracle gate:", patch_sampling(None, args.guided_dims, args.gate_gripper_below, None, args.gate_cube_above,
+                                         args.gate_plate_beyond), flush=True)
+    from lerobot_prefpi.scripts.steer import main as steer_main
+
+    sys.argv = ["lerobot-prefpi-steer", *argv[split + 1:]]
+    steer_main()
+
+
+if __name__ == "__main__":
+    main()
