@@ -139,6 +139,18 @@ def patch_sampling(policy, guided_dims: str | None, gate_below: float | None, bo
     return suffix
 
 
+def add_gate_arguments(p: argparse.ArgumentParser) -> None:
+    """The sampling diagnostics' ``--guided-dims`` and ``--gate-*`` flags (module docstring)."""
+    p.add_argument("--guided-dims", default=None, help="diagnostic: guide these action dimensions only, e.g. 1,2,3")
+    p.add_argument("--gate-gripper-below", type=float, default=None,
+                   help="diagnostic: guide only while the observed gripper opening is below this")
+    p.add_argument("--gate-cube-above", type=float, default=None,
+                   help="diagnostic, with --gate-gripper-below: guide only while the observed cube is above this [m]")
+    p.add_argument("--gate-plate-beyond", type=float, default=None,
+                   help="diagnostic, with --gate-gripper-below: guide only while the cube is farther than this from "
+                        "the plate horizontally [m]")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", type=Path, required=True, help="a prefpi checkpoint (pretrained_model/)")
@@ -149,14 +161,7 @@ def main() -> None:
     p.add_argument("--scene", type=float, default=0.2)
     p.add_argument("--metric", default="max_height_grasped")
     p.add_argument("--out", type=Path, default=None, help="default: <policy>/../guidance_variants")
-    p.add_argument("--guided-dims", default=None, help="diagnostic: guide these action dimensions only, e.g. 1,2,3")
-    p.add_argument("--gate-gripper-below", type=float, default=None,
-                   help="diagnostic: guide only while the observed gripper opening is below this")
-    p.add_argument("--gate-cube-above", type=float, default=None,
-                   help="diagnostic, with --gate-gripper-below: guide only while the observed cube is above this [m]")
-    p.add_argument("--gate-plate-beyond", type=float, default=None,
-                   help="diagnostic, with --gate-gripper-below: guide only while the cube is farther than this from "
-                        "the plate horizontally [m]")
+    add_gate_arguments(p)
     p.add_argument("--box-margin", type=float, default=None, help="diagnostic: widen the sampler's box by this")
     args = p.parse_args()
     widowx_process_env()

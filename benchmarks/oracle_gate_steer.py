@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from guidance_variants import patch_sampling, widowx_process_env  # noqa: E402
+from guidance_variants import add_gate_arguments, patch_sampling, widowx_process_env  # noqa: E402
 
 
 def main() -> None:
@@ -32,11 +32,10 @@ def main() -> None:
         sys.exit("usage: oracle_gate_steer.py [gate options] -- [lerobot-prefpi-steer options]")
     split = argv.index("--")
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--guided-dims", default=None)
-    p.add_argument("--gate-gripper-below", type=float, required=True)
-    p.add_argument("--gate-cube-above", type=float, default=None)
-    p.add_argument("--gate-plate-beyond", type=float, default=None)
+    add_gate_arguments(p)
     args = p.parse_args(argv[:split])
+    if args.gate_gripper_below is None:
+        sys.exit("oracle_gate_steer.py: --gate-gripper-below is required (the gate is: fingers closed, then the other --gate-* flags)")
     widowx_process_env()
     print("oracle gate:", patch_sampling(None, args.guided_dims, args.gate_gripper_below, None, args.gate_cube_above,
                                          args.gate_plate_beyond), flush=True)
