@@ -58,7 +58,10 @@ base() {
   rm -rf "$OUT/base"
   # A 1.1 M-parameter UNet (down_dims 32/64/128) at batch 64: LeRobot's data loading costs as much as
   # the model step on two cores, so two loader workers feed one single-threaded training process
-  # (benchmarks/base_learning_curve.py; docs/benchmarks.md "The main job").
+  # (benchmarks/base_learning_curve.py; docs/benchmarks.md "The main job"). When the loader's
+  # workers are torn down at exit, Python's resource_tracker can warn about a semaphore they held
+  # ("leaked semaphore objects"): harmless, and only that warning is silenced.
+  PYTHONWARNINGS="${PYTHONWARNINGS:+$PYTHONWARNINGS,}ignore:resource_tracker:UserWarning" \
   OMP_NUM_THREADS=1 $BIN/lerobot-train --policy.type=diffusion --policy.device=cpu --policy.push_to_hub=false \
     --dataset.repo_id=local/widowx_height_demos --dataset.root="$OUT/demos" \
     --policy.horizon=16 --policy.n_action_steps=4 --policy.n_obs_steps=2 '--policy.down_dims=[32,64,128]' \

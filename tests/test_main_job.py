@@ -33,3 +33,30 @@ def test_shortest_main_job_prints_stages_and_tables_only(tmp_path):
     assert (job / "base" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     assert "'batch_size': 64" in (job / "base_train.log").read_text()  # the config dump is kept, in the log
     assert (job / "steer" / "learning_curve.png").is_file() and (job / "steer" / "trajectories.png").is_file()
+
+
+def test_lerobot_train_stage_silences_only_the_resource_tracker_warning(tmp_path):
+    """lerobot-train's loader workers can leave a semaphore behind at exit, and Python's resource
+    tracker then prints a UserWarning (seen once in CI, at random). The main job's filter silences
+    that warning and nothing else."""
+    import sys
+
+    script = (ROOT / "examples" / "widowx_height.sh").read_text()
+    match = re.search(r'PYTHONWARNINGS="\$\{PYTHONWARNINGS:\+\$PYTHONWARNINGS,\}([^"]+)"', script)
+    assert match, "the lerobot-train stage sets no PYTHONWARNINGS filter"
+    leak = ("import multiprocessing as mp, os, warnings\n"
+            "warnings.warn('another warning')\n"
+            "s = mp.get_context('spawn').Semaphore()\n"
+            "os._exit(0)\n")
+
+    def run(env_filter):
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+        if env_filter:
+            env["PYTHONWARNINGS"] = env_filter
+        # the tracker reports after the process exits; the shell waits for it through the pipe
+        proc = subprocess.run([sys.executable, "-c", leak], capture_output=True, text=True, env=env, timeout=60)
+        return proc.stderr
+
+    assert "leaked semaphore" in run(None)  # the warning this guards against is real
+    out = run(match.group(1))
+    assert "leaked semaphore" not in out and "another warning" in out, out
