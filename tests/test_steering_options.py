@@ -4,6 +4,7 @@ the widened action bounds, the fine-tune's item cache."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -447,3 +448,75 @@ def test_branch_difference_penalty_measures_the_guidance_term_and_shrinks_it(tmp
     for bad in (-1.0, float("nan")):
         with pytest.raises(ValueError, match=r"train.branch_difference_weight.*>= 0.*got"):
             TrainSettings(branch_difference_weight=bad)
+
+
+def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
+    """--train.reference_state_above: the reference penalty counts only the samples whose latest
+    observation.state[reference_state_dim] (the dataset's units) is above the threshold, each as much as
+    without the option; a threshold no frame passes is a free fine-tune, one every frame passes the full
+    hold; the share held is recorded; bad settings are refused naming the field."""
+    import copy
+
+    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings, finetune, held_frames
+
+    policy, pre, episodes, uncond, cond, _ = _tiny_branched_policy(tmp_path)
+    raw = next(iter(torch.utils.data.DataLoader(episodes, batch_size=4, sampler=BranchMixSampler(
+        uncond, cond, {EpisodeRef(0, e): 12 for e in range(3)}, seed=3))))
+    state = raw["observation.state"].clone()
+    assert state.ndim == 3  # (B, n_obs_steps, D)
+    assert held_frames(raw, TrainSettings()) is None
+    for dim in (-1, 0):
+        settings = TrainSettings(reference_weight=1.0, reference_state_above=0.0, reference_state_dim=dim)
+        assert torch.equal(held_frames(raw, settings), state[:, -1, dim] > 0.0)
+    batch = pre(raw)
+
+    reference = copy.deepcopy(policy).eval().requires_grad_(False)
+    moved = copy.deepcopy(policy)
+    with torch.no_grad():
+        for p in moved.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+
+    def penalty_of(held):
+        pen = ReferencePenalty(moved, reference)
+        try:
+            torch.manual_seed(5)  # the same noise and timesteps for every call
+            moved(batch)
+            return pen(batch, held).item()
+        finally:
+            pen.close()
+
+    full = penalty_of(None)
+    assert full > 0
+    assert penalty_of(torch.ones(4, dtype=torch.bool)) == pytest.approx(full, rel=1e-6)
+    assert penalty_of(torch.zeros(4, dtype=torch.bool)) == 0.0
+    singles = [penalty_of(torch.arange(4) == i) for i in range(4)]
+    assert all(v > 0 for v in singles) and sum(singles) == pytest.approx(full, rel=1e-5)
+
+    def fine_tune(**options):
+        torch.manual_seed(1)
+        p = copy.deepcopy(reference).train().requires_grad_(True)
+        settings = TrainSettings(steps=6, batch_size=4, lr=1e-2, warmup_steps=0, **options)
+        result = finetune(p, pre, episodes, uncond, cond, settings, uncond_ratio=0.4, progress=False,
+                          reference=reference)
+        return torch.cat([q.detach().flatten() for q in p.parameters()]), result
+
+    free, free_result = fine_tune()
+    held, held_result = fine_tune(reference_weight=100.0)
+    none_held, none_result = fine_tune(reference_weight=100.0, reference_state_above=1e6)
+    all_held, all_result = fine_tune(reference_weight=100.0, reference_state_above=-1e6)
+    some_held, some_result = fine_tune(reference_weight=100.0, reference_state_above=0.0)
+    assert torch.allclose(none_held, free) and torch.allclose(all_held, held)
+    assert not torch.allclose(held, free)  # the hold acts, and the partial one differs from both
+    assert not torch.allclose(some_held, free) and not torch.allclose(some_held, held)
+    assert math.isnan(free_result.held_fraction) and held_result.held_fraction == 1.0
+    assert none_result.held_fraction == 0.0 and all_result.held_fraction == 1.0
+    assert 0.0 < some_result.held_fraction < 1.0
+
+    with pytest.raises(ValueError, match=r"train.reference_state_above.*needs `train.reference_weight` > 0.*got 0.0"):
+        TrainSettings(reference_state_above=0.9)
+    with pytest.raises(ValueError, match=r"train.reference_state_above.*finite.*got nan"):
+        TrainSettings(reference_weight=1.0, reference_state_above=float("nan"))
+    with pytest.raises(ValueError, match=r"train.reference_state_dim.*observation.state of size \d+.*got 99"):
+        finetune(copy.deepcopy(reference).train().requires_grad_(True), pre, episodes, uncond, cond,
+                 TrainSettings(steps=1, batch_size=4, warmup_steps=0, reference_weight=1.0, reference_state_above=0.0,
+                               reference_state_dim=99), uncond_ratio=0.4, progress=False, reference=reference)

@@ -65,6 +65,11 @@ class TrainSettings:
     # the policy that penalty holds the fine-tune to: start = pi_0 (every iteration) | previous = pi_k (a trust
     # region per iteration: the shift may compound over iterations, the drift too)
     reference: str = "start"
+    # with reference_weight > 0: hold only the training frames whose latest observation.state[reference_state_dim]
+    # is above this, in the dataset's units (e.g. the gripper opening: the approach and the release held, the
+    # carry, gripper closed on the object, free); None = every frame
+    reference_state_above: float | None = None
+    reference_state_dim: int = -1  # the observation.state entry --train.reference_state_above reads (-1 = last)
     # the weights each fine-tune starts from: previous = pi_k (the paper's warm start) | start = pi_0 every
     # iteration (pi_{k+1} is one fine-tune of the starting policy on D_acc and D+: the data compound, the weights'
     # drift does not)
@@ -103,6 +108,13 @@ class TrainSettings:
         if not (math.isfinite(self.branch_difference_weight) and self.branch_difference_weight >= 0):
             raise ValueError(f"`train.branch_difference_weight` must be a finite number >= 0 (0 = off), "
                              f"got {self.branch_difference_weight}.")
+        if self.reference_state_above is not None:
+            if not math.isfinite(self.reference_state_above):
+                raise ValueError(f"`train.reference_state_above` must be a finite number (or None = every frame), "
+                                 f"got {self.reference_state_above}.")
+            if self.reference_weight <= 0:
+                raise ValueError(f"`train.reference_state_above` chooses the frames the reference penalty holds; it "
+                                 f"needs `train.reference_weight` > 0, got {self.reference_weight}.")
         if self.init not in INIT_CHOICES:
             raise ValueError(f"`train.init` must be one of {INIT_CHOICES}, got {self.init!r}.")
         if self.reference not in REFERENCE_CHOICES:
@@ -155,6 +167,7 @@ class TrainResult:
     steps: int
     losses: list[float] = field(default_factory=list)
     cond_fraction: float = math.nan
+    held_fraction: float = math.nan  # share of the training frames the reference penalty held (nan: no penalty)
 
     @property
     def final_loss(self) -> float:
@@ -165,14 +178,16 @@ class TrainResult:
     def to_json(result: TrainResult | None) -> dict:
         """``train.json``; no fine-tune (nothing to train on) is ``{"steps": 0}``."""
         if result is None:
-            return {"steps": 0, "losses": [], "cond_fraction": math.nan}
-        return {"steps": result.steps, "losses": result.losses, "cond_fraction": result.cond_fraction}
+            return {"steps": 0, "losses": [], "cond_fraction": math.nan, "held_fraction": math.nan}
+        return {"steps": result.steps, "losses": result.losses, "cond_fraction": result.cond_fraction,
+                "held_fraction": result.held_fraction}
 
     @classmethod
     def from_json(cls, data: dict | None) -> TrainResult | None:
         if not data or not data["steps"]:
             return None
-        return cls(steps=data["steps"], losses=data["losses"], cond_fraction=data["cond_fraction"])
+        return cls(steps=data["steps"], losses=data["losses"], cond_fraction=data["cond_fraction"],
+                   held_fraction=data.get("held_fraction", math.nan))  # runs before it have no held_fraction
 
 
 def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, Path], buffers: Buffers,
@@ -307,6 +322,8 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
         if accelerator.num_processes > 1:
             raise ValueError("`train.reference_weight` runs in one process; it got "
                              f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
+        if settings.reference_state_above is not None:
+            check_state_dim(policy.config, settings.reference_state_dim)
         penalty = ReferencePenalty(policy, reference)
     difference = None
     if settings.branch_difference_weight > 0 and cond:
@@ -332,15 +349,18 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
     set_seed(settings.seed)
     model.train()
     result = TrainResult(steps=settings.steps)
-    cond_seen = 0.0
+    cond_seen, held_seen = 0.0, 0.0
     batches = iter(loader)
     bar = tqdm(range(settings.steps), desc=desc, disable=not (progress and accelerator.is_main_process))
     for step in bar:
-        batch = preprocessor(next(batches))
+        raw = next(batches)
+        held = None if penalty is None else held_frames(raw, settings)  # before normalisation: the dataset's units
+        batch = preprocessor(raw)
         with accelerator.autocast():
             loss, info = model(batch)
             if penalty is not None:
-                loss = loss + settings.reference_weight * penalty(batch)
+                loss = loss + settings.reference_weight * penalty(batch, held)
+                held_seen += 1.0 if held is None else held.float().mean().item()
             if difference is not None:  # after the reference penalty: its extra UNet pass is the policy's own
                 loss = loss + settings.branch_difference_weight * difference(batch)
         accelerator.backward(loss)
@@ -356,6 +376,8 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
         if step % settings.log_freq == 0 or step == settings.steps - 1:
             bar.set_postfix(loss=f"{result.final_loss:.4f}", lr=f"{scheduler.get_last_lr()[0]:.1e}")
     result.cond_fraction = cond_seen / settings.steps
+    if penalty is not None:
+        result.held_fraction = held_seen / settings.steps
     if ema is not None:
         ema.copy_to_params()
     accelerator.unwrap_model(model).eval()
@@ -363,6 +385,29 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
     if accelerator.num_processes > 1:
         check_synchronised(accelerator, [p for p in policy.parameters() if p.requires_grad])
     return result
+
+
+def check_state_dim(policy_config, dim: int) -> None:
+    """``--train.reference_state_dim`` must index the policy's ``observation.state``."""
+    feature = policy_config.input_features.get("observation.state")
+    if feature is None:
+        raise ValueError("`train.reference_state_above` reads observation.state, which the policy's input features "
+                         f"lack (they are {sorted(policy_config.input_features)}); unset it.")
+    size = feature.shape[-1]
+    if not -size <= dim < size:
+        raise ValueError(f"`train.reference_state_dim` must index observation.state of size {size} "
+                         f"(-{size} .. {size - 1}), got {dim}.")
+
+
+def held_frames(raw_batch: dict, settings: TrainSettings) -> torch.Tensor | None:
+    """Which samples of a raw (unnormalised) batch the reference penalty holds, (B,) bool: the latest
+    observation step's ``observation.state[..., reference_state_dim]`` (state (B, D) or (B, n_obs, D))
+    above ``reference_state_above``; None (every sample) when that is unset."""
+    if settings.reference_state_above is None:
+        return None
+    state = raw_batch["observation.state"]
+    latest = state[:, -1] if state.ndim == 3 else state
+    return latest[:, settings.reference_state_dim] > settings.reference_state_above
 
 
 class UNetForwardRecord:
@@ -419,11 +464,15 @@ class ReferencePenalty(UNetForwardRecord):
         super().__init__(policy)
         self.reference = reference
 
-    def __call__(self, batch: dict) -> torch.Tensor:
+    def __call__(self, batch: dict, held: torch.Tensor | None = None) -> torch.Tensor:
+        """``held`` (B,) bool: the samples held (the others count 0 in the batch mean); None = all."""
         noisy, timesteps, pred = self.take()
         with torch.no_grad():
             target = self.reference.unet_prediction(batch, noisy, timesteps)
-        return ((pred - target) ** 2).mean()
+        if held is None:
+            return ((pred - target) ** 2).mean()
+        per_sample = ((pred - target) ** 2).flatten(1).mean(1)
+        return (per_sample * held.to(per_sample.device, per_sample.dtype)).mean()
 
 
 class BranchDifferencePenalty(UNetForwardRecord):
