@@ -450,24 +450,42 @@ def test_branch_difference_penalty_measures_the_guidance_term_and_shrinks_it(tmp
             TrainSettings(branch_difference_weight=bad)
 
 
+def test_reference_hold_labels_the_frames_by_the_state_and_the_time_before_it_rises():
+    """--train.reference_state_above / reference_hold_before_s as a labelling of one episode: held where
+    the state entry is above the threshold, and in the given seconds before each rise above it."""
+    from lerobot_prefpi.steering.train import TrainSettings, reference_hold
+
+    assert reference_hold(TrainSettings()) is None
+    gripper = np.array([1, 1, 1, .6, .6, .6, .6, .6, .6, 1, 1, .6, .6, 1], dtype=np.float32)
+    states = np.stack([np.arange(14, dtype=np.float32), gripper], axis=1)  # (L, 2)
+    open_only = reference_hold(TrainSettings(reference_weight=1.0, reference_state_above=0.9))
+    assert open_only(states, 10).tolist() == (gripper > 0.9).tolist()
+    place = reference_hold(TrainSettings(reference_weight=1.0, reference_state_above=0.9, reference_hold_before_s=0.2))
+    assert np.flatnonzero(~place(states, 10)).tolist() == [3, 4, 5, 6]  # frames 7-8 and 11-12 precede a rise
+    assert np.flatnonzero(~place(states, 5)).tolist() == [3, 4, 5, 6, 7, 11]  # 0.2 s at 5 fps: one frame
+    first = reference_hold(TrainSettings(reference_weight=1.0, reference_state_above=5.5, reference_state_dim=0))
+    assert np.flatnonzero(first(states, 10)).tolist() == list(range(6, 14))
+
+
 def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
-    """--train.reference_state_above: the reference penalty counts only the samples whose latest
-    observation.state[reference_state_dim] (the dataset's units) is above the threshold, each as much as
-    without the option; a threshold no frame passes is a free fine-tune, one every frame passes the full
-    hold; the share held is recorded; bad settings are refused naming the field."""
+    """--train.reference_state_above: the reference penalty counts only the samples whose frame is
+    labelled held (their observation.state entry above the threshold, in the dataset's units), each as
+    much as without the option; a threshold no frame passes is a free fine-tune, one every frame passes
+    the full hold; the share held is recorded; bad settings are refused naming the field."""
     import copy
 
-    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings, finetune, held_frames
+    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings, finetune, reference_hold
 
     policy, pre, episodes, uncond, cond, _ = _tiny_branched_policy(tmp_path)
-    raw = next(iter(torch.utils.data.DataLoader(episodes, batch_size=4, sampler=BranchMixSampler(
+    settings = TrainSettings(reference_weight=1.0, reference_state_above=0.0)
+    labelled = BranchedEpisodes(episodes.datasets, "[cfg]", held=reference_hold(settings))
+    raw = next(iter(torch.utils.data.DataLoader(labelled, batch_size=4, sampler=BranchMixSampler(
         uncond, cond, {EpisodeRef(0, e): 12 for e in range(3)}, seed=3))))
-    state = raw["observation.state"].clone()
-    assert state.ndim == 3  # (B, n_obs_steps, D)
-    assert held_frames(raw, TrainSettings()) is None
-    for dim in (-1, 0):
-        settings = TrainSettings(reference_weight=1.0, reference_state_above=0.0, reference_state_dim=dim)
-        assert torch.equal(held_frames(raw, settings), state[:, -1, dim] > 0.0)
+    assert raw["observation.state"].ndim == 3  # (B, n_obs_steps, D): the label is the latest step's
+    assert torch.equal(raw["reference_held"], raw["observation.state"][:, -1, -1] > 0.0)
+    ref0 = EpisodeRef(0, 0)
+    assert torch.equal(labelled.held_frames(ref0), labelled.episode_states(ref0)[:, -1] > 0.0)
+    raw.pop("reference_held")
     batch = pre(raw)
 
     reference = copy.deepcopy(policy).eval().requires_grad_(False)
@@ -496,8 +514,8 @@ def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
         torch.manual_seed(1)
         p = copy.deepcopy(reference).train().requires_grad_(True)
         settings = TrainSettings(steps=6, batch_size=4, lr=1e-2, warmup_steps=0, **options)
-        result = finetune(p, pre, episodes, uncond, cond, settings, uncond_ratio=0.4, progress=False,
-                          reference=reference)
+        data = BranchedEpisodes(episodes.datasets, "[cfg]", held=reference_hold(settings))
+        result = finetune(p, pre, data, uncond, cond, settings, uncond_ratio=0.4, progress=False, reference=reference)
         return torch.cat([q.detach().flatten() for q in p.parameters()]), result
 
     free, free_result = fine_tune()
@@ -516,7 +534,14 @@ def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
         TrainSettings(reference_state_above=0.9)
     with pytest.raises(ValueError, match=r"train.reference_state_above.*finite.*got nan"):
         TrainSettings(reference_weight=1.0, reference_state_above=float("nan"))
+    with pytest.raises(ValueError, match=r"train.reference_hold_before_s.*>= 0.*got -1"):
+        TrainSettings(reference_weight=1.0, reference_state_above=0.9, reference_hold_before_s=-1.0)
+    bad_dim = TrainSettings(steps=1, batch_size=4, warmup_steps=0, reference_weight=1.0, reference_state_above=0.0,
+                            reference_state_dim=99)
     with pytest.raises(ValueError, match=r"train.reference_state_dim.*observation.state of size \d+.*got 99"):
-        finetune(copy.deepcopy(reference).train().requires_grad_(True), pre, episodes, uncond, cond,
-                 TrainSettings(steps=1, batch_size=4, warmup_steps=0, reference_weight=1.0, reference_state_above=0.0,
-                               reference_state_dim=99), uncond_ratio=0.4, progress=False, reference=reference)
+        finetune(copy.deepcopy(reference).train().requires_grad_(True), pre, episodes, uncond, cond, bad_dim,
+                 uncond_ratio=0.4, progress=False, reference=reference)
+    unlabelled = TrainSettings(steps=1, batch_size=4, warmup_steps=0, reference_weight=1.0, reference_state_above=0.0)
+    with pytest.raises(ValueError, match=r"reference_state_above.*needs the episodes' frame labels"):
+        finetune(copy.deepcopy(reference).train().requires_grad_(True), pre, episodes, uncond, cond, unlabelled,
+                 uncond_ratio=0.4, progress=False, reference=reference)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -70,6 +71,9 @@ class TrainSettings:
     # carry, gripper closed on the object, free); None = every frame
     reference_state_above: float | None = None
     reference_state_dim: int = -1  # the observation.state entry --train.reference_state_above reads (-1 = last)
+    # with reference_state_above: also hold the frames up to this many seconds before that entry next rises above
+    # it (for the gripper: the descent and the release), so that only the lift and the transport are free
+    reference_hold_before_s: float = 0.0
     # the weights each fine-tune starts from: previous = pi_k (the paper's warm start) | start = pi_0 every
     # iteration (pi_{k+1} is one fine-tune of the starting policy on D_acc and D+: the data compound, the weights'
     # drift does not)
@@ -112,6 +116,9 @@ class TrainSettings:
             if not math.isfinite(self.reference_state_above):
                 raise ValueError(f"`train.reference_state_above` must be a finite number (or None = every frame), "
                                  f"got {self.reference_state_above}.")
+            if not (math.isfinite(self.reference_hold_before_s) and self.reference_hold_before_s >= 0):
+                raise ValueError(f"`train.reference_hold_before_s` must be a finite number >= 0 [s], "
+                                 f"got {self.reference_hold_before_s}.")
             if self.reference_weight <= 0:
                 raise ValueError(f"`train.reference_state_above` chooses the frames the reference penalty holds; it "
                                  f"needs `train.reference_weight` > 0, got {self.reference_weight}.")
@@ -135,10 +142,13 @@ class BranchedEpisodes(torch.utils.data.Dataset):
         token: the condition token (``"[cfg]"``).
         cache_mb: keep items read from the datasets in memory up to this many MiB (items are not
             modified: each draw gets a shallow copy with its own ``task``).
+        held: labels an episode's frames for the reference penalty, ``(states (L, D), fps) -> (L,)``
+            bool (:func:`reference_hold`); each item then has ``reference_held`` (a bool tensor).
     """
 
-    def __init__(self, datasets: dict[int, object], token: str, cache_mb: int = 0):
-        self.datasets, self.token = datasets, token
+    def __init__(self, datasets: dict[int, object], token: str, cache_mb: int = 0, held=None):
+        self.datasets, self.token, self.held = datasets, token, held
+        self._held: dict[EpisodeRef, torch.Tensor] = {}
         self._starts = {
             it: [int(v) for v in ds.meta.episodes["dataset_from_index"]] for it, ds in datasets.items()
         }
@@ -148,6 +158,19 @@ class BranchedEpisodes(torch.utils.data.Dataset):
     def episode_length(self, ref: EpisodeRef) -> int:
         eps = self.datasets[ref.iteration].meta.episodes
         return int(eps["length"][ref.episode])
+
+    def episode_states(self, ref: EpisodeRef) -> torch.Tensor:
+        """The episode's ``observation.state`` column, (L, D), one row per frame."""
+        ds, start = self.datasets[ref.iteration], self._starts[ref.iteration][ref.episode]
+        rows = ds.hf_dataset.select_columns("observation.state")[start:start + self.episode_length(ref)]
+        return torch.stack([torch.as_tensor(v) for v in rows["observation.state"]])
+
+    def held_frames(self, ref: EpisodeRef) -> torch.Tensor:
+        """``held``'s labels of the episode's frames, (L,) bool (computed once per episode)."""
+        if ref not in self._held:
+            fps = self.datasets[ref.iteration].meta.fps
+            self._held[ref] = torch.as_tensor(np.asarray(self.held(self.episode_states(ref).numpy(), fps), dtype=bool))
+        return self._held[ref]
 
     def __getitem__(self, draw: Draw) -> dict:
         it = draw.episode.iteration
@@ -159,7 +182,10 @@ class BranchedEpisodes(torch.utils.data.Dataset):
             if size <= self._cache_left:
                 self._cache[key], self._cache_left = item, self._cache_left - size
         task = strip_condition(item["task"], self.token)
-        return {**item, "task": add_condition(task, self.token) if draw.conditioned else task}
+        out = {**item, "task": add_condition(task, self.token) if draw.conditioned else task}
+        if self.held is not None:
+            out["reference_held"] = self.held_frames(draw.episode)[draw.frame]
+        return out
 
 
 @dataclass
@@ -213,7 +239,8 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     delta = resolve_delta_timestamps(policy.config, metas[min(dataset_roots)])
     datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta) for it, root in roots.items()}
     anchor = [EpisodeRef(ANCHOR, e) for e in range(metas[ANCHOR].total_episodes)] if ANCHOR in roots else []
-    episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb)
+    episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb,
+                                held=reference_hold(cfg.train) if method == "prefpi" else None)
     with training_view(policy, cfg.train, desc) as model:
         return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor, reference)
 
@@ -354,7 +381,10 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
     bar = tqdm(range(settings.steps), desc=desc, disable=not (progress and accelerator.is_main_process))
     for step in bar:
         raw = next(batches)
-        held = None if penalty is None else held_frames(raw, settings)  # before normalisation: the dataset's units
+        held = raw.pop("reference_held", None)  # (B,) bool, from the episodes' labels (reference_hold)
+        if penalty is not None and held is None and settings.reference_state_above is not None:
+            raise ValueError("`train.reference_state_above` needs the episodes' frame labels: build BranchedEpisodes "
+                             "with held=reference_hold(settings).")
         batch = preprocessor(raw)
         with accelerator.autocast():
             loss, info = model(batch)
@@ -399,15 +429,25 @@ def check_state_dim(policy_config, dim: int) -> None:
                          f"(-{size} .. {size - 1}), got {dim}.")
 
 
-def held_frames(raw_batch: dict, settings: TrainSettings) -> torch.Tensor | None:
-    """Which samples of a raw (unnormalised) batch the reference penalty holds, (B,) bool: the latest
-    observation step's ``observation.state[..., reference_state_dim]`` (state (B, D) or (B, n_obs, D))
-    above ``reference_state_above``; None (every sample) when that is unset."""
+def reference_hold(settings: TrainSettings):
+    """The frames ``--train.reference_state_above`` holds, as a labelling of one episode:
+    ``(states (L, D), fps) -> (L,) bool`` — True where ``states[:, reference_state_dim]`` is above the
+    threshold (the dataset's units; with the gripper opening: open), and in the
+    ``reference_hold_before_s`` seconds before each rise above it (the descent and release before the
+    gripper opens). None (every frame held) when the threshold is unset."""
     if settings.reference_state_above is None:
         return None
-    state = raw_batch["observation.state"]
-    latest = state[:, -1] if state.ndim == 3 else state
-    return latest[:, settings.reference_state_dim] > settings.reference_state_above
+    dim, above, before_s = settings.reference_state_dim, settings.reference_state_above, settings.reference_hold_before_s
+
+    def label(states, fps: float) -> np.ndarray:
+        held = np.asarray(states)[:, dim] > above
+        before = int(round(before_s * fps))
+        if before > 0:
+            for rise in np.flatnonzero(~held[:-1] & held[1:]) + 1:
+                held[max(0, rise - before):rise] = True
+        return held
+
+    return label
 
 
 class UNetForwardRecord:
