@@ -536,6 +536,8 @@ def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
         TrainSettings(reference_weight=1.0, reference_state_above=float("nan"))
     with pytest.raises(ValueError, match=r"train.reference_hold_before_s.*>= 0.*got -1"):
         TrainSettings(reference_weight=1.0, reference_state_above=0.9, reference_hold_before_s=-1.0)
+    with pytest.raises(ValueError, match=r"train.reference_hold_before_s.*set that too.*got 1.0"):
+        TrainSettings(reference_weight=1.0, reference_hold_before_s=1.0)
     bad_dim = TrainSettings(steps=1, batch_size=4, warmup_steps=0, reference_weight=1.0, reference_state_above=0.0,
                             reference_state_dim=99)
     with pytest.raises(ValueError, match=r"train.reference_state_dim.*observation.state of size \d+.*got 99"):

@@ -66,7 +66,7 @@ class TrainSettings:
     # the policy that penalty holds the fine-tune to: start = pi_0 (every iteration) | previous = pi_k (a trust
     # region per iteration: the shift may compound over iterations, the drift too)
     reference: str = "start"
-    # with reference_weight > 0: hold only the training frames whose latest observation.state[reference_state_dim]
+    # with reference_weight > 0: hold only the training frames whose own observation.state[reference_state_dim]
     # is above this, in the dataset's units (e.g. the gripper opening: the approach and the release held, the
     # carry, gripper closed on the object, free); None = every frame
     reference_state_above: float | None = None
@@ -112,6 +112,9 @@ class TrainSettings:
         if not (math.isfinite(self.branch_difference_weight) and self.branch_difference_weight >= 0):
             raise ValueError(f"`train.branch_difference_weight` must be a finite number >= 0 (0 = off), "
                              f"got {self.branch_difference_weight}.")
+        if self.reference_state_above is None and self.reference_hold_before_s != 0:
+            raise ValueError(f"`train.reference_hold_before_s` extends the frames `train.reference_state_above` holds; "
+                             f"set that too, or leave it 0 (got {self.reference_hold_before_s}).")
         if self.reference_state_above is not None:
             if not math.isfinite(self.reference_state_above):
                 raise ValueError(f"`train.reference_state_above` must be a finite number (or None = every frame), "
