@@ -175,16 +175,21 @@ def test_sigkill_at_random_moments_then_resume(base, tmp_path):
         rng = random.Random(seed)
         # kill moments anywhere in an attempt (start-up, the imports, included); the first one
         # late enough that episodes are on disk
-        kill_times = [rng.uniform(0.45, 0.9) * duration, rng.uniform(0.2, 0.6) * duration,
-                      rng.uniform(0.2, 0.6) * duration]
+        fractions = [rng.uniform(0.45, 0.9), rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6)]
+        kill_times = [f * duration for f in fractions]
         for retry in range(4):
             out, rankings = tmp_path / f"run_{seed}_{retry}", tmp_path / f"rankings_{seed}_{retry}"
+            t_attempt = time.monotonic()
             kills, before = run_to_completion(base, out, rankings, kill_times)
             if kills and before:
                 break
-            # the run's speed differs from the reference's on a busy machine: it finished before its
-            # first kill (or was killed before any episode was on disk); the schedule, moved, on a fresh run
-            kill_times = [(0.6 if not kills else 1.3) * t for t in kill_times]
+            # the run's speed differs from the reference's on a busy machine. It finished before its first
+            # kill: that attempt was an unfaulted run, so its own time is the schedule's new scale (the
+            # machine may have got several times faster). Killed before any episode was on disk: later.
+            if not kills:
+                kill_times = [f * (time.monotonic() - t_attempt) for f in fractions]
+            else:
+                kill_times = [1.3 * t for t in kill_times]
         assert kills and before, f"seed {seed}: no attempt was killed with episodes on disk"
         check_run(out, rankings)
         # what the first process rolled out before it was killed is the unfaulted run's, exactly
