@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,8 +40,6 @@ def test_lerobot_train_stage_silences_only_the_resource_tracker_warning(tmp_path
     """lerobot-train's loader workers can leave a semaphore behind at exit, and Python's resource
     tracker then prints a UserWarning (seen once in CI, at random). The main job's filter silences
     that warning and nothing else."""
-    import sys
-
     script = (ROOT / "examples" / "widowx_height.sh").read_text()
     match = re.search(r'PYTHONWARNINGS="\$\{PYTHONWARNINGS:\+\$PYTHONWARNINGS,\}([^"]+)"', script)
     assert match, "the lerobot-train stage sets no PYTHONWARNINGS filter"
@@ -53,7 +52,7 @@ def test_lerobot_train_stage_silences_only_the_resource_tracker_warning(tmp_path
         env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
         if env_filter:
             env["PYTHONWARNINGS"] = env_filter
-        # the tracker reports after the process exits; the shell waits for it through the pipe
+        # the tracker reports after the process exits; run() waits for it, as it holds the stderr pipe
         proc = subprocess.run([sys.executable, "-c", leak], capture_output=True, text=True, env=env, timeout=60)
         return proc.stderr
 

@@ -512,10 +512,10 @@ class ReferencePenalty(UNetForwardRecord):
         noisy, timesteps, pred = self.take()
         with torch.no_grad():
             target = self.reference.unet_prediction(batch, noisy, timesteps)
-        if held is None:
-            return ((pred - target) ** 2).mean()
         per_sample = ((pred - target) ** 2).flatten(1).mean(1)
-        return (per_sample * held.to(per_sample.device, per_sample.dtype)).mean()
+        if held is not None:
+            per_sample = per_sample * held.to(per_sample.device, per_sample.dtype)
+        return per_sample.mean()
 
 
 class BranchDifferencePenalty(UNetForwardRecord):
