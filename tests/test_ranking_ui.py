@@ -12,6 +12,7 @@ import os
 import random
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -36,6 +37,7 @@ from lerobot_prefpi.steering.preferences import FileSource, HeightPreference, Pr
 
 CHROMIUM = os.environ.get("PREFPI_CHROMIUM", "/usr/bin/chromium")
 CHROMEDRIVER = os.environ.get("PREFPI_CHROMEDRIVER", "/usr/bin/chromedriver")
+BROWSER_COMMAND_TIMEOUT_S = 120
 
 
 # ---- a synthetic iteration on disk ----------------------------------------------------------
@@ -429,6 +431,10 @@ def browser():
                  "--autoplay-policy=no-user-gesture-required", "--window-size=1400,1000", f"--user-data-dir={profile}"):
         opts.add_argument(flag)
     drv = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    # Selenium waits for chromedriver without a limit by default: a browser that stops answering
+    # (a loaded CI machine) must fail the test, not hang the run
+    drv.command_executor.client_config.timeout = BROWSER_COMMAND_TIMEOUT_S
+    drv.set_page_load_timeout(BROWSER_COMMAND_TIMEOUT_S / 2)
     drv.set_script_timeout(30)
     try:
         yield drv
@@ -585,35 +591,39 @@ def base(tmp_path_factory) -> Path:
 
 
 def test_driver_waits_for_the_page_and_uses_exactly_that_selection(browser, base, tmp_path):
-    """--preference.type=web inside the steering loop on the WidowX sim: the driver records render
-    frames, serves them, blocks until the person submits, then selects exactly their picks."""
-    from test_steering_e2e import make_cfg, run
+    """``lerobot-prefpi-steer --preference.type=web`` on the WidowX sim: the driver records render
+    frames, serves them, blocks until the person submits, then selects exactly their picks.
 
-    from lerobot_prefpi.ranking_ui.web import WebSource
-
+    The driver is the console script in its own process (as a person runs it), so a driver that
+    stops making progress is stopped here with every thread's stack printed, never hangs the suite."""
     out = tmp_path / "run"
-    cfg = make_cfg(base, out)
-    cfg.iterations, cfg.rollouts = 1, 4
-    cfg.env.episode_length = 8
-    source = WebSource(port=0, timeout_s=240, top_fraction=cfg.top_fraction)
-    result: dict = {}
-
-    def drive():
-        try:
-            result["history"] = run(cfg, source)
-        except BaseException as e:  # surfaced by the test below
-            result["error"] = e
-
-    t = threading.Thread(target=drive, daemon=True)
-    t.start()
+    args = [f"--policy.path={base}", "--env.type=prefpi_widowx", "--env.obs_type=state", "--env.episode_length=8",
+            "--preference.type=web", "--preference.port=0", "--preference.timeout_s=240", "--iterations=1",
+            "--rollouts=4", "--n_envs=2", "--train.steps=2", "--train.batch_size=4", "--progress=false",
+            f"--output_dir={out}"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1",
+           "WANDB_MODE": "disabled"}
+    # -X faulthandler: SIGABRT (sent below if the driver is stuck) prints every thread's stack first
+    proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "lerobot_prefpi.scripts.steer", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines: list[str] = []
     try:
+        for line in proc.stdout:
+            lines.append(line)
+            m = re.search(r"ranking page: (http://127\.0\.0\.1:\d+/)", line)
+            if m:
+                url = m.group(1)
+                break
+        else:
+            raise AssertionError("the driver exited before serving the page:\n" + "".join(lines))
+        threading.Thread(target=lambda: [lines.append(x) for x in proc.stdout], daemon=True).start()
         drv = browser
-        drv.get(source.url)
+        drv.get(url)
         until(drv, "return document.querySelectorAll('#grid .card').length === 4", timeout=180)
         vids = wait_videos_loaded(drv, 8)  # state-only policy: the WidowX views recorded for people
         assert {v[1] for v in vids} == {"side", "agentview"}
         assert (out / "iter_000" / "rollouts" / "ep_0003.render.npz").is_file()
-        assert "history" not in result and "error" not in result  # the driver is waiting
+        assert proc.poll() is None, "".join(lines)  # the driver is waiting
         # the tiny random policy never succeeds: the person marks 0, 1, 2 succeeded -> pick ceil(1.2) = 2
         for ep in (0, 1, 2):
             click(drv, card(ep, ".mark-btn"))
@@ -629,12 +639,18 @@ def test_driver_waits_for_the_page_and_uses_exactly_that_selection(browser, base
         assert drv.execute_script("return S.picked") == [2, 0]
         click(drv, "#submit")
         until(drv, "return document.getElementById('message').className === 'ok'")
-        t.join(timeout=240)
-        assert not t.is_alive(), "the driver did not continue after the submission"
+        try:
+            code = proc.wait(timeout=300)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)  # faulthandler prints the stuck driver's threads
+            proc.wait(timeout=30)
+            time.sleep(1)  # the reader thread drains the dump
+            raise AssertionError("the driver did not finish after the submission:\n" + "".join(lines)) from None
+        assert code == 0, "".join(lines)
     finally:
-        source.close()
-    if "error" in result:
-        raise result["error"]
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
     d = out / "iter_000"
     assert json.loads((d / "selection.json").read_text())["preferred"] == [2, 0]
     ranking = json.loads((d / "ranking.json").read_text())
