@@ -49,6 +49,11 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
     (["--env.type=prefpi_widowx", "--method=ifcb"], r"--method='ifcb' is not one of: dpo, ifbc, prefpi"),
     (["--env.type=prefpi_widowx", "--guidance.type=apq"], r"--guidance\.type='apq' is not one of: apg, cfg, cfg_zero_star"),
     (["--env.type=prefpi_widowx", "--top_fraction=1.5"], r"`top_fraction` must be in \(0, 1\], got 1\.5"),
+    (["--env.type=prefpi_widowx", "--guidance_gate_below=nan"], r"`guidance_gate_below` must be a finite number"),
+    (["--env.type=prefpi_widowx", "--guidance_gate_below=0.9", "--guidance.gate_dim=6", "--guidance.gate_below=0"],
+     r"give the state gate once"),
+    (["--env.type=prefpi_widowx", "--guidance_gate_below=0.9", "--method=ifbc"],
+     r"`guidance_gate_below` gates PrefPI's guidance; --method=ifbc"),
 ])
 def test_steer_bad_arguments_end_in_one_line(base, monkeypatch, capsys, tmp_path, args, message):
     code, err = run_main(monkeypatch, capsys, "steer", [f"--policy.path={base}", *args,

@@ -119,6 +119,10 @@ def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     (lambda: APGConfig(eta=-0.1), "guidance.eta"),
     (lambda: APGConfig(momentum=1.5), "guidance.momentum"),
     (lambda: CFGZeroStarConfig(zero_init_steps=-1), "guidance.zero_init_steps"),
+    (lambda: CFGConfig(gate_dim=6), "guidance.gate_dim"),
+    (lambda: CFGConfig(gate_below=0.9), "guidance.gate_dim"),
+    (lambda: CFGConfig(gate_dim=6, gate_below=float("inf")), "guidance.gate_below"),
+    (lambda: CFGConfig(gate_dim=1.5, gate_below=0.0), "guidance.gate_dim"),
 ])
 def test_bad_values_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -141,3 +145,43 @@ def test_configs_choose_by_type_and_old_configs_load_as_cfg():
     assert draccus.decode(Holder, encoded) == parsed
     with pytest.raises(SystemExit):  # argparse: "invalid choice: .cgf. (choose from .cfg., .apg., .cfg_zero_star.)"
         draccus.parse(Holder, args=["--guidance.type=cgf"])
+
+
+def test_state_gate_guides_only_the_samples_below_the_threshold():
+    """guidance.gate_dim / gate_below: guided where observation.state[dim] < below, w = 1 elsewhere."""
+    u, c = preds()  # (3, 8, 7)
+    g = ClassifierFreeGuidance(APGConfig(scale=5.0, norm_threshold=0.0, eta=1.0, gate_dim=1, gate_below=0.0))
+    state = torch.tensor([[9.0, -1.0, 9.0], [9.0, 0.5, 9.0], [9.0, -0.2, 9.0]])  # (B, D): guided 0 and 2
+    assert g.observe(state).tolist() == [True, False, True]
+    out = g.combine(u, c, 0, N)
+    torch.testing.assert_close(out[[0, 2]], (u + 5 * (c - u))[[0, 2]], rtol=0, atol=1e-6)
+    assert torch.equal(out[1], c[1])  # left out: the conditional prediction alone
+    assert g.branches(0, N) == (True, True)
+    g.config.scale = 0.0  # w = 0 needs the conditional branch too, for the samples left out
+    assert g.branches(0, N) == (True, True)
+    out = g.combine(u, c, 0, N)
+    assert torch.equal(out[0], u[0]) and torch.equal(out[1], c[1])
+    # (B, T, D): the last step is the current observation
+    g.config.scale = 5.0
+    assert g.observe(torch.stack([state + 5, state], dim=1)).tolist() == [True, False, True]
+    # nobody guided: one branch, the conditional one; everybody: plain CFG
+    assert g.observe(state + 5).tolist() == [False] * 3 and g.branches(0, N) == (False, True)
+    assert torch.equal(g.combine(None, c, 0, N), c)
+    g.observe(state - 5)
+    torch.testing.assert_close(g.combine(u, c, 0, N), u + 5 * (c - u), rtol=0, atol=1e-6)
+    g.config.gate_dim = -2  # from the end, as Python indexes
+    assert g.observe(state).tolist() == [True, False, True]
+    # errors name the field; a gate read for another batch is refused
+    with pytest.raises(ValueError, match=r"guidance\.gate_dim.*observation\.state"):
+        g.observe(None)
+    g.config.gate_dim = 3
+    with pytest.raises(ValueError, match=r"guidance\.gate_dim.*size 3.*got 3"):
+        g.observe(state)
+    g.config.gate_dim = 1
+    g.observe(state[:2])
+    with pytest.raises(ValueError, match="batch of 2"):
+        g.combine(u, c, 0, N)
+    # no gate configured: observe is a no-op and nothing changes
+    plain = ClassifierFreeGuidance(CFGConfig(scale=5.0))
+    assert plain.observe(None) is None
+    torch.testing.assert_close(plain.combine(u, c, 0, N), u + 5 * (c - u), rtol=0, atol=0)

@@ -173,6 +173,41 @@ def test_single_branch_runs_one_unet_pass(dataset):
         hook.remove()
 
 
+def test_state_gate_samples_each_row_guided_or_conditional(dataset):
+    """A gated policy's chunk: the rows whose state passes the gate are the guided chunk's rows, the
+    others the w = 1 chunk's, from the same noise; a gate nobody passes runs one UNet pass per step."""
+    policy = make_policy(dataset, scale=5.0)
+    batch = obs_batch()  # observation.state (3, 2, 4); the gate reads state[:, -1, 2]
+    values = batch["observation.state"][:, -1, 2]
+    below = float(values.sort().values[1]) + 1e-4  # exactly two rows below it
+    gated_rows = values < below
+    assert gated_rows.sum() == 2
+
+    def chunk(**guidance):
+        policy.config.guidance = policy.guidance.config = CFGConfig(**guidance)
+        policy.reset()
+        torch.manual_seed(7)  # same initial noise and DDPM draws in every call
+        return policy.predict_action_chunk({k: v.clone() for k, v in batch.items()})
+
+    guided, cond = chunk(scale=5.0), chunk(scale=1.0)
+    assert not torch.allclose(guided, cond, atol=1e-3)
+    gated = chunk(scale=5.0, gate_dim=2, gate_below=below)
+    torch.testing.assert_close(gated[gated_rows], guided[gated_rows], rtol=0, atol=1e-5)
+    torch.testing.assert_close(gated[~gated_rows], cond[~gated_rows], rtol=0, atol=1e-5)
+    sizes = []
+    hook = policy.backbone.diffusion.unet.register_forward_hook(lambda m, i, o: sizes.append(i[0].shape[0]))
+    try:
+        torch.testing.assert_close(chunk(scale=5.0, gate_dim=2, gate_below=-1e9), cond, rtol=0, atol=1e-5)
+    finally:
+        hook.remove()
+    assert sizes == [3] * policy.backbone.diffusion.num_inference_steps
+    # select_action gates too (the current observation, (B, D))
+    policy.config.guidance = policy.guidance.config = CFGConfig(scale=5.0, gate_dim=2, gate_below=below)
+    policy.reset()
+    policy.select_action({k: v[:, -1] for k, v in batch.items()})
+    assert policy.guidance._gate.tolist() == gated_rows.tolist()
+
+
 def test_guidance_window():
     cfg = CFGConfig(scale=4.0, start=0.2, stop=0.6)
     g = ClassifierFreeGuidance(cfg)

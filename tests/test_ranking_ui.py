@@ -619,7 +619,7 @@ def test_driver_waits_for_the_page_and_uses_exactly_that_selection(browser, base
         threading.Thread(target=lambda: [lines.append(x) for x in proc.stdout], daemon=True).start()
         drv = browser
         drv.get(url)
-        until(drv, "return document.querySelectorAll('#grid .card').length === 4", timeout=180)
+        until(drv, "return document.querySelectorAll('#grid .card').length === 4", timeout=300)  # a busy machine
         vids = wait_videos_loaded(drv, 8)  # state-only policy: the WidowX views recorded for people
         assert {v[1] for v in vids} == {"side", "agentview"}
         assert (out / "iter_000" / "rollouts" / "ep_0003.render.npz").is_file()

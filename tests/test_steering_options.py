@@ -547,3 +547,67 @@ def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
     with pytest.raises(ValueError, match=r"reference_state_above.*needs the episodes' frame labels"):
         finetune(copy.deepcopy(reference).train().requires_grad_(True), pre, episodes, uncond, cond, unlabelled,
                  uncond_ratio=0.4, progress=False, reference=reference)
+
+
+def test_guidance_gate_below_converts_the_robots_units_with_the_policys_stats():
+    """--guidance_gate_below: robot units -> the policy's normalised units, by its own normaliser."""
+    from types import SimpleNamespace
+
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
+
+    from lerobot_prefpi.policy.guidance import CFGConfig
+    from lerobot_prefpi.steering.state_gate import gated, normalised_state_value
+
+    feature = {"observation.state": PolicyFeature(FeatureType.STATE, (3,))}
+    stats = {"observation.state": {"min": np.array([0.0, 0.0, 0.5]), "max": np.array([1.0, 2.0, 1.0]),
+                                   "mean": np.array([0.0, 0.0, 0.8]), "std": np.array([1.0, 1.0, 0.05])}}
+    for mode, expected in ((NormalizationMode.MIN_MAX, 2 * (0.9 - 0.5) / 0.5 - 1), (NormalizationMode.MEAN_STD, 2.0)):
+        pre = PolicyProcessorPipeline(steps=[NormalizerProcessorStep(features=feature, norm_map={FeatureType.STATE: mode},
+                                                                    stats=stats)])
+        assert normalised_state_value(pre, 3, -1, 0.9) == pytest.approx(expected, abs=1e-5)
+        assert normalised_state_value(pre, 3, 2, 0.9) == pytest.approx(expected, abs=1e-5)
+    with pytest.raises(ValueError, match=r"guidance_gate_dim.*size 3.*got 3"):
+        normalised_state_value(pre, 3, 3, 0.9)
+    policy_config = SimpleNamespace(input_features=feature)
+    base = CFGConfig(scale=16.0, stop=0.5)
+    out = gated(base, policy_config, pre, 0.9, -1)
+    assert (out.scale, out.stop, out.gate_dim, out.gate_below) == (16.0, 0.5, -1, pytest.approx(2.0))
+    assert base.gate_dim is None and gated(base, policy_config, pre, None, -1) is base  # the run's own config kept
+    with pytest.raises(ValueError, match=r"guidance_gate_below.*observation\.state.*does not take"):
+        gated(base, SimpleNamespace(input_features={}), pre, 0.9, -1)
+
+
+def test_guidance_gate_below_gates_every_deployed_policy(tmp_path, monkeypatch):
+    """The driver deploys pi_0 (its rollouts) and pi_1 (its checkpoint) with the gate in the policy's units."""
+    import json
+
+    from test_steering_e2e import make_cfg, rankings_dir, run
+
+    from helpers import widowx_base_policy
+    from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
+    from lerobot_prefpi.steering.checkpoints import load_policy
+    from lerobot_prefpi.steering.preferences import FileSource
+    from lerobot_prefpi.steering.state_gate import normalised_state_value
+
+    base = widowx_base_policy(tmp_path / "widowx")
+    _, pre, _ = load_policy(base, device="cpu")
+    expected = normalised_state_value(pre, 7, -1, 0.9)
+    seen = []
+    observe = ClassifierFreeGuidance.observe
+
+    def spy(self, state):
+        gate = observe(self, state)
+        seen.append((self.config.gate_dim, self.config.gate_below, None if gate is None else gate.shape[0]))
+        return gate
+
+    monkeypatch.setattr(ClassifierFreeGuidance, "observe", spy)
+    cfg = make_cfg(base, tmp_path / "run", guidance_gate_below=0.9)
+    cfg.iterations, cfg.rollouts, cfg.env.episode_length = 1, 4, 6
+    run(cfg, FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json")))
+    assert seen and all(d == -1 and b == pytest.approx(expected) and n == 2 for d, b, n in seen), seen[:3]
+    saved = json.loads((tmp_path / "run" / "iter_000" / "pretrained_model" / "config.json").read_text())["guidance"]
+    assert saved["gate_dim"] == -1 and saved["gate_below"] == pytest.approx(expected)
+    assert saved["scale"] == cfg.guidance.scale and cfg.guidance.gate_dim is None
+    state = json.loads((tmp_path / "run" / "state.json").read_text())["settings"]
+    assert state["guidance_gate_below"] == 0.9 and state["guidance_gate_dim"] == -1

@@ -19,6 +19,14 @@ progress ``p = i / n``, 0 = the first, pure-noise step):
   Classifier-Free Guidance Weight Schedulers");
 - ``enabled``: False samples the conditional branch alone at every step (same as ``w = 1``).
 
+And one knob over the robot's state, per sample of the batch: the **state gate** (``gate_dim``,
+``gate_below``) guides only the samples whose observed ``observation.state[gate_dim]`` is below
+``gate_below`` when the chunk is sampled; the others use the conditional prediction alone
+(``w = 1``). The threshold is in the policy's normalised input units (what the model sees; the
+steering driver's ``--guidance_gate.below`` takes the robot's units and converts it with the
+policy's own preprocessor). On the WidowX sim with the gripper opening as the entry: guidance only
+while the fingers are closed, i.e. while carrying (docs/benchmarks.md, issue 13).
+
 Variants (``--policy.guidance.type=``), the combination formulas taken from diffusers'
 ``diffusers.guiders`` (pinned in pyproject: its API is marked experimental), not re-derived:
 
@@ -74,6 +82,10 @@ class CFGConfig(GuidanceConfig):
             branch alone is used.
         schedule: how w varies over [start, stop): one of ``SCHEDULES`` (module docstring).
         enabled: False samples the conditional branch alone at every step (same as scale = 1).
+        gate_dim: the entry of ``observation.state`` the state gate reads (negative: from the end);
+            None = no gate (every sample guided).
+        gate_below: with ``gate_dim``: a sample is guided only while that entry, in the policy's
+            normalised input units, is below this; the others use the conditional branch alone.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -81,6 +93,8 @@ class CFGConfig(GuidanceConfig):
     stop: float = 1.0  # ... up to this fraction; outside [start, stop) the conditional branch alone
     schedule: str = "constant"  # w over [start, stop): constant | linear_decay | cosine_decay | linear_rise
     enabled: bool = True  # false: the conditional branch alone (= scale 1)
+    gate_dim: int | None = None  # guide only samples whose observation.state[gate_dim] ...
+    gate_below: float | None = None  # ... is below this (normalised units); the others: w = 1
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -96,6 +110,13 @@ class CFGConfig(GuidanceConfig):
             raise ValueError(f"`guidance.stop` must be in (guidance.start={self.start}, 1], got {self.stop}.")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"`guidance.schedule` must be one of {SCHEDULES}, got {self.schedule!r}.")
+        if (self.gate_dim is None) != (self.gate_below is None):
+            raise ValueError("`guidance.gate_dim` and `guidance.gate_below` go together (the state gate), got "
+                             f"gate_dim={self.gate_dim!r}, gate_below={self.gate_below!r}.")
+        if self.gate_dim is not None and (isinstance(self.gate_dim, bool) or not isinstance(self.gate_dim, int)):
+            raise ValueError(f"`guidance.gate_dim` must be an integer index into observation.state, got {self.gate_dim!r}.")
+        if self.gate_below is not None and not (isinstance(self.gate_below, (int, float)) and math.isfinite(self.gate_below)):
+            raise ValueError(f"`guidance.gate_below` must be a finite number, got {self.gate_below!r}.")
 
 
 @GuidanceConfig.register_subclass("apg")
@@ -157,6 +178,24 @@ class ClassifierFreeGuidance:
     def __init__(self, config: GuidanceConfig):
         self.config = config
         self._momentum = None
+        self._gate: Tensor | None = None  # (B,) bool: the state gate of the chunk being sampled
+
+    def observe(self, state: Tensor | None) -> Tensor | None:
+        """Read the state gate from this chunk's ``observation.state`` (normalised), (B, D) or (B, T, D)
+        (the last step is the current one); returns the (B,) bool mask (True = guided), None without a gate."""
+        cfg = self.config
+        self._gate = None
+        if getattr(cfg, "gate_dim", None) is None:
+            return None
+        if state is None:
+            raise ValueError("`guidance.gate_dim` reads observation.state, which this policy's batch does not have; "
+                             "unset guidance.gate_dim / gate_below.")
+        current = state[:, -1] if state.ndim == 3 else state  # (B, D)
+        d = current.shape[-1]
+        if not -d <= cfg.gate_dim < d:
+            raise ValueError(f"`guidance.gate_dim` must index observation.state (size {d}), got {cfg.gate_dim}.")
+        self._gate = current[:, cfg.gate_dim] < cfg.gate_below
+        return self._gate
 
     def effective_scale(self, step: int, num_steps: int) -> float:
         """w at this step: the scale on its schedule inside [start, stop), else 1."""
@@ -179,6 +218,11 @@ class ClassifierFreeGuidance:
         if self._zero_step(step):
             return False, True  # the prediction is zero; one (cheap) pass keeps callers simple
         scale = self.effective_scale(step, num_steps)
+        if scale != 1.0 and self._gate is not None:
+            if not bool(self._gate.any()):
+                return False, True  # no sample guided: the conditional branch alone
+            if not bool(self._gate.all()):
+                return True, True  # the unguided samples need the conditional branch
         if isinstance(self.config, CFGZeroStarConfig) and scale != 1.0:
             return True, True  # the rescale of pred_uncond needs pred_cond even at w = 0
         return scale != 1.0, scale != 0.0
@@ -191,11 +235,24 @@ class ClassifierFreeGuidance:
     def combine(self, pred_uncond: Tensor | None, pred_cond: Tensor | None, step: int, num_steps: int) -> Tensor:
         """The guided prediction, (B, ...), from the two branches' (B, ...) predictions.
 
-        A branch that :meth:`branches` said is not needed may be None (it is not read).
+        A branch that :meth:`branches` said is not needed may be None (it is not read). With a state
+        gate (:meth:`observe`), the samples it leaves out get ``pred_cond``.
         """
-        cfg = self.config
         if step == 0:
-            self._momentum = None
+            self._momentum = None  # APG's momentum restarts with each trajectory
+        gate = self._gate
+        if gate is not None and pred_cond is not None and not bool(gate.any()):
+            return pred_cond  # nobody guided (branches() asked for the conditional branch alone)
+        guided = self._combine(pred_uncond, pred_cond, step, num_steps)
+        if gate is None or pred_cond is None or bool(gate.all()):
+            return guided
+        if gate.shape[0] != guided.shape[0]:
+            raise ValueError(f"the state gate was read for a batch of {gate.shape[0]}, the prediction has "
+                             f"{guided.shape[0]}: call observe() with the batch being sampled.")
+        return torch.where(gate.to(guided.device).view(-1, *(1,) * (guided.ndim - 1)), guided, pred_cond)
+
+    def _combine(self, pred_uncond: Tensor | None, pred_cond: Tensor | None, step: int, num_steps: int) -> Tensor:
+        cfg = self.config
         if self._zero_step(step):
             return torch.zeros_like(pred_cond)
         scale = self.effective_scale(step, num_steps)

@@ -12,6 +12,7 @@ LeRobot robot through the adapter interface).
 from __future__ import annotations
 
 import datetime as dt
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -105,6 +106,10 @@ class SteerConfig:
     mix: str = "branch"  # branch: P(uncond) = r/(1+r) | episode: every D_acc episode weighs r, every D+ one 1
     # the guidance each deployed PrefPI policy samples with: --guidance.type=cfg|apg|cfg_zero_star, .scale, .start, .stop, .schedule
     guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))
+    # guide each deployed PrefPI policy only while observation.state[guidance_gate_dim] is below this, in the
+    # robot's units (the WidowX gripper opening: 0.9 = while the fingers are closed, i.e. carrying); null: always
+    guidance_gate_below: float | None = None
+    guidance_gate_dim: int = -1  # the observation.state entry the gate reads (negative: from the end)
     condition_path: str = "embedding"  # embedding | mlp: the condition path when --policy.path is a plain checkpoint
     eval_rollouts: int = 0  # rollouts of the final policy pi_K into iter_K/ (no ranking, no training); 0 = none
     # with eval_rollouts: also roll out the starting policy pi_0 on the final evaluation's env seeds
@@ -168,6 +173,16 @@ class SteerConfig:
             raise ValueError(f"`mix` must be one of {MIXES}, got {self.mix!r}.")
         if self.action_margin is not None and not (0.0 <= self.action_margin < 10.0):
             raise ValueError(f"`action_margin` must be in [0, 10) normalised action units or null, got {self.action_margin}.")
+        if self.guidance_gate_below is not None:
+            if not math.isfinite(self.guidance_gate_below):
+                raise ValueError(f"`guidance_gate_below` must be a finite number (the robot's units) or null, got "
+                                 f"{self.guidance_gate_below}.")
+            if getattr(self.guidance, "gate_dim", None) is not None:
+                raise ValueError("give the state gate once: `guidance_gate_below` (the robot's units; the driver "
+                                 "converts it) or `guidance.gate_dim`/`gate_below` (normalised units), not both.")
+            if self.method != "prefpi":
+                raise ValueError(f"`guidance_gate_below` gates PrefPI's guidance; --method={self.method} deploys "
+                                 "its policy unguided. Unset it.")
         if self.post_success_steps < 0:
             raise ValueError(f"`post_success_steps` must be >= 0, got {self.post_success_steps}.")
         if self.condition_path not in CONDITION_PATHS:

@@ -56,6 +56,7 @@ from lerobot_prefpi.steering.config import SteerConfig
 from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
 from lerobot_prefpi.steering.rollout import EpisodeRecord, PolicyRunner, finished_episodes, rollout_episodes
 from lerobot_prefpi.steering.targets import RolloutTarget, max_episode_steps
+from lerobot_prefpi.steering.state_gate import gated
 from lerobot_prefpi.steering.train import TrainResult, finetune_method
 
 logger = logging.getLogger(__name__)
@@ -219,9 +220,13 @@ class SteeringRun:
 
     def _load(self, k: int):
         first = k == 0  # the starting policy, with --policy.* applied; later ones as saved
-        return load_policy(self._policy_path(k), device=self.cfg.device,
-                           guidance=self._deployed_guidance() if first else None,
-                           condition_path=self.cfg.condition_path, config=self.cfg.policy if first else None)
+        policy, pre, post = load_policy(self._policy_path(k), device=self.cfg.device,
+                                        guidance=self._deployed_guidance() if first else None,
+                                        condition_path=self.cfg.condition_path,
+                                        config=self.cfg.policy if first else None)
+        if first and self.cfg.guidance_gate_below is not None:
+            set_guidance(policy, self._deployed_guidance(policy, pre))
+        return policy, pre, post
 
     def _train_start(self, k: int, policy, pre, post):
         """The policy iteration k's fine-tune starts from: pi_k (loaded), or pi_0 with --train.init=start."""
@@ -307,7 +312,7 @@ class SteeringRun:
             result = finetune_method(cfg.method, policy, pre, {it: self.iter_dir(it) / "dataset" for it in
                                                               buffers.iterations()}, buffers, cfg,
                                      desc=f"iter {k} {cfg.method}", reference=self._reference(k))
-            set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s guidance (baselines: the uncond branch)
+            set_guidance(policy, self._deployed_guidance(policy, pre))  # pi_{k+1}'s (baselines: the uncond branch)
             if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)
         if self.main:
@@ -354,9 +359,14 @@ class SteeringRun:
         logger.info("iteration %d: pi_%d samples within action_bounds %s (normalised units)", k, k + 1,
                     [[round(lo, 3), round(hi, 3)] for lo, hi in policy.config.action_bounds])
 
-    def _deployed_guidance(self) -> GuidanceConfig:
-        """PrefPI deploys --guidance; the baselines their unconditional branch (w = 0)."""
-        return self.cfg.guidance if self.cfg.method == "prefpi" else CFGConfig(scale=0.0)
+    def _deployed_guidance(self, policy=None, pre=None) -> GuidanceConfig:
+        """PrefPI deploys --guidance (with ``policy`` and its preprocessor: and --guidance_gate_below,
+        converted to its normalised units); the baselines their unconditional branch (w = 0)."""
+        if self.cfg.method != "prefpi":
+            return CFGConfig(scale=0.0)
+        if policy is None:
+            return self.cfg.guidance
+        return gated(self.cfg.guidance, policy.config, pre, self.cfg.guidance_gate_below, self.cfg.guidance_gate_dim)
 
     def _check_output_dir(self) -> None:
         st = read_json(self.state_path)
@@ -387,7 +397,7 @@ class SteeringRun:
 # (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
 _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
-                 "env", "gym", "robot", "dpo")
+                 "guidance_gate_below", "guidance_gate_dim", "env", "gym", "robot", "dpo")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
                    "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference", "branch_difference_weight",
                    "init", "reference_state_above", "reference_state_dim", "reference_hold_before_s")

@@ -39,15 +39,18 @@ async function api(method, path, body) {
 }
 
 let draftTimer = null;
+let draftGen = 0;  // the latest change; an older save's answer must not mark the draft saved
 function saveDraft() {
   if (!S.server || S.submitted) return;
   clearTimeout(draftTimer);
+  const gen = ++draftGen;
   draftTimer = setTimeout(() => {
     api("PUT", "/api/draft", {
       iteration: S.server.iteration, token: S.server.token,
       draft: {mode: S.mode, picked: S.picked, order: S.order, marks: S.marks,
               showMetrics: S.showMetrics, hideFailed: S.hideFailed, speed: S.speed},
     }).then(r => {
+      if (gen !== draftGen) return;  // a later change is on its way
       document.body.dataset.draftSaved = r.status === 200 ? "1" : "0";
       if (r.status !== 200) showMessage("error", `Your choices could not be saved: ${r.data.error || `HTTP ${r.status}`}`);
     }).catch(() => showMessage("error", "The driver is not reachable: your last choices are not saved yet."));
