@@ -5,6 +5,9 @@ opening, the cube's pose, the plate's), which a real robot does not observe. It 
 carry height compounds over iterations when each iteration's rollouts are guided hard only where the
 preference lives, so that they keep the grasp and the place (docs/benchmarks.md, issue 13, fifth
 session: one fine-tune's policy, guided, tops out 1-1.5 cm above its D+'s highest carry).
+The gripper part alone (``--gate-gripper-below`` without the others) is the robot's own signal and is
+now a driver option, ``lerobot-prefpi-steer --guidance_gate_below=0.9`` (the policy's state gate,
+policy/guidance.py), which needs no patch.
 
     .venv/bin/python benchmarks/oracle_gate_steer.py --gate-gripper-below 0.9 --gate-cube-above 0.06 \\
         --gate-plate-beyond 0.10 --guided-dims 1,2,3,4,5 -- \\

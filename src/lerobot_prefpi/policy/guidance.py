@@ -23,7 +23,7 @@ And one knob over the robot's state, per sample of the batch: the **state gate**
 ``gate_below``) guides only the samples whose observed ``observation.state[gate_dim]`` is below
 ``gate_below`` when the chunk is sampled; the others use the conditional prediction alone
 (``w = 1``). The threshold is in the policy's normalised input units (what the model sees; the
-steering driver's ``--guidance_gate.below`` takes the robot's units and converts it with the
+steering driver's ``--guidance_gate_below`` takes the robot's units and converts it with the
 policy's own preprocessor). On the WidowX sim with the gripper opening as the entry: guidance only
 while the fingers are closed, i.e. while carrying (docs/benchmarks.md, issue 13).
 

@@ -2,7 +2,7 @@
 
 The policy's gate (``guidance.gate_dim`` / ``gate_below``, policy/guidance.py) compares the
 normalised ``observation.state`` the model sees. A person knows the robot's units (the WidowX
-gripper opening: 1 open, about 0.8 closed on the cube), so the driver takes the threshold in those
+gripper opening: 1 open, about 0.64 closed on the cube), so the driver takes the threshold in those
 and converts it with the policy's own preprocessor (its ``NormalizerProcessorStep``, the stats the
 policy was trained with) before every deployment; the saved checkpoints then carry the normalised
 threshold and act the same in ``lerobot-eval`` or any other LeRobot pipeline.
