@@ -23,3 +23,14 @@ torch.set_num_threads(min(2, os.cpu_count() or 1))
 def _seed():
     torch.manual_seed(0)
     yield
+
+
+# pyproject's pytest-timeout limit (`timeout`) is for the default tier; the slow end-to-end tier's
+# tests (the SIGKILL matrix: ~4 min idle, over 10 min beside experiments) get this one instead.
+SLOW_TEST_TIMEOUT_S = 3600
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("slow") is not None and item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(SLOW_TEST_TIMEOUT_S))

@@ -11,6 +11,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -38,3 +40,24 @@ def test_a_hanging_test_fails_and_the_next_one_still_runs(tmp_path):
     out = proc.stdout + proc.stderr
     assert proc.returncode == 1, out
     assert "Timeout" in out and "1 failed, 1 passed" in out, out
+
+
+def test_slow_tests_get_the_slow_tiers_limit():
+    """conftest gives every test marked slow (and no timeout of its own) SLOW_TEST_TIMEOUT_S."""
+    import conftest
+
+    class Item:
+        def __init__(self, *marks):
+            self.marks = [m.mark for m in marks]
+
+        def get_closest_marker(self, name):
+            return next((m for m in self.marks if m.name == name), None)
+
+        def add_marker(self, marker):
+            self.marks.append(marker.mark)
+
+    slow, fast, own = Item(pytest.mark.slow), Item(), Item(pytest.mark.slow, pytest.mark.timeout(5))
+    conftest.pytest_collection_modifyitems(None, [slow, fast, own])
+    assert slow.get_closest_marker("timeout").args == (conftest.SLOW_TEST_TIMEOUT_S,)
+    assert conftest.SLOW_TEST_TIMEOUT_S > 1200 and fast.get_closest_marker("timeout") is None
+    assert own.get_closest_marker("timeout").args == (5,)
