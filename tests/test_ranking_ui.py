@@ -471,6 +471,18 @@ def wait_videos_loaded(drv, n_expected):
     return drv.execute_script(VIDEO_DURATIONS)
 
 
+def served_url(proc: subprocess.Popen, pattern: str, lines: list[str]) -> str:
+    """Read ``proc``'s output into ``lines`` until ``pattern`` matches (its group 1: the page's URL);
+    the rest of the output keeps landing in ``lines`` from a background thread."""
+    for line in proc.stdout:
+        lines.append(line)
+        m = re.search(pattern, line)
+        if m:
+            threading.Thread(target=lambda: [lines.append(x) for x in proc.stdout], daemon=True).start()
+            return m.group(1)
+    raise AssertionError("the process exited before serving the page:\n" + "".join(lines))
+
+
 def click(drv, selector):
     drv.execute_script("document.querySelector(arguments[0]).click()", selector)
 
@@ -500,17 +512,9 @@ def test_page_in_chromium_standalone_rank_cli(browser, tmp_path):
     assert script.value == "lerobot_prefpi.scripts.rank:main"
     proc = subprocess.Popen([sys.executable, "-m", "lerobot_prefpi.scripts.rank", str(d), "--port=0",
                              f"--output={out}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines: list[str] = []
     try:
-        lines = []
-        for line in proc.stdout:
-            lines.append(line)
-            m = re.search(r"rank iteration 4 \(5 rollouts\) at (http://127\.0\.0\.1:\d+/)", line)
-            if m:
-                url = m.group(1)
-                break
-        else:
-            raise AssertionError("".join(lines))
-        threading.Thread(target=lambda: [lines.append(x) for x in proc.stdout], daemon=True).start()
+        url = served_url(proc, r"rank iteration 4 \(5 rollouts\) at (http://127\.0\.0\.1:\d+/)", lines)
         drv = browser
         drv.get(url)
         vids = wait_videos_loaded(drv, 5 * 3)
@@ -608,15 +612,7 @@ def test_driver_waits_for_the_page_and_uses_exactly_that_selection(browser, base
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     lines: list[str] = []
     try:
-        for line in proc.stdout:
-            lines.append(line)
-            m = re.search(r"ranking page: (http://127\.0\.0\.1:\d+/)", line)
-            if m:
-                url = m.group(1)
-                break
-        else:
-            raise AssertionError("the driver exited before serving the page:\n" + "".join(lines))
-        threading.Thread(target=lambda: [lines.append(x) for x in proc.stdout], daemon=True).start()
+        url = served_url(proc, r"ranking page: (http://127\.0\.0\.1:\d+/)", lines)
         drv = browser
         drv.get(url)
         until(drv, "return document.querySelectorAll('#grid .card').length === 4", timeout=300)  # a busy machine
