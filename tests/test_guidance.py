@@ -123,6 +123,9 @@ def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     (lambda: CFGConfig(gate_below=0.9), "guidance.gate_dim"),
     (lambda: CFGConfig(gate_dim=6, gate_below=float("inf")), "guidance.gate_below"),
     (lambda: CFGConfig(gate_dim=1.5, gate_below=0.0), "guidance.gate_dim"),
+    (lambda: CFGConfig(gate_off_scale=0.0), "guidance.gate_off_scale"),
+    (lambda: CFGConfig(gate_dim=6, gate_below=0.9, gate_off_scale=-1.0), "guidance.gate_off_scale"),
+    (lambda: CFGConfig(gate_dim=6, gate_below=0.9, gate_off_scale=float("nan")), "guidance.gate_off_scale"),
 ])
 def test_bad_values_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -185,3 +188,44 @@ def test_state_gate_guides_only_the_samples_below_the_threshold():
     plain = ClassifierFreeGuidance(CFGConfig(scale=5.0))
     assert plain.observe(None) is None
     torch.testing.assert_close(plain.combine(u, c, 0, N), u + 5 * (c - u), rtol=0, atol=0)
+
+
+def test_gate_off_scale_is_the_w_of_the_samples_the_gate_leaves_out():
+    """guidance.gate_off_scale: 0 = the unconditional branch where the gate is off, 1 = today's conditional."""
+    u, c = preds()  # (3, 8, 7)
+    state = torch.tensor([[-1.0], [0.5], [-0.2]])  # guided 0 and 2, row 1 left out
+    g = ClassifierFreeGuidance(CFGConfig(scale=5.0, gate_dim=0, gate_below=0.0, gate_off_scale=0.0))
+    g.observe(state)
+    assert g.branches(0, N) == (True, True)
+    out = g.combine(u, c, 0, N)
+    torch.testing.assert_close(out[[0, 2]], (u + 5 * (c - u))[[0, 2]], rtol=0, atol=1e-6)
+    assert torch.equal(out[1], u[1])  # the unconditional prediction, bit for bit
+    g.config.gate_off_scale = 0.5
+    torch.testing.assert_close(g.combine(u, c, 0, N)[1], (u + 0.5 * (c - u))[1], rtol=0, atol=1e-6)
+    # nobody guided: only the branch gate_off_scale needs (0: the unconditional one, never read cond)
+    g.config.gate_off_scale = 0.0
+    g.observe(state + 5)
+    assert g.branches(0, N) == (True, False)
+    assert torch.equal(g.combine(u, None, 0, N), u)
+    g.config.gate_off_scale = 0.5
+    assert g.branches(0, N) == (True, True)
+    # outside the guidance interval the guided samples get w = 1, the left-out ones still gate_off_scale
+    g.config.gate_off_scale, g.config.stop = 0.0, 0.5
+    g.observe(state)
+    assert g.branches(N - 1, N) == (True, True)
+    out = g.combine(u, c, N - 1, N)
+    assert torch.equal(out[0], c[0]) and torch.equal(out[1], u[1])
+    g.observe(state - 5)  # everybody guided, outside the interval: the conditional branch alone
+    assert g.branches(N - 1, N) == (False, True)
+    # guidance disabled: the conditional branch for everyone, whatever gate_off_scale says
+    g.config.enabled = False
+    g.observe(state)
+    assert g.branches(0, N) == (False, True)
+    assert torch.equal(g.combine(None, c, 0, N), c)
+    # CFG-Zero*'s zero-init steps: the guided samples predict zero, the left-out ones their own w
+    z = ClassifierFreeGuidance(CFGZeroStarConfig(scale=5.0, zero_init_steps=1, gate_dim=0, gate_below=0.0,
+                                                 gate_off_scale=0.0))
+    z.observe(state)
+    assert z.branches(0, N) == (True, True)
+    out = z.combine(u, c, 0, N)
+    assert torch.equal(out[0], torch.zeros_like(c[0])) and torch.equal(out[1], u[1])

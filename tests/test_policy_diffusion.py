@@ -201,6 +201,11 @@ def test_state_gate_samples_each_row_guided_or_conditional(dataset):
     finally:
         hook.remove()
     assert sizes == [3] * policy.backbone.diffusion.num_inference_steps
+    # gate_off_scale = 0: the rows left out are the unconditional (w = 0) chunk's
+    uncond = chunk(scale=0.0)
+    off0 = chunk(scale=5.0, gate_dim=2, gate_below=below, gate_off_scale=0.0)
+    torch.testing.assert_close(off0[gated_rows], guided[gated_rows], rtol=0, atol=1e-5)
+    torch.testing.assert_close(off0[~gated_rows], uncond[~gated_rows], rtol=0, atol=1e-5)
     # select_action gates too (the current observation, (B, D))
     policy.config.guidance = policy.guidance.config = CFGConfig(scale=5.0, gate_dim=2, gate_below=below)
     policy.reset()

@@ -21,11 +21,12 @@ progress ``p = i / n``, 0 = the first, pure-noise step):
 
 And one knob over the robot's state, per sample of the batch: the **state gate** (``gate_dim``,
 ``gate_below``) guides only the samples whose observed ``observation.state[gate_dim]`` is below
-``gate_below`` when the chunk is sampled; the others use the conditional prediction alone
-(``w = 1``). The threshold is in the policy's normalised input units (what the model sees; the
-steering driver's ``--guidance_gate_below`` takes the robot's units and converts it with the
-policy's own preprocessor). On the WidowX sim with the gripper opening as the entry: guidance only
-while the fingers are closed, i.e. while carrying (docs/benchmarks.md, issue 13).
+``gate_below`` when the chunk is sampled; the others use ``gate_off_scale`` at every step (default 1:
+the conditional prediction alone; 0: the unconditional one). The threshold is in the policy's
+normalised input units (what the model sees; the steering driver's ``--guidance_gate_below`` takes
+the robot's units and converts it with the policy's own preprocessor). On the WidowX sim with the
+gripper opening as the entry: guidance only while the fingers are closed, i.e. while carrying
+(docs/benchmarks.md, issue 13).
 
 Variants (``--policy.guidance.type=``), the combination formulas taken from diffusers'
 ``diffusers.guiders`` (pinned in pyproject: its API is marked experimental), not re-derived:
@@ -85,7 +86,10 @@ class CFGConfig(GuidanceConfig):
         gate_dim: the entry of ``observation.state`` the state gate reads (negative: from the end);
             None = no gate (every sample guided).
         gate_below: with ``gate_dim``: a sample is guided only while that entry, in the policy's
-            normalised input units, is below this; the others use the conditional branch alone.
+            normalised input units, is below this; the others use ``gate_off_scale``.
+        gate_off_scale: with the gate: the w, >= 0, of the samples it leaves out, at every step
+            (1 = the conditional branch alone, 0 = the unconditional one; the interval and schedule
+            apply to the guided samples only).
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -94,7 +98,8 @@ class CFGConfig(GuidanceConfig):
     schedule: str = "constant"  # w over [start, stop): constant | linear_decay | cosine_decay | linear_rise
     enabled: bool = True  # false: the conditional branch alone (= scale 1)
     gate_dim: int | None = None  # guide only samples whose observation.state[gate_dim] ...
-    gate_below: float | None = None  # ... is below this (normalised units); the others: w = 1
+    gate_below: float | None = None  # ... is below this (normalised units); the others: gate_off_scale
+    gate_off_scale: float = 1.0  # w of the samples the gate leaves out (1 = conditional, 0 = unconditional)
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -117,6 +122,13 @@ class CFGConfig(GuidanceConfig):
             raise ValueError(f"`guidance.gate_dim` must be an integer index into observation.state, got {self.gate_dim!r}.")
         if self.gate_below is not None and not (isinstance(self.gate_below, (int, float)) and math.isfinite(self.gate_below)):
             raise ValueError(f"`guidance.gate_below` must be a finite number, got {self.gate_below!r}.")
+        off = self.gate_off_scale
+        if isinstance(off, bool) or not isinstance(off, (int, float)) or not math.isfinite(off) or off < 0:
+            raise ValueError(f"`guidance.gate_off_scale` must be a finite number >= 0 (1 = the conditional branch, "
+                             f"0 = the unconditional one), got {off!r}.")
+        if off != 1.0 and self.gate_dim is None:
+            raise ValueError(f"`guidance.gate_off_scale` is the w of the samples the state gate leaves out; set "
+                             f"guidance.gate_dim / gate_below too, or leave it 1 (got {off}).")
 
 
 @GuidanceConfig.register_subclass("apg")
@@ -215,17 +227,17 @@ class ClassifierFreeGuidance:
 
     def branches(self, step: int, num_steps: int) -> tuple[bool, bool]:
         """Which branches this step needs: (uncond, cond)."""
-        if self._zero_step(step):
-            return False, True  # the prediction is zero; one (cheap) pass keeps callers simple
+        gate = self._gate
+        if self._zero_step(step):  # the guided samples predict zero; one (cheap) pass keeps callers simple
+            return gate is not None and not bool(gate.all()) and self._off_scale() != 1.0, True
         scale = self.effective_scale(step, num_steps)
-        if scale != 1.0 and self._gate is not None:
-            if not bool(self._gate.any()):
-                return False, True  # no sample guided: the conditional branch alone
-            if not bool(self._gate.all()):
-                return True, True  # the unguided samples need the conditional branch
-        if isinstance(self.config, CFGZeroStarConfig) and scale != 1.0:
+        guided_any = gate is None or bool(gate.any())
+        scales = [scale] if guided_any else []  # the w of each group of samples in the batch
+        if gate is not None and not bool(gate.all()):
+            scales.append(self._off_scale())  # the samples the gate leaves out
+        if isinstance(self.config, CFGZeroStarConfig) and guided_any and scale != 1.0:
             return True, True  # the rescale of pred_uncond needs pred_cond even at w = 0
-        return scale != 1.0, scale != 0.0
+        return any(s != 1.0 for s in scales), any(s != 0.0 for s in scales)
 
     def uses(self, num_steps: int) -> tuple[bool, bool]:
         """Whether any of ``num_steps`` steps needs the (uncond, cond) branch."""
@@ -236,20 +248,30 @@ class ClassifierFreeGuidance:
         """The guided prediction, (B, ...), from the two branches' (B, ...) predictions.
 
         A branch that :meth:`branches` said is not needed may be None (it is not read). With a state
-        gate (:meth:`observe`), the samples it leaves out get ``pred_cond``.
+        gate (:meth:`observe`), the samples it leaves out get ``gate_off_scale``'s mix of the two
+        (``pred_cond`` at its default 1).
         """
         if step == 0:
             self._momentum = None  # APG's momentum restarts with each trajectory
         gate = self._gate
-        if gate is not None and pred_cond is not None and not bool(gate.any()):
-            return pred_cond  # nobody guided (branches() asked for the conditional branch alone)
+        if gate is None:
+            return self._combine(pred_uncond, pred_cond, step, num_steps)
+        off = self._off_scale()
+        left_out = pred_cond if off == 1.0 else pred_uncond if off == 0.0 else pred_uncond + off * (pred_cond - pred_uncond)
+        if not bool(gate.any()):
+            return left_out  # nobody guided (branches() asked for what gate_off_scale needs)
         guided = self._combine(pred_uncond, pred_cond, step, num_steps)
-        if gate is None or pred_cond is None or bool(gate.all()):
+        if bool(gate.all()):
             return guided
         if gate.shape[0] != guided.shape[0]:
             raise ValueError(f"the state gate was read for a batch of {gate.shape[0]}, the prediction has "
                              f"{guided.shape[0]}: call observe() with the batch being sampled.")
-        return torch.where(gate.to(guided.device).view(-1, *(1,) * (guided.ndim - 1)), guided, pred_cond)
+        return torch.where(gate.to(guided.device).view(-1, *(1,) * (guided.ndim - 1)), guided, left_out)
+
+    def _off_scale(self) -> float:
+        """w of the samples the state gate leaves out (1 with guidance disabled, as for everyone)."""
+        cfg = self.config
+        return float(getattr(cfg, "gate_off_scale", 1.0)) if cfg.enabled else 1.0
 
     def _combine(self, pred_uncond: Tensor | None, pred_cond: Tensor | None, step: int, num_steps: int) -> Tensor:
         cfg = self.config
