@@ -123,7 +123,6 @@ def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     (lambda: CFGConfig(gate_below=0.9), "guidance.gate_dim"),
     (lambda: CFGConfig(gate_dim=6, gate_below=float("inf")), "guidance.gate_below"),
     (lambda: CFGConfig(gate_dim=1.5, gate_below=0.0), "guidance.gate_dim"),
-    (lambda: CFGConfig(gate_off_scale=0.0), "guidance.gate_off_scale"),
     (lambda: CFGConfig(gate_dim=6, gate_below=0.9, gate_off_scale=-1.0), "guidance.gate_off_scale"),
     (lambda: CFGConfig(gate_dim=6, gate_below=0.9, gate_off_scale=float("nan")), "guidance.gate_off_scale"),
 ])
@@ -229,3 +228,11 @@ def test_gate_off_scale_is_the_w_of_the_samples_the_gate_leaves_out():
     assert z.branches(0, N) == (True, True)
     out = z.combine(u, c, 0, N)
     assert torch.equal(out[0], torch.zeros_like(c[0])) and torch.equal(out[1], u[1])
+
+
+def test_a_policy_refuses_gate_off_scale_without_a_gate():
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+
+    with pytest.raises(ValueError, match=r"policy\.guidance\.gate_off_scale.*gate_dim / gate_below.*got 0\.0"):
+        PrefPIConfig(guidance=CFGConfig(gate_off_scale=0.0))
+    assert PrefPIConfig(guidance=CFGConfig(gate_dim=-1, gate_below=0.5, gate_off_scale=0.0)).guidance.gate_off_scale == 0.0

@@ -388,6 +388,57 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_i
         TrainSettings(reference="last")
 
 
+def test_reference_cond_weight_holds_the_preferred_branch_by_its_own_weight(tmp_path):
+    """--train.reference_cond_weight: the reference penalty weighs the [cfg] branch's samples by it and the
+    unconditional ones by --train.reference_weight; equal to it, the fine-tune is the plain hold's; 0 frees
+    the [cfg] branch only (its samples pull the weights as without a hold, the unconditional ones stay
+    held); bad values are refused naming the field."""
+    import copy
+
+    from lerobot_prefpi.steering.train import TrainSettings, finetune
+
+    policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
+    reference = copy.deepcopy(policy).eval().requires_grad_(False)
+
+    def fine_tune(**options):
+        torch.manual_seed(1)
+        p = copy.deepcopy(reference).train().requires_grad_(True)
+        settings = TrainSettings(steps=6, batch_size=4, lr=1e-2, warmup_steps=0, **options)
+        finetune(p, pre, episodes, uncond, cond, settings, uncond_ratio=0.4, progress=False, reference=reference)
+        return p
+
+    def branches_from_reference(p):  # each branch's mean squared distance from the reference, same noise
+        out = []
+        for condition in (0, 1):
+            torch.manual_seed(4)
+            noise = torch.randn_like(batch["action"])
+            steps = torch.randint(0, reference.backbone.diffusion.noise_scheduler.config.num_train_timesteps,
+                                  (batch["action"].shape[0],))
+            cond_t = torch.full((batch["action"].shape[0],), condition)
+            with torch.no_grad():
+                mine = p.denoising_prediction(batch, noise, steps, condition=cond_t)
+                ref = reference.denoising_prediction(batch, noise, steps, condition=cond_t)
+            out.append(((mine - ref) ** 2).mean().item())
+        return out
+
+    flat = lambda p: torch.cat([q.detach().flatten() for q in p.parameters()])  # noqa: E731
+    held = fine_tune(reference_weight=100.0)
+    same = fine_tune(reference_weight=100.0, reference_cond_weight=100.0)
+    assert torch.allclose(flat(same), flat(held), atol=1e-6)
+    cond_free = fine_tune(reference_weight=100.0, reference_cond_weight=0.0)
+    free = fine_tune()
+    assert not torch.allclose(flat(cond_free), flat(held)) and not torch.allclose(flat(cond_free), flat(free))
+    (u_held, c_held), (u_free, c_free) = branches_from_reference(held), branches_from_reference(cond_free)
+    assert c_free > c_held  # the [cfg] branch left the reference further once its hold was off
+
+    with pytest.raises(ValueError, match=r"train.reference_cond_weight.*>= 0.*got -1"):
+        TrainSettings(reference_weight=1.0, reference_cond_weight=-1.0)
+    with pytest.raises(ValueError, match=r"train.reference_cond_weight.*finite.*got nan"):
+        TrainSettings(reference_weight=1.0, reference_cond_weight=float("nan"))
+    with pytest.raises(ValueError, match=r"train.reference_cond_weight.*needs `train.reference_weight` > 0.*got 0.0"):
+        TrainSettings(reference_cond_weight=0.3)
+
+
 def test_branch_difference_penalty_measures_the_guidance_term_and_shrinks_it(tmp_path):
     """--train.branch_difference_weight: the penalty is mean |eps_cond - eps_uncond| on the batch's noised
     actions (0 when the branches coincide), its gradient reaches the conditional side only; a fine-tune with

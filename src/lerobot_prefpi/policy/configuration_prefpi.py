@@ -192,6 +192,10 @@ class PrefPIConfig(PreTrainedConfig):
             raise ValueError(f"`policy.condition_embed_dim` must be > 0, got {self.condition_embed_dim}.")
         if not isinstance(self.guidance, GuidanceConfig):
             raise ValueError(f"`policy.guidance` must be a GuidanceConfig, got {type(self.guidance).__name__}.")
+        off = getattr(self.guidance, "gate_off_scale", 1.0)
+        if off != 1.0 and getattr(self.guidance, "gate_dim", None) is None:
+            raise ValueError(f"`policy.guidance.gate_off_scale` is the w of the samples the state gate leaves out; set "
+                             f"policy.guidance.gate_dim / gate_below too, or leave it 1 (got {off}).")
         paths = ("embedding", "mlp")
         if self.condition_path not in paths:
             raise ValueError(f"`policy.condition_path` must be one of {paths}, got {self.condition_path!r}.")

@@ -89,7 +89,8 @@ class CFGConfig(GuidanceConfig):
             normalised input units, is below this; the others use ``gate_off_scale``.
         gate_off_scale: with the gate: the w, >= 0, of the samples it leaves out, at every step
             (1 = the conditional branch alone, 0 = the unconditional one; the interval and schedule
-            apply to the guided samples only).
+            apply to the guided samples only). Without a gate it has no effect; the policy's and the
+            driver's configs refuse it then.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -126,9 +127,6 @@ class CFGConfig(GuidanceConfig):
         if isinstance(off, bool) or not isinstance(off, (int, float)) or not math.isfinite(off) or off < 0:
             raise ValueError(f"`guidance.gate_off_scale` must be a finite number >= 0 (1 = the conditional branch, "
                              f"0 = the unconditional one), got {off!r}.")
-        if off != 1.0 and self.gate_dim is None:
-            raise ValueError(f"`guidance.gate_off_scale` is the w of the samples the state gate leaves out; set "
-                             f"guidance.gate_dim / gate_below too, or leave it 1 (got {off}).")
 
 
 @GuidanceConfig.register_subclass("apg")

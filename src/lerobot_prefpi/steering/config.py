@@ -183,6 +183,10 @@ class SteerConfig:
             if self.method != "prefpi":
                 raise ValueError(f"`guidance_gate_below` gates PrefPI's guidance; --method={self.method} deploys "
                                  "its policy unguided. Unset it.")
+        off = getattr(self.guidance, "gate_off_scale", 1.0)
+        if off != 1.0 and self.guidance_gate_below is None and getattr(self.guidance, "gate_dim", None) is None:
+            raise ValueError(f"`guidance.gate_off_scale` is the w of the samples the state gate leaves out; set "
+                             f"`guidance_gate_below` (or guidance.gate_dim / gate_below) too, or leave it 1 (got {off}).")
         if self.post_success_steps < 0:
             raise ValueError(f"`post_success_steps` must be >= 0, got {self.post_success_steps}.")
         if self.condition_path not in CONDITION_PATHS:

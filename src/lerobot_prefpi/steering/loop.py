@@ -400,7 +400,8 @@ _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ra
                  "guidance_gate_below", "guidance_gate_dim", "env", "gym", "robot", "dpo")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
                    "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference", "branch_difference_weight",
-                   "init", "reference_state_above", "reference_state_dim", "reference_hold_before_s")
+                   "init", "reference_state_above", "reference_state_dim", "reference_hold_before_s",
+                   "reference_cond_weight")
 
 
 def run_settings(cfg: SteerConfig) -> dict[str, Any]:

@@ -63,6 +63,10 @@ class TrainSettings:
     # the mean squared difference of their noise predictions on the batch's frames (same noise and
     # timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
     reference_weight: float = 0.0
+    # with reference_weight > 0: that penalty's weight on the [cfg] branch's samples (D+), the unconditional
+    # branch's staying reference_weight; None = reference_weight for both. With the state gate's
+    # gate_off_scale = 0 the [cfg] branch acts only where the gate guides, so it can be held less
+    reference_cond_weight: float | None = None
     # the policy that penalty holds the fine-tune to: start = pi_0 (every iteration) | previous = pi_k (a trust
     # region per iteration: the shift may compound over iterations, the drift too)
     reference: str = "start"
@@ -109,6 +113,14 @@ class TrainSettings:
             raise ValueError(f"`train.ema_decay` must be in [0, 1) (0 = off), got {self.ema_decay}.")
         if self.reference_weight < 0:
             raise ValueError(f"`train.reference_weight` must be >= 0 (0 = off), got {self.reference_weight}.")
+        if self.reference_cond_weight is not None:
+            if not (math.isfinite(self.reference_cond_weight) and self.reference_cond_weight >= 0):
+                raise ValueError(f"`train.reference_cond_weight` must be a finite number >= 0 (or None = "
+                                 f"train.reference_weight), got {self.reference_cond_weight}.")
+            if self.reference_weight <= 0:
+                raise ValueError(f"`train.reference_cond_weight` weighs the reference penalty on the [cfg] branch; it "
+                                 f"needs `train.reference_weight` > 0 (the unconditional branch's), got "
+                                 f"{self.reference_weight}.")
         if not (math.isfinite(self.branch_difference_weight) and self.branch_difference_weight >= 0):
             raise ValueError(f"`train.branch_difference_weight` must be a finite number >= 0 (0 = off), "
                              f"got {self.branch_difference_weight}.")
@@ -392,7 +404,12 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
         with accelerator.autocast():
             loss, info = model(batch)
             if penalty is not None:
-                loss = loss + settings.reference_weight * penalty(batch, held)
+                if settings.reference_cond_weight is None:
+                    loss = loss + settings.reference_weight * penalty(batch, held)
+                else:  # per sample: its branch's weight (held frames only)
+                    is_cond = policy.batch_condition(batch).bool()
+                    weights = torch.where(is_cond, settings.reference_cond_weight, settings.reference_weight)
+                    loss = loss + penalty(batch, weights if held is None else weights * held.to(weights.device))
                 held_seen += 1.0 if held is None else held.float().mean().item()
             if difference is not None:  # after the reference penalty: its extra UNet pass is the policy's own
                 loss = loss + settings.branch_difference_weight * difference(batch)
@@ -508,7 +525,8 @@ class ReferencePenalty(UNetForwardRecord):
         self.reference = reference
 
     def __call__(self, batch: dict, held: torch.Tensor | None = None) -> torch.Tensor:
-        """``held`` (B,) bool: the samples held (the others count 0 in the batch mean); None = all."""
+        """``held`` (B,) bool: the samples held (the others count 0 in the batch mean), or (B,) float: each
+        sample's weight; None = all, weight 1."""
         noisy, timesteps, pred = self.take()
         with torch.no_grad():
             target = self.reference.unet_prediction(batch, noisy, timesteps)
