@@ -428,8 +428,9 @@ def test_reference_cond_weight_holds_the_preferred_branch_by_its_own_weight(tmp_
     cond_free = fine_tune(reference_weight=100.0, reference_cond_weight=0.0)
     free = fine_tune()
     assert not torch.allclose(flat(cond_free), flat(held)) and not torch.allclose(flat(cond_free), flat(free))
-    (u_held, c_held), (u_free, c_free) = branches_from_reference(held), branches_from_reference(cond_free)
+    (_, c_held), (u_free, c_free) = branches_from_reference(held), branches_from_reference(cond_free)
     assert c_free > c_held  # the [cfg] branch left the reference further once its hold was off
+    assert u_free < c_free  # the unconditional one, still held, stayed the nearer
 
     with pytest.raises(ValueError, match=r"train.reference_cond_weight.*>= 0.*got -1"):
         TrainSettings(reference_weight=1.0, reference_cond_weight=-1.0)
