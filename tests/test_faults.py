@@ -85,6 +85,33 @@ def test_resume_with_other_settings_is_refused(base, tmp_path):  # noqa: F811
     run(_with(one_iteration(base, out, resume=True, eval_rollouts=0), n_envs=1), src)  # these may change
 
 
+def test_a_run_started_before_an_upgrade_resumes_while_the_new_settings_keep_their_defaults(base, tmp_path):  # noqa: F811
+    """Settings (and fields of settings) a later version added are unchanged at their defaults on resume;
+    set otherwise they are refused, named."""
+    from lerobot_prefpi.io import atomic_write_json, read_json
+
+    src = CountingSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+    run(one_iteration(base, out), src)
+    state = read_json(out / "state.json")
+    del state["settings"]["train.reference_cond_weight"]  # as an older version wrote it
+    del state["settings"]["guidance"]["gate_off_scale"]
+    atomic_write_json(out / "state.json", state)
+    run(one_iteration(base, out, resume=True), src)
+    newer = one_iteration(base, out, resume=True)
+    newer.train.reference_cond_weight = 0.3
+    with pytest.raises(ValueError, match=r"other settings \(train.reference_cond_weight: was not recorded \(its default\), "
+                                         r"now 0.3\)"):
+        run(newer, src)
+    state = read_json(out / "state.json")
+    state["settings"]["guidance"].pop("gate_off_scale", None)
+    atomic_write_json(out / "state.json", state)
+    gated = one_iteration(base, out, resume=True)
+    gated.guidance.gate_off_scale = 0.0
+    with pytest.raises(ValueError, match=r"other settings \(guidance: was .*now .*\"gate_off_scale\": 0\.0"):
+        run(gated, src)
+
+
 def test_no_space_left_is_one_clear_line_and_the_run_resumes(base, tmp_path, monkeypatch, capsys):  # noqa: F811
     from lerobot_prefpi.scripts import cli
 

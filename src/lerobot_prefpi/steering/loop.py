@@ -31,6 +31,7 @@ fine-tune, and after each iteration.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import time
@@ -383,9 +384,10 @@ class SteeringRun:
                 f"--resume: {self.out} was started from {st['start_policy']}, not {self.cfg.policy.pretrained_path}."
             )
         before, now = st.get("settings") or {}, run_settings(self.cfg)
-        changed = {k: (before[k], now.get(k)) for k in before if before[k] != now.get(k)}
+        changed = changed_settings(before, now, self.cfg)
         if changed:
-            detail = "; ".join(f"{k}: was {json.dumps(a)}, now {json.dumps(b)}" for k, (a, b) in changed.items())
+            detail = "; ".join(f"{k}: was {'not recorded (its default)' if a is _UNRECORDED else json.dumps(a)}, "
+                               f"now {json.dumps(b)}" for k, (a, b) in changed.items())
             raise ValueError(
                 f"--resume: {self.out} was started with other settings ({detail}). Resume with the same settings, "
                 "or start a new --output_dir."
@@ -402,6 +404,51 @@ _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", 
                    "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference", "branch_difference_weight",
                    "init", "reference_state_above", "reference_state_dim", "reference_hold_before_s",
                    "reference_cond_weight")
+
+
+_UNRECORDED = object()  # a setting the run's state does not record (started by an older version)
+
+
+def changed_settings(before: dict[str, Any], now: dict[str, Any], cfg: SteerConfig) -> dict[str, tuple]:
+    """The settings a resume may not change, ``{key: (was, now)}``. A setting (or a field of one, e.g. a
+    guidance option) that a later version of the package added counts as unchanged at its default, so a
+    run started before an upgrade still resumes; set to anything else it is a change."""
+    changed = {}
+    for key in sorted(set(before) | set(now)):
+        owner, name = (cfg.train, key[len("train."):]) if key.startswith("train.") else (cfg, key)
+        if key not in before:
+            if now[key] != _encoded_default(owner, name):
+                changed[key] = (_UNRECORDED, now[key])
+        elif _differs(before[key], now.get(key), getattr(owner, name, None)):
+            changed[key] = (before[key], now.get(key))
+    return changed
+
+
+def _differs(was: Any, cur: Any, obj: Any) -> bool:
+    if was == cur:
+        return False
+    if not (isinstance(was, dict) and isinstance(cur, dict) and dataclasses.is_dataclass(obj)):
+        return True
+    for key in set(was) | set(cur):
+        if key not in cur:
+            return True  # a field the run had and this version does not
+        if key not in was:
+            if cur[key] != _encoded_default(obj, key):
+                return True
+        elif _differs(was[key], cur[key], getattr(obj, key, None)):
+            return True
+    return False
+
+
+def _encoded_default(owner: Any, name: str) -> Any:
+    """The JSON-encoded default of dataclass ``owner``'s field ``name``; a sentinel if it has none."""
+    import draccus
+
+    field = next((f for f in dataclasses.fields(owner) if f.name == name), None) if dataclasses.is_dataclass(owner) else None
+    if field is None or (field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING):
+        return object()
+    value = field.default if field.default is not dataclasses.MISSING else field.default_factory()
+    return json.loads(json.dumps(draccus.encode(value), default=str))
 
 
 def run_settings(cfg: SteerConfig) -> dict[str, Any]:
