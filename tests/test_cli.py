@@ -55,7 +55,8 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
     (["--env.type=prefpi_widowx", "--guidance_gate_below=0.9", "--method=ifbc"],
      r"`guidance_gate_below` gates PrefPI's guidance; --method=ifbc"),
     (["--env.type=prefpi_widowx", "--guidance.gate_off_scale=0"],
-     r"`guidance.gate_off_scale` is the w of the samples the state gate leaves out; set `guidance_gate_below`"),
+     r"`guidance.gate_off_scale` is the w of the samples the state gate leaves out \(and of guidance.unguided_dims\); "
+     r"set `guidance_gate_below`"),
     (["--env.type=prefpi_widowx", "--train.reference_cond_weight=0.3"],
      r"`train.reference_cond_weight` .* needs `train.reference_weight` > 0"),
 ])

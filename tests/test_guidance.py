@@ -125,6 +125,9 @@ def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     (lambda: CFGConfig(gate_dim=1.5, gate_below=0.0), "guidance.gate_dim"),
     (lambda: CFGConfig(gate_dim=6, gate_below=0.9, gate_off_scale=-1.0), "guidance.gate_off_scale"),
     (lambda: CFGConfig(gate_dim=6, gate_below=0.9, gate_off_scale=float("nan")), "guidance.gate_off_scale"),
+    (lambda: CFGConfig(unguided_dims=[]), "guidance.unguided_dims"),
+    (lambda: CFGConfig(unguided_dims=[6, 6]), "guidance.unguided_dims"),
+    (lambda: CFGConfig(unguided_dims=[1.5]), "guidance.unguided_dims"),
 ])
 def test_bad_values_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -233,6 +236,41 @@ def test_gate_off_scale_is_the_w_of_the_samples_the_gate_leaves_out():
 def test_a_policy_refuses_gate_off_scale_without_a_gate():
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 
-    with pytest.raises(ValueError, match=r"policy\.guidance\.gate_off_scale.*gate_dim / gate_below.*got 0\.0"):
+    with pytest.raises(ValueError, match=r"policy\.guidance\.gate_off_scale.*gate_dim / gate_below or unguided_dims.*got 0\.0"):
         PrefPIConfig(guidance=CFGConfig(gate_off_scale=0.0))
     assert PrefPIConfig(guidance=CFGConfig(gate_dim=-1, gate_below=0.5, gate_off_scale=0.0)).guidance.gate_off_scale == 0.0
+    assert PrefPIConfig(guidance=CFGConfig(unguided_dims=[-1], gate_off_scale=0.0)).guidance.unguided_dims == [-1]
+
+
+def test_unguided_dims_take_gate_off_scales_w_for_every_sample():
+    """guidance.unguided_dims: those action entries are the conditional (gate_off_scale 1) or the
+    unconditional (0) prediction, the others guided; with the state gate both apply; bad indices named."""
+    u, c = preds()  # (3, 8, 7)
+    guided = u + 5 * (c - u)
+    g = ClassifierFreeGuidance(CFGConfig(scale=5.0, unguided_dims=[6]))
+    assert g.branches(0, N) == (True, True)
+    out = g.combine(u, c, 0, N)
+    torch.testing.assert_close(out[..., :6], guided[..., :6], rtol=0, atol=1e-6)
+    assert torch.equal(out[..., 6], c[..., 6])
+    g.config.gate_off_scale = 0.0
+    out = g.combine(u, c, 0, N)
+    assert torch.equal(out[..., 6], u[..., 6]) and torch.equal(g.combine(u, c, 0, N)[..., :6], out[..., :6])
+    # outside the guidance interval: w = 1 on the guided dims, gate_off_scale's on the others; c is not modified
+    g.config.stop = 0.5
+    before = c.clone()
+    out = g.combine(u, c, N - 1, N)
+    assert g.branches(N - 1, N) == (True, True)
+    assert torch.equal(out[..., :6], c[..., :6]) and torch.equal(out[..., 6], u[..., 6]) and torch.equal(c, before)
+    # with the state gate: left-out rows wholly gate_off_scale's, guided rows guided but for dim 6
+    g = ClassifierFreeGuidance(CFGConfig(scale=5.0, gate_dim=0, gate_below=0.0, gate_off_scale=0.0, unguided_dims=[-1]))
+    g.observe(torch.tensor([[-1.0], [0.5], [-0.2]]))
+    out = g.combine(u, c, 0, N)
+    assert torch.equal(out[1], u[1]) and torch.equal(out[[0, 2]][..., 6], u[[0, 2]][..., 6])
+    torch.testing.assert_close(out[[0, 2]][..., :6], guided[[0, 2]][..., :6], rtol=0, atol=1e-6)
+    g.config.unguided_dims = [7]
+    with pytest.raises(ValueError, match=r"guidance\.unguided_dims.*size 7.*got \[7\]"):
+        g.combine(u, c, 0, N)
+    # guidance disabled: the conditional branch everywhere
+    g.config.enabled, g.config.unguided_dims = False, [6]
+    g.observe(torch.tensor([[-1.0], [0.5], [-0.2]]))
+    assert g.branches(0, N) == (False, True) and torch.equal(g.combine(None, c, 0, N), c)

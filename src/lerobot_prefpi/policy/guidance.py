@@ -26,7 +26,9 @@ the conditional prediction alone; 0: the unconditional one). The threshold is in
 normalised input units (what the model sees; the steering driver's ``--guidance_gate_below`` takes
 the robot's units and converts it with the policy's own preprocessor). On the WidowX sim with the
 gripper opening as the entry: guidance only while the fingers are closed, i.e. while carrying
-(docs/benchmarks.md, issue 13).
+(docs/benchmarks.md, issue 13). And one over the action's dimensions: ``unguided_dims`` leaves
+those entries of the action out of guidance at every step, with ``gate_off_scale``'s w (e.g. a
+gripper command taken from one branch while the arm's joints are guided).
 
 Variants (``--policy.guidance.type=``), the combination formulas taken from diffusers'
 ``diffusers.guiders`` (pinned in pyproject: its API is marked experimental), not re-derived:
@@ -91,6 +93,9 @@ class CFGConfig(GuidanceConfig):
             (1 = the conditional branch alone, 0 = the unconditional one; the interval and schedule
             apply to the guided samples only). Without a gate it has no effect; the policy's and the
             driver's configs refuse it then.
+        unguided_dims: action dimensions (the prediction's last axis) left out of guidance at every
+            step and for every sample: they take ``gate_off_scale``'s w (default 1: the conditional
+            branch). None = every dimension guided.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -101,6 +106,7 @@ class CFGConfig(GuidanceConfig):
     gate_dim: int | None = None  # guide only samples whose observation.state[gate_dim] ...
     gate_below: float | None = None  # ... is below this (normalised units); the others: gate_off_scale
     gate_off_scale: float = 1.0  # w of the samples the gate leaves out (1 = conditional, 0 = unconditional)
+    unguided_dims: list[int] | None = None  # action dims left out of guidance (they take gate_off_scale's w)
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -127,6 +133,12 @@ class CFGConfig(GuidanceConfig):
         if isinstance(off, bool) or not isinstance(off, (int, float)) or not math.isfinite(off) or off < 0:
             raise ValueError(f"`guidance.gate_off_scale` must be a finite number >= 0 (1 = the conditional branch, "
                              f"0 = the unconditional one), got {off!r}.")
+        dims = self.unguided_dims
+        if dims is not None and (not isinstance(dims, (list, tuple)) or not dims
+                                 or any(isinstance(d, bool) or not isinstance(d, int) for d in dims)
+                                 or len(set(dims)) != len(dims)):
+            raise ValueError(f"`guidance.unguided_dims` must be a non-empty list of distinct action indices (or null), "
+                             f"got {dims!r}.")
 
 
 @GuidanceConfig.register_subclass("apg")
@@ -231,8 +243,8 @@ class ClassifierFreeGuidance:
         scale = self.effective_scale(step, num_steps)
         guided_any = gate is None or bool(gate.any())
         scales = [scale] if guided_any else []  # the w of each group of samples in the batch
-        if gate is not None and not bool(gate.all()):
-            scales.append(self._off_scale())  # the samples the gate leaves out
+        if (gate is not None and not bool(gate.all())) or (guided_any and self._unguided_dims()):
+            scales.append(self._off_scale())  # the samples the gate leaves out, the dims unguided_dims does
         if isinstance(self.config, CFGZeroStarConfig) and guided_any and scale != 1.0:
             return True, True  # the rescale of pred_uncond needs pred_cond even at w = 0
         return any(s != 1.0 for s in scales), any(s != 0.0 for s in scales)
@@ -247,27 +259,38 @@ class ClassifierFreeGuidance:
 
         A branch that :meth:`branches` said is not needed may be None (it is not read). With a state
         gate (:meth:`observe`), the samples it leaves out get ``gate_off_scale``'s mix of the two
-        (``pred_cond`` at its default 1).
+        (``pred_cond`` at its default 1); so do the action dimensions ``unguided_dims`` names.
         """
         if step == 0:
             self._momentum = None  # APG's momentum restarts with each trajectory
-        gate = self._gate
-        if gate is None:
+        gate, dims = self._gate, self._unguided_dims()
+        if gate is None and not dims:
             return self._combine(pred_uncond, pred_cond, step, num_steps)
         off = self._off_scale()
         left_out = pred_cond if off == 1.0 else pred_uncond if off == 0.0 else pred_uncond + off * (pred_cond - pred_uncond)
-        if not bool(gate.any()):
+        if gate is not None and not bool(gate.any()):
             return left_out  # nobody guided (branches() asked for what gate_off_scale needs)
         guided = self._combine(pred_uncond, pred_cond, step, num_steps)
-        if bool(gate.all()):
-            return guided
-        if gate.shape[0] != guided.shape[0]:
-            raise ValueError(f"the state gate was read for a batch of {gate.shape[0]}, the prediction has "
-                             f"{guided.shape[0]}: call observe() with the batch being sampled.")
-        return torch.where(gate.to(guided.device).view(-1, *(1,) * (guided.ndim - 1)), guided, left_out)
+        if gate is not None and not bool(gate.all()):
+            if gate.shape[0] != guided.shape[0]:
+                raise ValueError(f"the state gate was read for a batch of {gate.shape[0]}, the prediction has "
+                                 f"{guided.shape[0]}: call observe() with the batch being sampled.")
+            guided = torch.where(gate.to(guided.device).view(-1, *(1,) * (guided.ndim - 1)), guided, left_out)
+        if dims:
+            size = guided.shape[-1]
+            if not all(-size <= d < size for d in dims):
+                raise ValueError(f"`guidance.unguided_dims` must index the action (size {size}), got {dims}.")
+            guided = guided.clone()  # it may be pred_cond itself
+            guided[..., dims] = left_out[..., dims]
+        return guided
+
+    def _unguided_dims(self) -> list[int]:
+        dims = getattr(self.config, "unguided_dims", None)
+        return list(dims) if dims and self.config.enabled else []
 
     def _off_scale(self) -> float:
-        """w of the samples the state gate leaves out (1 with guidance disabled, as for everyone)."""
+        """w of the samples the state gate leaves out and of ``unguided_dims`` (1 with guidance disabled, as
+        for everyone)."""
         cfg = self.config
         return float(getattr(cfg, "gate_off_scale", 1.0)) if cfg.enabled else 1.0
 

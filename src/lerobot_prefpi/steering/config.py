@@ -184,9 +184,11 @@ class SteerConfig:
                 raise ValueError(f"`guidance_gate_below` gates PrefPI's guidance; --method={self.method} deploys "
                                  "its policy unguided. Unset it.")
         off = getattr(self.guidance, "gate_off_scale", 1.0)
-        if off != 1.0 and self.guidance_gate_below is None and getattr(self.guidance, "gate_dim", None) is None:
-            raise ValueError(f"`guidance.gate_off_scale` is the w of the samples the state gate leaves out; set "
-                             f"`guidance_gate_below` (or guidance.gate_dim / gate_below) too, or leave it 1 (got {off}).")
+        if (off != 1.0 and self.guidance_gate_below is None and getattr(self.guidance, "gate_dim", None) is None
+                and not getattr(self.guidance, "unguided_dims", None)):
+            raise ValueError(f"`guidance.gate_off_scale` is the w of the samples the state gate leaves out (and of "
+                             f"guidance.unguided_dims); set `guidance_gate_below` (or guidance.gate_dim / gate_below) or "
+                             f"guidance.unguided_dims too, or leave it 1 (got {off}).")
         if self.post_success_steps < 0:
             raise ValueError(f"`post_success_steps` must be >= 0, got {self.post_success_steps}.")
         if self.condition_path not in CONDITION_PATHS:
