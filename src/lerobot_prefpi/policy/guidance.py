@@ -91,8 +91,8 @@ class CFGConfig(GuidanceConfig):
             normalised input units, is below this; the others use ``gate_off_scale``.
         gate_off_scale: with the gate: the w, >= 0, of the samples it leaves out, at every step
             (1 = the conditional branch alone, 0 = the unconditional one; the interval and schedule
-            apply to the guided samples only). Without a gate it has no effect; the policy's and the
-            driver's configs refuse it then.
+            apply to the guided samples only; also the w of ``unguided_dims``). Without either it has no
+            effect; the policy's and the driver's configs refuse it then.
         unguided_dims: action dimensions (the prediction's last axis) left out of guidance at every
             step and for every sample: they take ``gate_off_scale``'s w (default 1: the conditional
             branch). None = every dimension guided.
