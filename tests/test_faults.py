@@ -110,6 +110,12 @@ def test_a_run_started_before_an_upgrade_resumes_while_the_new_settings_keep_the
     gated.guidance.gate_off_scale = 0.0
     with pytest.raises(ValueError, match=r"other settings \(guidance: was .*now .*\"gate_off_scale\": 0\.0"):
         run(gated, src)
+    # another guidance type at its defaults is still a change, though its extra fields are new to the state
+    from lerobot_prefpi.policy.guidance import APGConfig
+    other = one_iteration(base, out, resume=True)
+    other.guidance = APGConfig(**{k: getattr(other.guidance, k) for k in ("scale", "start", "stop", "schedule")})
+    with pytest.raises(ValueError, match=r"other settings \(guidance: was .*\"norm_threshold\": 1\.0"):
+        run(other, src)
 
 
 def test_no_space_left_is_one_clear_line_and_the_run_resumes(base, tmp_path, monkeypatch, capsys):  # noqa: F811

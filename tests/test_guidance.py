@@ -270,6 +270,11 @@ def test_unguided_dims_take_gate_off_scales_w_for_every_sample():
     g.config.unguided_dims = [7]
     with pytest.raises(ValueError, match=r"guidance\.unguided_dims.*size 7.*got \[7\]"):
         g.combine(u, c, 0, N)
+    # CFG-Zero*'s zero-init steps: the guided entries predict zero, the unguided ones gate_off_scale's w
+    z = ClassifierFreeGuidance(CFGZeroStarConfig(scale=5.0, zero_init_steps=1, unguided_dims=[6], gate_off_scale=0.0))
+    assert z.branches(0, N) == (True, True)
+    out = z.combine(u, c, 0, N)
+    assert torch.equal(out[..., :6], torch.zeros_like(c[..., :6])) and torch.equal(out[..., 6], u[..., 6])
     # guidance disabled: the conditional branch everywhere
     g.config.enabled, g.config.unguided_dims = False, [6]
     g.observe(torch.tensor([[-1.0], [0.5], [-0.2]]))

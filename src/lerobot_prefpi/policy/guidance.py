@@ -239,7 +239,8 @@ class ClassifierFreeGuidance:
         """Which branches this step needs: (uncond, cond)."""
         gate = self._gate
         if self._zero_step(step):  # the guided samples predict zero; one (cheap) pass keeps callers simple
-            return gate is not None and not bool(gate.all()) and self._off_scale() != 1.0, True
+            left_out = (gate is not None and not bool(gate.all())) or bool(self._unguided_dims())
+            return left_out and self._off_scale() != 1.0, True
         scale = self.effective_scale(step, num_steps)
         guided_any = gate is None or bool(gate.any())
         scales = [scale] if guided_any else []  # the w of each group of samples in the batch

@@ -433,10 +433,22 @@ def _differs(was: Any, cur: Any, obj: Any) -> bool:
         if key not in cur:
             return True  # a field the run had and this version does not
         if key not in was:
-            if cur[key] != _encoded_default(obj, key):
+            if cur[key] != _encoded_default(obj, key) or _beyond_a_base(obj, key, was):
                 return True
         elif _differs(was[key], cur[key], getattr(obj, key, None)):
             return True
+    return False
+
+
+def _beyond_a_base(obj: Any, key: str, was: dict) -> bool:
+    """Whether ``key`` belongs to a subclass of a dataclass base that holds all of ``was``: then ``was`` may
+    have been that base (another choice type, e.g. guidance ``cfg`` where ``obj`` is ``apg``), not an
+    older version of ``obj``'s own type."""
+    for base in type(obj).__mro__[1:]:
+        if dataclasses.is_dataclass(base):
+            names = {f.name for f in dataclasses.fields(base)}
+            if set(was) <= names and key not in names:
+                return True
     return False
 
 
