@@ -201,12 +201,13 @@ class ClassifierFreeGuidance:
         self.config = config
         self._momentum = None
         self._gate: Tensor | None = None  # (B,) bool: the state gate of the chunk being sampled
+        self._gate_any = self._gate_all = True  # whether any / all of its samples are guided (read once, in observe)
 
     def observe(self, state: Tensor | None) -> Tensor | None:
         """Read the state gate from this chunk's ``observation.state`` (normalised), (B, D) or (B, T, D)
         (the last step is the current one); returns the (B,) bool mask (True = guided), None without a gate."""
         cfg = self.config
-        self._gate = None
+        self._gate, self._gate_any, self._gate_all = None, True, True
         if getattr(cfg, "gate_dim", None) is None:
             return None
         if state is None:
@@ -217,6 +218,7 @@ class ClassifierFreeGuidance:
         if not -d <= cfg.gate_dim < d:
             raise ValueError(f"`guidance.gate_dim` must index observation.state (size {d}), got {cfg.gate_dim}.")
         self._gate = current[:, cfg.gate_dim] < cfg.gate_below
+        self._gate_any, self._gate_all = bool(self._gate.any()), bool(self._gate.all())
         return self._gate
 
     def effective_scale(self, step: int, num_steps: int) -> float:
@@ -237,14 +239,13 @@ class ClassifierFreeGuidance:
 
     def branches(self, step: int, num_steps: int) -> tuple[bool, bool]:
         """Which branches this step needs: (uncond, cond)."""
-        gate = self._gate
         if self._zero_step(step):  # the guided samples predict zero; one (cheap) pass keeps callers simple
-            left_out = (gate is not None and not bool(gate.all())) or bool(self._unguided_dims())
+            left_out = not self._gate_all or bool(self._unguided_dims())
             return left_out and self._off_scale() != 1.0, True
         scale = self.effective_scale(step, num_steps)
-        guided_any = gate is None or bool(gate.any())
+        guided_any = self._gate_any
         scales = [scale] if guided_any else []  # the w of each group of samples in the batch
-        if (gate is not None and not bool(gate.all())) or (guided_any and self._unguided_dims()):
+        if not self._gate_all or (guided_any and self._unguided_dims()):
             scales.append(self._off_scale())  # the samples the gate leaves out, the dims unguided_dims does
         if isinstance(self.config, CFGZeroStarConfig) and guided_any and scale != 1.0:
             return True, True  # the rescale of pred_uncond needs pred_cond even at w = 0
@@ -269,10 +270,10 @@ class ClassifierFreeGuidance:
             return self._combine(pred_uncond, pred_cond, step, num_steps)
         off = self._off_scale()
         left_out = pred_cond if off == 1.0 else pred_uncond if off == 0.0 else pred_uncond + off * (pred_cond - pred_uncond)
-        if gate is not None and not bool(gate.any()):
+        if not self._gate_any:
             return left_out  # nobody guided (branches() asked for what gate_off_scale needs)
         guided = self._combine(pred_uncond, pred_cond, step, num_steps)
-        if gate is not None and not bool(gate.all()):
+        if not self._gate_all:
             if gate.shape[0] != guided.shape[0]:
                 raise ValueError(f"the state gate was read for a batch of {gate.shape[0]}, the prediction has "
                                  f"{guided.shape[0]}: call observe() with the batch being sampled.")
