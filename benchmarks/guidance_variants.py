@@ -91,8 +91,14 @@ def guidance_gate(agent_pos, environment_state, gripper_below: float, cube_above
 
 
 def patch_sampling(policy, guided_dims: str | None, gate_below: float | None, box_margin: float | None,
-                   cube_above: float | None = None, plate_beyond: float | None = None) -> str:
-    """The module docstring's diagnostics, patched into this process; returns the variants' name suffix."""
+                   cube_above: float | None = None, plate_beyond: float | None = None,
+                   place_branch: str | None = None) -> str:
+    """The module docstring's diagnostics, patched into this process; returns the variants' name suffix.
+
+    ``place_branch`` ("cond" / "uncond", with ``gate_below`` and ``plate_beyond``): instead of the gate
+    above, only the samples whose fingers are closed and whose cube is within ``plate_beyond`` of the
+    plate change: they take that branch alone; every other sample keeps the policy's own guidance
+    (its own state gate included)."""
     import torch
 
     from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
@@ -113,13 +119,19 @@ def patch_sampling(policy, guided_dims: str | None, gate_below: float | None, bo
         call = PolicyRunner.__call__
 
         def gated_call(self, raw_batch):
-            gate["open"] = torch.from_numpy(guidance_gate(raw_batch["agent_pos"], raw_batch["environment_state"],
-                                                          gate_below, cube_above, plate_beyond))
+            if place_branch is None:
+                gate["open"] = torch.from_numpy(guidance_gate(raw_batch["agent_pos"], raw_batch["environment_state"],
+                                                              gate_below, cube_above, plate_beyond))
+            else:  # the place: fingers closed and the cube within plate_beyond of the plate
+                closed = np.asarray(raw_batch["agent_pos"])[:, -1] < gate_below
+                far = guidance_gate(raw_batch["agent_pos"], raw_batch["environment_state"], np.inf, None, plate_beyond)
+                gate["place"] = torch.from_numpy(closed & ~far)
             return call(self, raw_batch)
 
         PolicyRunner.__call__ = gated_call
         suffix += f"|gripper_below={gate_below}" + ("" if cube_above is None else f"|cube_above={cube_above}")
         suffix += "" if plate_beyond is None else f"|plate_beyond={plate_beyond}"
+        suffix += "" if place_branch is None else f"|place={place_branch}"
     if dims is not None:
         suffix += f"|dims={guided_dims}"
     combine = ClassifierFreeGuidance.combine
@@ -128,6 +140,11 @@ def patch_sampling(policy, guided_dims: str | None, gate_below: float | None, bo
         guided = combine(self, pred_uncond, pred_cond, step, num_steps)
         if pred_cond is None:
             return guided
+        place = gate.get("place")
+        if place is not None:
+            if place.shape[0] != guided.shape[0] or pred_uncond is None:
+                return guided
+            return torch.where(place.view(-1, 1, 1), pred_cond if place_branch == "cond" else pred_uncond, guided)
         keep = torch.ones(guided.shape[0], 1, guided.shape[-1], dtype=torch.bool)
         if dims is not None:
             keep[..., [d for d in range(guided.shape[-1]) if d not in dims]] = False
@@ -149,6 +166,9 @@ def add_gate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gate-plate-beyond", type=float, default=None,
                    help="diagnostic, with --gate-gripper-below: guide only while the cube is farther than this from "
                         "the plate horizontally [m]")
+    p.add_argument("--place-branch", choices=("cond", "uncond"), default=None,
+                   help="diagnostic, with --gate-gripper-below and --gate-plate-beyond: only the samples with the fingers "
+                        "closed and the cube within that distance of the plate change, to this branch alone")
 
 
 def main() -> None:
@@ -181,8 +201,11 @@ def main() -> None:
         sys.exit("--gate-cube-above and --gate-plate-beyond go with --gate-gripper-below "
                  "(the gate is: fingers closed, and the cube above / away from the plate)")
     policy, pre, post = load_policy(args.policy, device="cpu")
+    if args.place_branch is not None and (args.gate_gripper_below is None or args.gate_plate_beyond is None):
+        sys.exit("--place-branch goes with --gate-gripper-below and --gate-plate-beyond (the place: fingers closed, "
+                 "the cube within that distance of the plate)")
     suffix = patch_sampling(policy, args.guided_dims, args.gate_gripper_below, args.box_margin, args.gate_cube_above,
-                            args.gate_plate_beyond)
+                            args.gate_plate_beyond, args.place_branch)
     env_cfg = WidowXEnvConfig(obs_type="state", scene_randomization=args.scene, mirror_scene=False)
     with closing_all([make_target(env_cfg) for _ in range(args.n_envs)]) as targets:
         for name, guidance in variants.items():

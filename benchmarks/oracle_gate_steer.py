@@ -13,6 +13,10 @@ policy/guidance.py), which needs no patch.
         --gate-plate-beyond 0.10 --guided-dims 1,2,3,4,5 -- \\
         --policy.path=outputs/widowx_height/base/checkpoints/last/pretrained_model --env.type=prefpi_widowx ...
 
+With ``--place-branch cond`` (and ``--gate-gripper-below``, ``--gate-plate-beyond``) the policy keeps its
+own guidance everywhere (its own state gate, e.g. ``--guidance_gate_below``, included) except for the place:
+while the fingers are closed and the cube is within ``--gate-plate-beyond`` of the plate, that branch alone.
+
 Everything after ``--`` goes to ``lerobot-prefpi-steer`` unchanged (resumable with its
 ``--resume=true``); the patch applies to every rollout of the run (the final evaluation and
 ``--eval_base`` included; pi_0's two branches are equal, so its rollouts do not change) and to
@@ -37,11 +41,14 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_gate_arguments(p)
     args = p.parse_args(argv[:split])
+    if args.place_branch is not None and args.gate_plate_beyond is None:
+        sys.exit("oracle_gate_steer.py: --place-branch goes with --gate-plate-beyond "
+                 "(the place: the cube within that distance of the plate)")
     if args.gate_gripper_below is None:
         sys.exit("oracle_gate_steer.py: --gate-gripper-below is required (the gate is: fingers closed, then the other --gate-* flags)")
     widowx_process_env()
     print("oracle gate:", patch_sampling(None, args.guided_dims, args.gate_gripper_below, None, args.gate_cube_above,
-                                         args.gate_plate_beyond), flush=True)
+                                         args.gate_plate_beyond, args.place_branch), flush=True)
     from lerobot_prefpi.scripts.steer import main as steer_main
 
     sys.argv = ["lerobot-prefpi-steer", *argv[split + 1:]]
