@@ -46,7 +46,14 @@ def parse_variant(spec: str):
 
     kind, _, rest = spec.partition(":")
     fields: dict = {"type": kind}
-    for item in filter(None, rest.split(",")):
+    items, depth, start = [], 0, 0  # split at the commas outside brackets: near_dims=[0,1,7,8] is one item
+    for i, ch in enumerate(rest):
+        depth += {"[": 1, "]": -1}.get(ch, 0)
+        if ch == "," and depth == 0:
+            items.append(rest[start:i])
+            start = i + 1
+    items.append(rest[start:])
+    for item in filter(None, items):
         key, _, value = item.partition("=")
         fields[key] = json.loads(value) if value not in ("", None) and value[0] in "-0123456789[{tn" else value
     return draccus.decode(GuidanceConfig, fields)

@@ -55,8 +55,20 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
     (["--env.type=prefpi_widowx", "--guidance_gate_below=0.9", "--method=ifbc"],
      r"`guidance_gate_below` gates PrefPI's guidance; --method=ifbc"),
     (["--env.type=prefpi_widowx", "--guidance.gate_off_scale=0"],
-     r"`guidance.gate_off_scale` is the w of the samples the state gate leaves out \(and of guidance.unguided_dims\); "
-     r"set `guidance_gate_below`"),
+     r"`guidance.gate_off_scale` is the w of the samples the state gate leaves out \(and of guidance.unguided_dims and "
+     r"the near zone\); set `guidance_gate_below`"),
+    (["--env.type=prefpi_widowx", "--guidance_near_within=0.1"],
+     r"`guidance_near_dims` must be an even-length list of indices into observation.environment_state .*got None"),
+    (["--env.type=prefpi_widowx", "--guidance_near_within=0.1", "--guidance_near_dims=[0,1,7]"],
+     r"`guidance_near_dims` must be an even-length list .*got \[0, 1, 7\]"),
+    (["--env.type=prefpi_widowx", "--guidance_near_within=-1", "--guidance_near_dims=[0,1,7,8]"],
+     r"`guidance_near_within` must be a finite distance > 0 \(the robot's units\) or null, got -1"),
+    (["--env.type=prefpi_widowx", "--guidance_near_dims=[0,1,7,8]"],
+     r"`guidance_near_dims` names the near zone's two points; set `guidance_near_within`"),
+    (["--env.type=prefpi_widowx", "--guidance_near_within=0.1", "--guidance_near_dims=[0,1,7,8]",
+      "--guidance.near_dims=[0,1]", "--guidance.near_within=0.2"], r"give the near zone once"),
+    (["--env.type=prefpi_widowx", "--guidance_near_within=0.1", "--guidance_near_dims=[0,1,7,8]", "--method=dpo"],
+     r"`guidance_near_within` shapes PrefPI's guidance; --method=dpo"),
     (["--env.type=prefpi_widowx", "--train.reference_cond_weight=0.3"],
      r"`train.reference_cond_weight` .* needs `train.reference_weight` > 0"),
 ])

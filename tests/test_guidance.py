@@ -236,8 +236,10 @@ def test_gate_off_scale_is_the_w_of_the_samples_the_gate_leaves_out():
 def test_a_policy_refuses_gate_off_scale_without_a_gate():
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 
-    with pytest.raises(ValueError, match=r"policy\.guidance\.gate_off_scale.*gate_dim / gate_below or unguided_dims.*got 0\.0"):
+    with pytest.raises(ValueError, match=r"policy\.guidance\.gate_off_scale.*gate_dim / gate_below, unguided_dims or "
+                                         r"near_dims / near_within.*got 0\.0"):
         PrefPIConfig(guidance=CFGConfig(gate_off_scale=0.0))
+    assert PrefPIConfig(guidance=CFGConfig(near_dims=[0, 1], near_within=0.1, gate_off_scale=0.0)).guidance.near_dims
     assert PrefPIConfig(guidance=CFGConfig(gate_dim=-1, gate_below=0.5, gate_off_scale=0.0)).guidance.gate_off_scale == 0.0
     assert PrefPIConfig(guidance=CFGConfig(unguided_dims=[-1], gate_off_scale=0.0)).guidance.unguided_dims == [-1]
 
@@ -279,3 +281,60 @@ def test_unguided_dims_take_gate_off_scales_w_for_every_sample():
     g.config.enabled, g.config.unguided_dims = False, [6]
     g.observe(torch.tensor([[-1.0], [0.5], [-0.2]]))
     assert g.branches(0, N) == (False, True) and torch.equal(g.combine(None, c, 0, N), c)
+
+
+ENV = "observation.environment_state"
+
+
+def test_near_zone_leaves_out_the_samples_whose_two_points_are_close():
+    """guidance.near_dims / near_within: samples whose two points are closer than near_within (after
+    near_units) take gate_off_scale's w; with the state gate a sample is guided only if both allow it."""
+    u, c = preds()  # (3, 8, 7)
+    guided = u + 5 * (c - u)
+    # env state (B, 4): point a = entries 0, 1; point b = entries 2, 3 -> distances 5, 0.5, 1.5
+    env = torch.tensor([[0.0, 0.0, 3.0, 4.0], [1.0, 1.0, 1.3, 1.4], [0.0, 0.0, 0.9, 1.2]])
+    g = ClassifierFreeGuidance(CFGConfig(scale=5.0, near_dims=[0, 1, 2, 3], near_within=1.0, gate_off_scale=0.0))
+    assert g.observe(None, {ENV: env}).tolist() == [True, False, True]
+    out = g.combine(u, c, 0, N)
+    torch.testing.assert_close(out[[0, 2]], guided[[0, 2]], rtol=0, atol=1e-6)
+    assert torch.equal(out[1], u[1])  # in the zone: the unconditional prediction, bit for bit
+    # near_units: x = scale * n + offset per entry; halving every entry halves the distances (2.5, 0.25, 0.75)
+    g.config.near_units = [[0.5, 0.0]] * 4
+    assert g.observe(None, {ENV: env}).tolist() == [True, False, False]
+    g.config.near_units = [[0.5, 0.0], [0.5, 0.0], [0.5, 10.0], [0.5, 0.0]]  # an offset moves point b only
+    assert g.observe(None, {ENV: env}).tolist() == [True, True, True]
+    # (B, T, D): the last step is the current one; another feature by name
+    g.config.near_units, g.config.near_feature = None, "observation.state"
+    assert g.observe(torch.stack([env * 0, env], dim=1), {"observation.state": torch.stack([env * 0, env], dim=1)}
+                     ).tolist() == [True, False, True]
+    # with the state gate: guided only where both allow it (row 2 fails the gate, row 1 the zone)
+    g = ClassifierFreeGuidance(CFGConfig(scale=5.0, gate_dim=0, gate_below=0.0, gate_off_scale=0.0,
+                                         near_dims=[0, 1, 2, 3], near_within=1.0))
+    state = torch.tensor([[-1.0], [-1.0], [1.0]])
+    assert g.observe(state, {ENV: env}).tolist() == [True, False, False]
+    out = g.combine(u, c, 0, N)
+    torch.testing.assert_close(out[0], guided[0], rtol=0, atol=1e-6)
+    assert torch.equal(out[1], u[1]) and torch.equal(out[2], u[2])
+    # everyone in the zone: one branch (gate_off_scale's), as a gate nobody passes
+    g.observe(torch.full((3, 1), -1.0), {ENV: torch.zeros(3, 4)})
+    assert g.branches(0, N) == (True, False) and torch.equal(g.combine(u, None, 0, N), u)
+    # errors name the field
+    with pytest.raises(ValueError, match=r"guidance\.near_dims.*reads observation\.environment_state.*does not have"):
+        g.observe(state, {"observation.state": state})
+    with pytest.raises(ValueError, match=r"guidance\.near_dims.*size 4.*got \[0, 1, 2, 4\]"):
+        ClassifierFreeGuidance(CFGConfig(near_dims=[0, 1, 2, 4], near_within=1.0)).observe(None, {ENV: env})
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"near_dims": [0, 1]}, r"guidance\.near_dims.*near_within.*go together"),
+    ({"near_within": 0.1}, r"guidance\.near_dims.*near_within.*go together"),
+    ({"near_dims": [0, 1, 2], "near_within": 0.1}, r"even-length list.*got \[0, 1, 2\]"),
+    ({"near_dims": [], "near_within": 0.1}, r"even-length list.*got \[\]"),
+    ({"near_dims": [0, 1], "near_within": 0.0}, r"guidance\.near_within.*finite distance > 0.*got 0\.0"),
+    ({"near_dims": [0, 1], "near_within": float("inf")}, r"guidance\.near_within.*got inf"),
+    ({"near_dims": [0, 1], "near_within": 0.1, "near_units": [[1.0, 0.0]]}, r"one \[scale, offset\] pair.*\(2\)"),
+    ({"near_units": [[1.0, 0.0]]}, r"near_units.*set near_dims"),
+])
+def test_near_zone_config_errors_name_the_field(fields, message):
+    with pytest.raises(ValueError, match=message):
+        CFGConfig(**fields)

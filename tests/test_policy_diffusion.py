@@ -211,6 +211,20 @@ def test_state_gate_samples_each_row_guided_or_conditional(dataset):
     policy.reset()
     policy.select_action({k: v[:, -1] for k, v in batch.items()})
     assert policy.guidance._gate.tolist() == gated_rows.tolist()
+    # the near zone (observation.environment_state's entries 0 and 1, as two 1-d points): the rows within it
+    # are the gate_off_scale chunk's, the others guided; with the gate, guided only where both allow it
+    env = batch["observation.environment_state"][:, -1]
+    distance = (env[:, 0] - env[:, 1]).abs()
+    within = float(distance.sort().values[1]) + 1e-4  # exactly two rows near
+    near_rows = distance < within
+    assert near_rows.sum() == 2
+    zoned = chunk(scale=5.0, near_dims=[0, 1], near_within=within, gate_off_scale=0.0)
+    torch.testing.assert_close(zoned[~near_rows], guided[~near_rows], rtol=0, atol=1e-5)
+    torch.testing.assert_close(zoned[near_rows], uncond[near_rows], rtol=0, atol=1e-5)
+    both = chunk(scale=5.0, gate_dim=2, gate_below=below, gate_off_scale=0.0, near_dims=[0, 1], near_within=within)
+    rows = gated_rows & ~near_rows
+    torch.testing.assert_close(both[rows], guided[rows], rtol=0, atol=1e-5)
+    torch.testing.assert_close(both[~rows], uncond[~rows], rtol=0, atol=1e-5)
 
 
 def test_guidance_window():

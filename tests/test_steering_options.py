@@ -631,7 +631,8 @@ def test_guidance_gate_below_converts_the_robots_units_with_the_policys_stats():
 
 
 def test_guidance_gate_below_gates_every_deployed_policy(tmp_path, monkeypatch):
-    """The driver deploys pi_0 (its rollouts) and pi_1 (its checkpoint) with the gate in the policy's units."""
+    """The driver deploys pi_0 (its rollouts) and pi_1 (its checkpoint) with the gate in the policy's units
+    (and the near zone with the map from them to the robot's)."""
     import json
 
     from test_steering_e2e import make_cfg, rankings_dir, run
@@ -648,18 +649,68 @@ def test_guidance_gate_below_gates_every_deployed_policy(tmp_path, monkeypatch):
     seen = []
     observe = ClassifierFreeGuidance.observe
 
-    def spy(self, state):
-        gate = observe(self, state)
+    def spy(self, state, batch=None):
+        gate = observe(self, state, batch)
         seen.append((self.config.gate_dim, self.config.gate_below, None if gate is None else gate.shape[0]))
         return gate
 
     monkeypatch.setattr(ClassifierFreeGuidance, "observe", spy)
-    cfg = make_cfg(base, tmp_path / "run", guidance_gate_below=0.9)
+    cfg = make_cfg(base, tmp_path / "run", guidance_gate_below=0.9, guidance_near_within=0.1,
+                   guidance_near_dims=[0, 1, 7, 8])
     cfg.iterations, cfg.rollouts, cfg.env.episode_length = 1, 4, 6
     run(cfg, FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json")))
     assert seen and all(d == -1 and b == pytest.approx(expected) and n == 2 for d, b, n in seen), seen[:3]
     saved = json.loads((tmp_path / "run" / "iter_000" / "pretrained_model" / "config.json").read_text())["guidance"]
     assert saved["gate_dim"] == -1 and saved["gate_below"] == pytest.approx(expected)
     assert saved["scale"] == cfg.guidance.scale and cfg.guidance.gate_dim is None
+    # the near zone (the cube within 10 cm of the plate): the distance in metres, the map back from the policy's units
+    from lerobot_prefpi.steering.state_gate import near_units
+
+    assert (saved["near_feature"], saved["near_dims"], saved["near_within"]) == (
+        "observation.environment_state", [0, 1, 7, 8], 0.1)
+    units = near_units(pre, "observation.environment_state", 10, [0, 1, 7, 8])
+    assert np.allclose(saved["near_units"], units) and len(units) == 4
+    assert cfg.guidance.near_dims is None
     state = json.loads((tmp_path / "run" / "state.json").read_text())["settings"]
     assert state["guidance_gate_below"] == 0.9 and state["guidance_gate_dim"] == -1
+
+
+def test_guidance_near_within_writes_the_zone_in_the_robots_units():
+    """--guidance_near_within / _dims: the policy's config carries the distance in the robot's units and
+    the affine map from its normalised entries back to them (its own normaliser, MIN_MAX or MEAN_STD)."""
+    from types import SimpleNamespace
+
+    import torch
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline, TransitionKey, create_transition
+
+    from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
+    from lerobot_prefpi.steering.state_gate import gated, near_units
+
+    key = "observation.environment_state"
+    feature = {key: PolicyFeature(FeatureType.ENV, (4,)), "observation.state": PolicyFeature(FeatureType.STATE, (2,))}
+    stats = {key: {"min": np.array([0.0, -1.0, 0.5, 0.2]), "max": np.array([1.0, 1.0, 2.5, 0.2]),
+                   "mean": np.array([0.3, 0.0, 1.0, 0.2]), "std": np.array([0.5, 2.0, 0.25, 0.0])},
+             "observation.state": {"min": np.zeros(2), "max": np.ones(2), "mean": np.zeros(2), "std": np.ones(2)}}
+    raw = torch.tensor([[0.2, 0.4, 1.4, 0.2], [0.9, -0.6, 0.7, 0.2]])  # two samples, robot units
+    for mode in (NormalizationMode.MIN_MAX, NormalizationMode.MEAN_STD):
+        pre = PolicyProcessorPipeline(steps=[NormalizerProcessorStep(
+            features=feature, norm_map={FeatureType.ENV: mode, FeatureType.STATE: mode}, stats=stats)])
+        norm = pre.steps[0](create_transition(observation={key: raw}))[TransitionKey.OBSERVATION][key]
+        units = torch.tensor(near_units(pre, key, 4, [0, 2]))  # (2, 2): [scale, offset] per entry
+        torch.testing.assert_close(norm[:, [0, 2]] * units[:, 0] + units[:, 1], raw[:, [0, 2]], rtol=0, atol=1e-5)
+        out = gated(CFGConfig(scale=8.0), SimpleNamespace(input_features=feature), pre, None, -1, 0.5, [0, 1, 2, 3])
+        assert (out.near_feature, out.near_dims, out.near_within, out.gate_dim) == (key, [0, 1, 2, 3], 0.5, None)
+        # in the guidance object the zone is measured in the robot's units: entries 0 and 1 are 0.2 apart in
+        # sample 0 (near), 1.5 in sample 1 (far); in either normalisation's units they are not
+        out.near_dims, out.near_within = [0, 1], 1.0
+        out.near_units = near_units(pre, key, 4, [0, 1])
+        assert ClassifierFreeGuidance(out).observe(None, {key: norm}).tolist() == [False, True]
+    # an entry that never varied (std 0: LeRobot's normaliser divides by its eps) still maps back
+    units = torch.tensor(near_units(pre, key, 4, [3]))
+    torch.testing.assert_close(norm[:, 3] * units[0, 0] + units[0, 1], raw[:, 3], rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match=r"guidance_near_dims.*size 4.*got \[0, 4\]"):
+        near_units(pre, key, 4, [0, 4])
+    with pytest.raises(ValueError, match=r"guidance_near_within.*observation\.environment_state.*does not take"):
+        gated(CFGConfig(), SimpleNamespace(input_features={}), pre, None, -1, 0.5, [0, 1])
+

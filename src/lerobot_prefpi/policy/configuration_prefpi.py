@@ -193,10 +193,12 @@ class PrefPIConfig(PreTrainedConfig):
         if not isinstance(self.guidance, GuidanceConfig):
             raise ValueError(f"`policy.guidance` must be a GuidanceConfig, got {type(self.guidance).__name__}.")
         off = getattr(self.guidance, "gate_off_scale", 1.0)
-        if off != 1.0 and getattr(self.guidance, "gate_dim", None) is None and not getattr(self.guidance, "unguided_dims", None):
+        g = self.guidance
+        if (off != 1.0 and getattr(g, "gate_dim", None) is None and not getattr(g, "unguided_dims", None)
+                and getattr(g, "near_dims", None) is None):
             raise ValueError(f"`policy.guidance.gate_off_scale` is the w of the samples the state gate leaves out (and of "
-                             f"unguided_dims); set policy.guidance.gate_dim / gate_below or unguided_dims too, or leave it "
-                             f"1 (got {off}).")
+                             f"unguided_dims and the near zone); set policy.guidance.gate_dim / gate_below, unguided_dims "
+                             f"or near_dims / near_within too, or leave it 1 (got {off}).")
         paths = ("embedding", "mlp")
         if self.condition_path not in paths:
             raise ValueError(f"`policy.condition_path` must be one of {paths}, got {self.condition_path!r}.")

@@ -28,7 +28,13 @@ the robot's units and converts it with the policy's own preprocessor). On the Wi
 gripper opening as the entry: guidance only while the fingers are closed, i.e. while carrying
 (docs/benchmarks.md, issue 13). And one over the action's dimensions: ``unguided_dims`` leaves
 those entries of the action out of guidance at every step, with ``gate_off_scale``'s w (e.g. a
-gripper command taken from one branch while the arm's joints are guided).
+gripper command taken from one branch while the arm's joints are guided). And one over two observed
+points: the **near zone** (``near_dims``, ``near_within``) leaves out of guidance, with ``gate_off_scale``'s
+w, the samples whose two points — the first and the second half of ``near_dims``, entries of
+``near_feature`` (default ``observation.environment_state``) — are within ``near_within`` of each other
+(Euclidean, in the units ``near_units`` converts the normalised entries to; the driver's
+``--guidance_near_within`` writes them from the policy's preprocessor, in the robot's units). On the WidowX
+sim with the cube's and the plate's x, y (``[0, 1, 7, 8]``): no guidance over the plate, for the place.
 
 Variants (``--policy.guidance.type=``), the combination formulas taken from diffusers'
 ``diffusers.guiders`` (pinned in pyproject: its API is marked experimental), not re-derived:
@@ -96,6 +102,13 @@ class CFGConfig(GuidanceConfig):
         unguided_dims: action dimensions (the prediction's last axis) left out of guidance at every
             step and for every sample: they take ``gate_off_scale``'s w (default 1: the conditional
             branch). None = every dimension guided.
+        near_feature: the observation feature the near zone reads (default the environment state).
+        near_dims: 2k entries of ``near_feature``: the first k one point, the last k another (e.g. the
+            WidowX's cube x, y and plate x, y: ``[0, 1, 7, 8]``); None = no near zone.
+        near_within: with ``near_dims``: a sample whose two points are closer than this is left out of
+            guidance (``gate_off_scale``'s w), whatever the state gate says.
+        near_units: per entry of ``near_dims``, ``[scale, offset]`` taking the normalised entry to the
+            unit ``near_within`` is in (``x = scale * n + offset``); None = the normalised units.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -107,6 +120,10 @@ class CFGConfig(GuidanceConfig):
     gate_below: float | None = None  # ... is below this (normalised units); the others: gate_off_scale
     gate_off_scale: float = 1.0  # w of the samples the gate leaves out (1 = conditional, 0 = unconditional)
     unguided_dims: list[int] | None = None  # action dims left out of guidance (they take gate_off_scale's w)
+    near_feature: str = "observation.environment_state"  # the near zone reads this observation ...
+    near_dims: list[int] | None = None  # ... 2k entries: two points; samples whose points are ...
+    near_within: float | None = None  # ... closer than this are left out of guidance (gate_off_scale's w)
+    near_units: list[list[float]] | None = None  # per near_dims entry [scale, offset] to near_within's unit
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -139,6 +156,30 @@ class CFGConfig(GuidanceConfig):
                                  or len(set(dims)) != len(dims)):
             raise ValueError(f"`guidance.unguided_dims` must be a non-empty list of distinct action indices (or null), "
                              f"got {dims!r}.")
+        self._check_near()
+
+    def _check_near(self) -> None:
+        dims, within, units = self.near_dims, self.near_within, self.near_units
+        if (dims is None) != (within is None):
+            raise ValueError("`guidance.near_dims` and `guidance.near_within` go together (the near zone), got "
+                             f"near_dims={dims!r}, near_within={within!r}.")
+        if dims is None:
+            if units is not None:
+                raise ValueError(f"`guidance.near_units` converts `guidance.near_dims`' entries; set near_dims / "
+                                 f"near_within too, or leave it null (got {units!r}).")
+            return
+        if (not isinstance(dims, (list, tuple)) or not dims or len(dims) % 2
+                or any(isinstance(d, bool) or not isinstance(d, int) for d in dims)):
+            raise ValueError(f"`guidance.near_dims` must be an even-length list of indices into {self.near_feature} "
+                             f"(the first half one point, the second another, e.g. [0, 1, 7, 8]), got {dims!r}.")
+        if isinstance(within, bool) or not isinstance(within, (int, float)) or not math.isfinite(within) or within <= 0:
+            raise ValueError(f"`guidance.near_within` must be a finite distance > 0, got {within!r}.")
+        if units is not None and (not isinstance(units, (list, tuple)) or len(units) != len(dims) or any(
+                not isinstance(u, (list, tuple)) or len(u) != 2 or any(
+                    isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in u)
+                for u in units)):
+            raise ValueError(f"`guidance.near_units` must hold one [scale, offset] pair of finite numbers per entry of "
+                             f"guidance.near_dims ({len(dims)}), got {units!r}.")
 
 
 @GuidanceConfig.register_subclass("apg")
@@ -203,23 +244,48 @@ class ClassifierFreeGuidance:
         self._gate: Tensor | None = None  # (B,) bool: the state gate of the chunk being sampled
         self._gate_any = self._gate_all = True  # whether any / all of its samples are guided (read once, in observe)
 
-    def observe(self, state: Tensor | None) -> Tensor | None:
+    def observe(self, state: Tensor | None, batch: dict[str, Tensor] | None = None) -> Tensor | None:
         """Read the state gate from this chunk's ``observation.state`` (normalised), (B, D) or (B, T, D)
-        (the last step is the current one); returns the (B,) bool mask (True = guided), None without a gate."""
+        (the last step is the current one), and the near zone from ``batch[near_feature]`` (the same
+        shapes); returns the (B,) bool mask (True = guided), None without either."""
         cfg = self.config
         self._gate, self._gate_any, self._gate_all = None, True, True
-        if getattr(cfg, "gate_dim", None) is None:
+        gate = None
+        if getattr(cfg, "gate_dim", None) is not None:
+            if state is None:
+                raise ValueError("`guidance.gate_dim` reads observation.state, which this policy's batch does not have; "
+                                 "unset guidance.gate_dim / gate_below.")
+            current = state[:, -1] if state.ndim == 3 else state  # (B, D)
+            d = current.shape[-1]
+            if not -d <= cfg.gate_dim < d:
+                raise ValueError(f"`guidance.gate_dim` must index observation.state (size {d}), got {cfg.gate_dim}.")
+            gate = current[:, cfg.gate_dim] < cfg.gate_below
+        if getattr(cfg, "near_dims", None) is not None:
+            far = ~self._near(batch)
+            gate = far if gate is None else gate & far
+        if gate is None:
             return None
-        if state is None:
-            raise ValueError("`guidance.gate_dim` reads observation.state, which this policy's batch does not have; "
-                             "unset guidance.gate_dim / gate_below.")
-        current = state[:, -1] if state.ndim == 3 else state  # (B, D)
+        self._gate = gate
+        self._gate_any, self._gate_all = bool(gate.any()), bool(gate.all())
+        return gate
+
+    def _near(self, batch: dict[str, Tensor] | None) -> Tensor:
+        """(B,) bool: the samples whose two ``near_dims`` points are within ``near_within``."""
+        cfg = self.config
+        value = None if batch is None else batch.get(cfg.near_feature)
+        if value is None:
+            raise ValueError(f"`guidance.near_dims` reads {cfg.near_feature}, which this policy's batch does not have "
+                             f"(it has: {sorted(batch or {})}); set guidance.near_feature or unset near_dims / near_within.")
+        current = value[:, -1] if value.ndim == 3 else value  # (B, D)
         d = current.shape[-1]
-        if not -d <= cfg.gate_dim < d:
-            raise ValueError(f"`guidance.gate_dim` must index observation.state (size {d}), got {cfg.gate_dim}.")
-        self._gate = current[:, cfg.gate_dim] < cfg.gate_below
-        self._gate_any, self._gate_all = bool(self._gate.any()), bool(self._gate.all())
-        return self._gate
+        if not all(-d <= i < d for i in cfg.near_dims):
+            raise ValueError(f"`guidance.near_dims` must index {cfg.near_feature} (size {d}), got {cfg.near_dims}.")
+        x = current[:, list(cfg.near_dims)].float()  # (B, 2k)
+        if cfg.near_units is not None:
+            units = torch.tensor(cfg.near_units, dtype=x.dtype, device=x.device)  # (2k, 2)
+            x = x * units[:, 0] + units[:, 1]
+        k = x.shape[-1] // 2
+        return torch.linalg.vector_norm(x[:, :k] - x[:, k:], dim=-1) < cfg.near_within
 
     def effective_scale(self, step: int, num_steps: int) -> float:
         """w at this step: the scale on its schedule inside [start, stop), else 1."""

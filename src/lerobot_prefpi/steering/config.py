@@ -110,6 +110,11 @@ class SteerConfig:
     # robot's units (the WidowX gripper opening: 0.9 = while the fingers are closed, i.e. carrying); null: always
     guidance_gate_below: float | None = None
     guidance_gate_dim: int = -1  # the observation.state entry the gate reads (negative: from the end)
+    # no guidance (gate_off_scale's w) while two observed points are closer than this, in the robot's units: e.g.
+    # the WidowX's cube and plate, 0.10 m apart horizontally (--guidance_near_dims=[0,1,7,8]): the place; null: never
+    guidance_near_within: float | None = None
+    guidance_near_dims: list[int] | None = None  # 2k entries of guidance_near_feature: one point, then the other
+    guidance_near_feature: str = "observation.environment_state"
     condition_path: str = "embedding"  # embedding | mlp: the condition path when --policy.path is a plain checkpoint
     eval_rollouts: int = 0  # rollouts of the final policy pi_K into iter_K/ (no ranking, no training); 0 = none
     # with eval_rollouts: also roll out the starting policy pi_0 on the final evaluation's env seeds
@@ -145,6 +150,26 @@ class SteerConfig:
         if self.dataset.repo_id is None:
             self.dataset.repo_id = f"local/{self.output_dir.name}"
         self.validate()
+
+    def _check_near(self) -> None:
+        within, dims = self.guidance_near_within, self.guidance_near_dims
+        if within is None:
+            if dims is not None:
+                raise ValueError(f"`guidance_near_dims` names the near zone's two points; set `guidance_near_within` (the "
+                                 f"distance, the robot's units) too, or leave it null (got {dims!r}).")
+            return
+        if isinstance(within, bool) or not isinstance(within, (int, float)) or not math.isfinite(within) or within <= 0:
+            raise ValueError(f"`guidance_near_within` must be a finite distance > 0 (the robot's units) or null, got {within!r}.")
+        if (not isinstance(dims, (list, tuple)) or not dims or len(dims) % 2
+                or any(isinstance(d, bool) or not isinstance(d, int) for d in dims)):
+            raise ValueError(f"`guidance_near_dims` must be an even-length list of indices into {self.guidance_near_feature} "
+                             f"(one point, then the other: [0,1,7,8] for the WidowX's cube and plate x, y), got {dims!r}.")
+        if getattr(self.guidance, "near_dims", None) is not None:
+            raise ValueError("give the near zone once: `guidance_near_within` / `guidance_near_dims` (the robot's units; the "
+                             "driver converts them) or `guidance.near_dims` / `near_within` (with near_units), not both.")
+        if self.method != "prefpi":
+            raise ValueError(f"`guidance_near_within` shapes PrefPI's guidance; --method={self.method} deploys its policy "
+                             "unguided. Unset it.")
 
     def validate(self) -> None:
         if self.policy is None or self.policy.pretrained_path is None:
@@ -183,12 +208,14 @@ class SteerConfig:
             if self.method != "prefpi":
                 raise ValueError(f"`guidance_gate_below` gates PrefPI's guidance; --method={self.method} deploys "
                                  "its policy unguided. Unset it.")
+        self._check_near()
         off = getattr(self.guidance, "gate_off_scale", 1.0)
         if (off != 1.0 and self.guidance_gate_below is None and getattr(self.guidance, "gate_dim", None) is None
-                and not getattr(self.guidance, "unguided_dims", None)):
+                and not getattr(self.guidance, "unguided_dims", None) and self.guidance_near_within is None
+                and getattr(self.guidance, "near_dims", None) is None):
             raise ValueError(f"`guidance.gate_off_scale` is the w of the samples the state gate leaves out (and of "
-                             f"guidance.unguided_dims); set `guidance_gate_below` (or guidance.gate_dim / gate_below) or "
-                             f"guidance.unguided_dims too, or leave it 1 (got {off}).")
+                             f"guidance.unguided_dims and the near zone); set `guidance_gate_below` (or guidance.gate_dim / "
+                             f"gate_below), guidance.unguided_dims or `guidance_near_within` too, or leave it 1 (got {off}).")
         if self.post_success_steps < 0:
             raise ValueError(f"`post_success_steps` must be >= 0, got {self.post_success_steps}.")
         if self.condition_path not in CONDITION_PATHS:

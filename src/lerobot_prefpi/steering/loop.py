@@ -367,7 +367,9 @@ class SteeringRun:
             return CFGConfig(scale=0.0)
         if policy is None:
             return self.cfg.guidance
-        return gated(self.cfg.guidance, policy.config, pre, self.cfg.guidance_gate_below, self.cfg.guidance_gate_dim)
+        cfg = self.cfg
+        return gated(cfg.guidance, policy.config, pre, cfg.guidance_gate_below, cfg.guidance_gate_dim,
+                     cfg.guidance_near_within, cfg.guidance_near_dims, cfg.guidance_near_feature)
 
     def _check_output_dir(self) -> None:
         st = read_json(self.state_path)
