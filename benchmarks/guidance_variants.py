@@ -59,6 +59,15 @@ def parse_variant(spec: str):
     return draccus.decode(GuidanceConfig, fields)
 
 
+def variant_dir(spec: str) -> str:
+    """A folder name for a variant's rollouts: the spec with its separators replaced, long ones (near_units'
+    lists) cut and made unique by a hash."""
+    import hashlib
+
+    name = spec.replace(":", "_").replace(",", "_").replace("|", "_").replace("[", "").replace("]", "")
+    return name if len(name) <= 120 else f"{name[:100]}_{hashlib.sha1(spec.encode()).hexdigest()[:10]}"
+
+
 def widowx_process_env() -> None:
     """MuJoCo's offscreen backend and, offline, the shared Menagerie copy (unless already set)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -218,8 +227,7 @@ def main() -> None:
         for name, guidance in variants.items():
             set_guidance(policy, guidance)
             spec = name + suffix
-            results[spec] = rollout_stats(targets, policy, pre, post, args.rollouts,
-                                          out / spec.replace(":", "_").replace(",", "_").replace("|", "_"), args.seed,
+            results[spec] = rollout_stats(targets, policy, pre, post, args.rollouts, out / variant_dir(spec), args.seed,
                                           env_cfg.episode_length, args.metric)
             out.mkdir(parents=True, exist_ok=True)
             results_path.write_text(json.dumps({"checkpoint": str(args.policy), "metric": args.metric,
