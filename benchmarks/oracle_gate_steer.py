@@ -13,9 +13,12 @@ policy/guidance.py), which needs no patch.
         --gate-plate-beyond 0.10 --guided-dims 1,2,3,4,5 -- \\
         --policy.path=outputs/widowx_height/base/checkpoints/last/pretrained_model --env.type=prefpi_widowx ...
 
-With ``--place-branch cond`` (and ``--gate-gripper-below``, ``--gate-plate-beyond``) the policy keeps its
-own guidance everywhere (its own state gate, e.g. ``--guidance_gate_below``, included) except for the place:
+With ``--place-branch cond|uncond`` (and ``--gate-gripper-below``, ``--gate-plate-beyond``) the policy keeps
+its own guidance everywhere (its own state gate, e.g. ``--guidance_gate_below``, included) except for the place:
 while the fingers are closed and the cube is within ``--gate-plate-beyond`` of the plate, that branch alone.
+With ``uncond`` and ``--guidance.gate_off_scale=0`` this is the driver's near zone,
+``--guidance_near_within=0.10 '--guidance_near_dims=[0,1,7,8]'`` (policy/guidance.py), which needs no patch
+(the same rollouts at evaluation: docs/benchmarks.md, issue 13, ninth session).
 
 Everything after ``--`` goes to ``lerobot-prefpi-steer`` unchanged (resumable with its
 ``--resume=true``); the patch applies to every rollout of the run (the final evaluation and
