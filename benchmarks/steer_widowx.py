@@ -39,7 +39,7 @@ def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
                f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
                f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={1000 + 7919 * seed}",
                f"--guidance.scale={args.w}", f"--eval_rollouts={args.eval_rollouts or args.rollouts}",
-               *args.extra,
+               *args.extra, *(args.prefpi_extra if method == "prefpi" else []),
                f"--output_dir={out}", "--progress=false",
                f"--resume={str((out / 'state.json').is_file()).lower()}"]
         print(" ".join(cmd), flush=True)
@@ -68,6 +68,9 @@ def main() -> None:
     p.add_argument("--w", type=float, default=5.0)
     p.add_argument("--extra", action="append", default=[], metavar="OPTION",
                    help="one more lerobot-prefpi-steer option for every run (repeatable), e.g. --extra=--guidance.type=apg")
+    p.add_argument("--prefpi-extra", action="append", default=[], metavar="OPTION",
+                   help="one more lerobot-prefpi-steer option for the PrefPI runs only (repeatable): options the driver "
+                        "refuses for the baselines, e.g. --prefpi-extra=--guidance_gate_below=0.9")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
     p.add_argument("--demos-highest", type=float, default=None,
                    help="the demonstrations' highest value of --metric, for the count of final rollouts above it "
