@@ -168,18 +168,24 @@ class CFGConfig(GuidanceConfig):
                 raise ValueError(f"`guidance.near_units` converts `guidance.near_dims`' entries; set near_dims / "
                                  f"near_within too, or leave it null (got {units!r}).")
             return
-        if (not isinstance(dims, (list, tuple)) or not dims or len(dims) % 2
-                or any(isinstance(d, bool) or not isinstance(d, int) for d in dims)):
-            raise ValueError(f"`guidance.near_dims` must be an even-length list of indices into {self.near_feature} "
-                             f"(the first half one point, the second another, e.g. [0, 1, 7, 8]), got {dims!r}.")
-        if isinstance(within, bool) or not isinstance(within, (int, float)) or not math.isfinite(within) or within <= 0:
-            raise ValueError(f"`guidance.near_within` must be a finite distance > 0, got {within!r}.")
+        check_near_zone(dims, within, self.near_feature, "guidance.near_dims", "guidance.near_within")
         if units is not None and (not isinstance(units, (list, tuple)) or len(units) != len(dims) or any(
                 not isinstance(u, (list, tuple)) or len(u) != 2 or any(
                     isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in u)
                 for u in units)):
             raise ValueError(f"`guidance.near_units` must hold one [scale, offset] pair of finite numbers per entry of "
                              f"guidance.near_dims ({len(dims)}), got {units!r}.")
+
+
+def check_near_zone(dims, within, feature: str, dims_field: str, within_field: str, unit: str = "") -> None:
+    """The near zone's two points and distance, as the policy's config and the driver's take them: ``dims``
+    an even-length list of indices into ``feature``, ``within`` a finite distance > 0 (``unit`` says in what)."""
+    if (not isinstance(dims, (list, tuple)) or not dims or len(dims) % 2
+            or any(isinstance(d, bool) or not isinstance(d, int) for d in dims)):
+        raise ValueError(f"`{dims_field}` must be an even-length list of indices into {feature} (the first half one "
+                         f"point, the second another, e.g. [0, 1, 7, 8]: the WidowX's cube and plate x, y), got {dims!r}.")
+    if isinstance(within, bool) or not isinstance(within, (int, float)) or not math.isfinite(within) or within <= 0:
+        raise ValueError(f"`{within_field}` must be a finite distance > 0{unit}, got {within!r}.")
 
 
 @GuidanceConfig.register_subclass("apg")

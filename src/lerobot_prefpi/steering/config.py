@@ -21,7 +21,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig
 
-from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
+from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig, check_near_zone
 from lerobot_prefpi.steering.dpo import DPOSettings
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.train import TrainSettings
@@ -158,12 +158,8 @@ class SteerConfig:
                 raise ValueError(f"`guidance_near_dims` names the near zone's two points; set `guidance_near_within` (the "
                                  f"distance, the robot's units) too, or leave it null (got {dims!r}).")
             return
-        if isinstance(within, bool) or not isinstance(within, (int, float)) or not math.isfinite(within) or within <= 0:
-            raise ValueError(f"`guidance_near_within` must be a finite distance > 0 (the robot's units) or null, got {within!r}.")
-        if (not isinstance(dims, (list, tuple)) or not dims or len(dims) % 2
-                or any(isinstance(d, bool) or not isinstance(d, int) for d in dims)):
-            raise ValueError(f"`guidance_near_dims` must be an even-length list of indices into {self.guidance_near_feature} "
-                             f"(one point, then the other: [0,1,7,8] for the WidowX's cube and plate x, y), got {dims!r}.")
+        check_near_zone(dims, within, self.guidance_near_feature, "guidance_near_dims", "guidance_near_within",
+                        " (the robot's units) or null")
         if getattr(self.guidance, "near_dims", None) is not None:
             raise ValueError("give the near zone once: `guidance_near_within` / `guidance_near_dims` (the robot's units; the "
                              "driver converts them) or `guidance.near_dims` / `near_within` (with near_units), not both.")
