@@ -71,6 +71,8 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
      r"`guidance_near_within` shapes PrefPI's guidance; --method=dpo"),
     (["--env.type=prefpi_widowx", "--train.reference_cond_weight=0.3"],
      r"`train.reference_cond_weight` .* needs `train.reference_weight` > 0"),
+    (["--env.type=prefpi_widowx", "--train.reference_weight=1", "--train.reference_noise_above=1.2"],
+     r"`train.reference_noise_above` must be a fraction of the noise schedule in \[0, 1\) .*got 1.2"),
 ])
 def test_steer_bad_arguments_end_in_one_line(base, monkeypatch, capsys, tmp_path, args, message):
     code, err = run_main(monkeypatch, capsys, "steer", [f"--policy.path={base}", *args,

@@ -405,7 +405,7 @@ _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ra
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
                    "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference", "branch_difference_weight",
                    "init", "reference_state_above", "reference_state_dim", "reference_hold_before_s",
-                   "reference_cond_weight")
+                   "reference_cond_weight", "reference_noise_above")
 
 
 _UNRECORDED = object()  # a setting the run's state does not record (started by an older version)

@@ -78,6 +78,11 @@ class TrainSettings:
     # with reference_state_above: also hold the frames up to this many seconds before that entry next rises above
     # it (for the gripper: the descent and the release), so that only the lift and the transport are free
     reference_hold_before_s: float = 0.0
+    # with reference_weight > 0: hold only the training samples whose diffusion timestep is at least this fraction
+    # of the noise schedule (the noisy ones, which set a chunk's coarse shape); below it both branches train free,
+    # so the fine structure the late sampling steps refine comes from each branch's own data (D_acc, D+) rather
+    # than one branch's from pi_0's; 0 = every timestep
+    reference_noise_above: float = 0.0
     # the weights each fine-tune starts from: previous = pi_k (the paper's warm start) | start = pi_0 every
     # iteration (pi_{k+1} is one fine-tune of the starting policy on D_acc and D+: the data compound, the weights'
     # drift does not)
@@ -121,6 +126,12 @@ class TrainSettings:
                 raise ValueError(f"`train.reference_cond_weight` weighs the reference penalty on the [cfg] branch; it "
                                  f"needs `train.reference_weight` > 0 (the unconditional branch's), got "
                                  f"{self.reference_weight}.")
+        if not (isinstance(self.reference_noise_above, (int, float)) and 0.0 <= self.reference_noise_above < 1.0):
+            raise ValueError(f"`train.reference_noise_above` must be a fraction of the noise schedule in [0, 1) "
+                             f"(0 = every timestep held), got {self.reference_noise_above!r}.")
+        if self.reference_noise_above > 0 and self.reference_weight <= 0:
+            raise ValueError(f"`train.reference_noise_above` chooses the timesteps the reference penalty holds; it "
+                             f"needs `train.reference_weight` > 0, got {self.reference_weight}.")
         if not (math.isfinite(self.branch_difference_weight) and self.branch_difference_weight >= 0):
             raise ValueError(f"`train.branch_difference_weight` must be a finite number >= 0 (0 = off), "
                              f"got {self.branch_difference_weight}.")
@@ -366,7 +377,7 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
                              f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
         if settings.reference_state_above is not None:
             check_state_dim(policy.config, settings.reference_state_dim)
-        penalty = ReferencePenalty(policy, reference)
+        penalty = ReferencePenalty(policy, reference, noise_above=settings.reference_noise_above)
     difference = None
     if settings.branch_difference_weight > 0 and cond:
         if getattr(policy.config, "backbone_type", None) != "diffusion":
@@ -520,17 +531,25 @@ class ReferencePenalty(UNetForwardRecord):
     conditional branch then carried all of the fine-tune's drift, multiplied by w.
     """
 
-    def __init__(self, policy, reference):
+    def __init__(self, policy, reference, noise_above: float = 0.0):
         super().__init__(policy)
         self.reference = reference
+        # ``noise_above`` > 0: only the samples noised at timestep >= that fraction of the schedule count
+        self.min_timestep = 0
+        if noise_above > 0:
+            steps = policy._diffusion().noise_scheduler.config.num_train_timesteps
+            self.min_timestep = math.ceil(noise_above * steps)
 
     def __call__(self, batch: dict, held: torch.Tensor | None = None) -> torch.Tensor:
         """``held`` (B,) bool: the samples held (the others count 0 in the batch mean), or (B,) float: each
-        sample's weight; None = all, weight 1."""
+        sample's weight; None = all, weight 1. With ``noise_above`` the samples noised below that part of the
+        schedule count 0 too."""
         noisy, timesteps, pred = self.take()
         with torch.no_grad():
             target = self.reference.unet_prediction(batch, noisy, timesteps)
         per_sample = ((pred - target) ** 2).flatten(1).mean(1)
+        if self.min_timestep > 0:
+            per_sample = per_sample * (timesteps.to(per_sample.device) >= self.min_timestep).to(per_sample.dtype)
         if held is not None:
             per_sample = per_sample * held.to(per_sample.device, per_sample.dtype)
         return per_sample.mean()
