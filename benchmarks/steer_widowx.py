@@ -39,6 +39,7 @@ def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
                f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
                f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={1000 + 7919 * seed}",
                f"--guidance.scale={args.w}", f"--eval_rollouts={args.eval_rollouts or args.rollouts}",
+               *(["--preference.lower=true"] if args.lower_is_better else []),
                *args.extra, *(args.prefpi_extra if method == "prefpi" else []),
                f"--output_dir={out}", "--progress=false",
                f"--resume={str((out / 'state.json').is_file()).lower()}"]
@@ -55,7 +56,9 @@ def main() -> None:
     p.add_argument("--preference", default="height")
     p.add_argument("--metric", default="max_height_grasped")
     p.add_argument("--lower-is-better", action="store_true",
-                   help="the preferred direction of --metric is down (implied by --preference time)")
+                   help="prefer lower values of --metric: every run gets --preference.lower=true (the inverted "
+                        "control of the height preference; implied by --preference time), its runs go to "
+                        "<out>/<preference>_lower_K.._N..")
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--rollouts", type=int, default=50)
     p.add_argument("--eval-rollouts", type=int, default=0, help="rollouts of the final policy (default: --rollouts)")
@@ -86,7 +89,8 @@ def main() -> None:
     if "MENAGERIE_ROOT" not in env and (menagerie / "trossen_wx250s").is_dir():
         env["MENAGERIE_ROOT"] = str(menagerie)
     args.env = env
-    tag = f"{args.preference}_K{args.iterations}_N{args.rollouts}"
+    inverted = "_lower" if args.lower_is_better and args.preference != "time" else ""
+    tag = f"{args.preference}{inverted}_K{args.iterations}_N{args.rollouts}"
     results: dict[str, list[list[dict]]] = {}
     for method in args.methods:
         dirs = [args.out / tag / f"{method}_seed{s}" for s in args.seeds]
@@ -161,6 +165,8 @@ def main() -> None:
               + f" per seed; highest {max((max(f) for f in finals if f), default=float('nan')):.4f}")
     if "prefpi" in summary and sign > 0:
         goals(summary, args)
+    elif "prefpi" in summary:
+        control(summary)
     (args.out / tag).mkdir(parents=True, exist_ok=True)
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
     _plot(summary, m, args.out / tag / "headline.png")
@@ -207,6 +213,24 @@ def goals(summary: dict, args) -> None:
     succ = pre["success"][-1]
     print(f"  final success {100 * succ:.0f}% ± {100 * pre['success_std'][-1]:.0f} over {pre['seeds']} seed(s) "
           f"(goal >= 90%: {'met' if succ >= 0.9 else 'missed'})")
+
+
+def control(summary: dict) -> list[bool]:
+    """The inverted control (lower preferred): did each method's final policy go down from the base, over all
+    rollouts and over successful ones (on the same scenes where --eval_base ran)? Prints a line per method and
+    returns, for PrefPI, [all rollouts went down, successful rollouts went down]."""
+    print("\n== control: lower preferred, the final policy should be below the base ==")
+    verdict = []
+    for method, s in summary.items():
+        parts = []
+        for suffix, label in (("", "all rollouts"), ("_successful", "successful rollouts")):
+            ratio = s.get(f"ratio_same_scenes{suffix}", s.get(f"ratio_last_vs_first{suffix}", float("nan")))
+            down = bool(ratio < 1.0)
+            parts.append(f"{label} {ratio:.2f}x ({'down: met' if down else 'not down: missed'})")
+            if method == "prefpi":
+                verdict.append(down)
+        print(f"  {method}: " + "; ".join(parts) + f"; final success {100 * s['success'][-1]:.0f}%")
+    return verdict
 
 
 def _plot(summary: dict, metric: str, path: Path) -> None:

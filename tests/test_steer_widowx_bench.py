@@ -24,10 +24,41 @@ def test_prefpi_extra_options_reach_the_prefpi_runs_only(tmp_path, monkeypatch):
     monkeypatch.setattr(steer_widowx.subprocess, "run", fake_run)
     args = SimpleNamespace(policy="base", scene=0.2, mirror=False, preference="height", iterations=4, rollouts=50,
                            n_envs=10, ft_steps=300, batch_size=64, lr=3e-5, w=8.0, eval_rollouts=0, env={},
-                           extra=["--train.ema_decay=0.995"], prefpi_extra=["--guidance_gate_below=0.9"])
+                           extra=["--train.ema_decay=0.995"], prefpi_extra=["--guidance_gate_below=0.9"],
+                           lower_is_better=False)
     for method in ("prefpi", "ifbc", "dpo"):
         assert steer_widowx.run_method(args, method, 1, tmp_path / method) == [{"iteration": 0}]
     assert "--guidance_gate_below=0.9" in seen["--method=prefpi"]
     for method in ("--method=ifbc", "--method=dpo"):
         assert "--guidance_gate_below=0.9" not in seen[method] and "--train.ema_decay=0.995" in seen[method]
     assert "--seed=8919" in seen["--method=prefpi"] and "--iterations=4" in seen["--method=dpo"]
+
+
+def test_lower_is_better_prefers_lower_in_every_run(tmp_path, monkeypatch):
+    """--lower-is-better (the inverted control) reaches the driver as --preference.lower=true, for every method;
+    without it no run is told to prefer lower."""
+    seen = {}
+
+    def fake_run(cmd, **kw):
+        out = Path(next(c for c in cmd if c.startswith("--output_dir=")).split("=", 1)[1])
+        seen[out.name] = cmd
+        out.mkdir(parents=True)
+        (out / "summary.json").write_text(json.dumps({"history": [{"iteration": 0}]}))
+
+    monkeypatch.setattr(steer_widowx.subprocess, "run", fake_run)
+    common = dict(policy="base", scene=0.2, mirror=False, preference="height", iterations=2, rollouts=10, n_envs=2,
+                  ft_steps=10, batch_size=8, lr=3e-5, w=8.0, eval_rollouts=0, env={}, extra=[], prefpi_extra=[])
+    for method in ("prefpi", "ifbc"):
+        steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=True), method, 0, tmp_path / f"lower_{method}")
+    steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=False), "prefpi", 0, tmp_path / "higher")
+    assert "--preference.lower=true" in seen["lower_prefpi"] and "--preference.lower=true" in seen["lower_ifbc"]
+    assert not any("preference.lower" in c for c in seen["higher"])
+
+
+def test_control_says_whether_the_final_policy_went_down(capsys):
+    summary = {"prefpi": {"ratio_same_scenes": 0.87, "ratio_same_scenes_successful": 1.04, "success": [0.9, 0.94]},
+               "ifbc": {"ratio_last_vs_first": 0.8, "ratio_last_vs_first_successful": 0.9, "success": [0.9, 0.8]}}
+    assert steer_widowx.control(summary) == [True, False]
+    out = capsys.readouterr().out
+    assert "prefpi: all rollouts 0.87x (down: met); successful rollouts 1.04x (not down: missed)" in out
+    assert "ifbc: all rollouts 0.80x (down: met)" in out
