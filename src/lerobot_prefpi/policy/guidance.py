@@ -35,6 +35,13 @@ w, the samples whose two points — the first and the second half of ``near_dims
 (Euclidean, in the units ``near_units`` converts the normalised entries to; the driver's
 ``--guidance_near_within`` writes them from the policy's preprocessor, in the robot's units). On the WidowX
 sim with the cube's and the plate's x, y (``[0, 1, 7, 8]``): no guidance over the plate, for the place.
+And one over the chunk's time axis, the **smooth guidance term** (``smooth_degree``, ``smooth_from``): from
+progress ``smooth_from`` on, the guidance term ``pred_cond - pred_uncond`` is replaced by its least-squares fit,
+per sample and action dimension, by a polynomial of degree ``smooth_degree`` in the chunk's time, and only that
+fit is extrapolated: ``pred = pred_cond + (w - 1) fit`` (the rest of the term keeps w = 1, the conditional
+branch's). With degree 1 the guided chunk's second differences over time are the conditional branch's: guidance
+shifts and tilts a chunk but adds no jerk within it (the prediction's map to the sample is affine per element in
+DDPM/DDIM and flow-matching steps, so neither does the sample's). Only ``cfg`` has it.
 
 Variants (``--policy.guidance.type=``), the combination formulas taken from diffusers'
 ``diffusers.guiders`` (pinned in pyproject: its API is marked experimental), not re-derived:
@@ -109,6 +116,11 @@ class CFGConfig(GuidanceConfig):
             guidance (``gate_off_scale``'s w), whatever the state gate says.
         near_units: per entry of ``near_dims``, ``[scale, offset]`` taking the normalised entry to the
             unit ``near_within`` is in (``x = scale * n + offset``); None = the normalised units.
+        smooth_degree: with it, at the steps from ``smooth_from`` on, only the guidance term's least-squares
+            polynomial fit of this degree (>= 0) over the chunk's time axis is extrapolated; the residual takes
+            w = 1 (module docstring). None = the whole term, at every step.
+        smooth_from: the fraction of the sampling trajectory, in [0, 1), from which ``smooth_degree`` applies
+            (0 = every guided step; 0.5 = the later half, the steps that shape a chunk's fine structure).
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -124,6 +136,8 @@ class CFGConfig(GuidanceConfig):
     near_dims: list[int] | None = None  # ... 2k entries: two points; samples whose points are ...
     near_within: float | None = None  # ... closer than this are left out of guidance (gate_off_scale's w)
     near_units: list[list[float]] | None = None  # per near_dims entry [scale, offset] to near_within's unit
+    smooth_degree: int | None = None  # from smooth_from on, extrapolate only a polynomial fit of this degree ...
+    smooth_from: float = 0.0  # ... over the chunk's time of the guidance term (the rest: w = 1); null = off
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -157,6 +171,19 @@ class CFGConfig(GuidanceConfig):
             raise ValueError(f"`guidance.unguided_dims` must be a non-empty list of distinct action indices (or null), "
                              f"got {dims!r}.")
         self._check_near()
+        self._check_smooth()
+
+    def _check_smooth(self) -> None:
+        degree = self.smooth_degree
+        if degree is not None and (isinstance(degree, bool) or not isinstance(degree, int) or degree < 0):
+            raise ValueError(f"`guidance.smooth_degree` must be a polynomial degree >= 0 (1 = a line over the chunk: "
+                             f"no added jerk) or null, got {degree!r}.")
+        start = self.smooth_from
+        if isinstance(start, bool) or not isinstance(start, (int, float)) or not 0.0 <= start < 1.0:
+            raise ValueError(f"`guidance.smooth_from` must be a fraction of the denoising steps in [0, 1), got {start!r}.")
+        if degree is None and start != 0.0:
+            raise ValueError(f"`guidance.smooth_from` says from where `guidance.smooth_degree` applies; set "
+                             f"smooth_degree too or leave smooth_from 0 (got {start}).")
 
     def _check_near(self) -> None:
         dims, within, units = self.near_dims, self.near_within, self.near_units
@@ -188,6 +215,39 @@ def check_near_zone(dims, within, feature: str, dims_field: str, within_field: s
         raise ValueError(f"`{within_field}` must be a finite distance > 0{unit}, got {within!r}.")
 
 
+def _refuse_smooth(config: CFGConfig, name: str) -> None:
+    if config.smooth_degree is not None:
+        raise ValueError(f"`guidance.smooth_degree` smooths the plain CFG term; --guidance.type={name} combines the "
+                         f"branches its own way: use --guidance.type=cfg, or leave smooth_degree null "
+                         f"(got {config.smooth_degree}).")
+
+
+def polynomial_fit(term: Tensor, degree: int) -> Tensor:
+    """The least-squares fit of ``term`` (B, T, D) along T by polynomials of ``degree`` in time, (B, T, D);
+    ``degree >= T - 1`` returns ``term`` itself."""
+    if term.ndim != 3:
+        raise ValueError(f"`guidance.smooth_degree` fits the guidance term over the chunk's time axis: it needs a "
+                         f"(batch, time, action) prediction, got shape {tuple(term.shape)}.")
+    t = term.shape[1]
+    if degree >= t - 1:
+        return term
+    return torch.einsum("ts,bsd->btd", _projection(t, degree, term.device, term.dtype), term)
+
+
+_PROJECTIONS: dict[tuple, Tensor] = {}
+
+
+def _projection(t: int, degree: int, device, dtype) -> Tensor:
+    """(T, T) orthogonal projection onto the polynomials of ``degree`` on T equally spaced times."""
+    key = (t, degree, str(device), dtype)
+    if key not in _PROJECTIONS:
+        x = torch.linspace(-1.0, 1.0, t, dtype=torch.float64)
+        v = torch.stack([x ** k for k in range(degree + 1)], dim=1)  # (T, degree + 1)
+        q, _ = torch.linalg.qr(v)
+        _PROJECTIONS[key] = (q @ q.T).to(device=device, dtype=dtype)
+    return _PROJECTIONS[key]
+
+
 @GuidanceConfig.register_subclass("apg")
 @dataclass
 class APGConfig(CFGConfig):
@@ -208,6 +268,7 @@ class APGConfig(CFGConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _refuse_smooth(self, "apg")
         if not math.isfinite(self.norm_threshold) or self.norm_threshold < 0:
             raise ValueError(f"`guidance.norm_threshold` must be >= 0 (0 = no cap), got {self.norm_threshold}.")
         if not math.isfinite(self.eta) or self.eta < 0:
@@ -230,6 +291,7 @@ class CFGZeroStarConfig(CFGConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _refuse_smooth(self, "cfg_zero_star")
         if self.zero_init_steps < 0:
             raise ValueError(f"`guidance.zero_init_steps` must be >= 0, got {self.zero_init_steps}.")
 
@@ -392,6 +454,9 @@ class ClassifierFreeGuidance:
                 self._momentum = MomentumBuffer(cfg.momentum)
             return normalized_guidance(pred_cond, pred_uncond, scale, self._momentum, cfg.eta,
                                        cfg.norm_threshold, use_original_formulation=False)
+        degree = getattr(cfg, "smooth_degree", None)
+        if degree is not None and step / num_steps >= cfg.smooth_from:
+            return pred_cond + (scale - 1.0) * polynomial_fit(pred_cond - pred_uncond, degree)
         return pred_uncond + scale * (pred_cond - pred_uncond)
 
     def combine_batched(self, pred: Tensor, step: int, num_steps: int) -> Tensor:
