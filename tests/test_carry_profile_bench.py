@@ -40,3 +40,28 @@ def test_profile_splits_successful_and_preferred_and_measures_the_held_frames(tm
 
 def test_carry_stats_of_a_rollout_that_never_held_the_cube_is_none():
     assert carry_profile.carry_stats({"trajectory": {"cube_height": list(np.zeros(5)), "grasped": [False] * 5}}) is None
+
+
+def test_chunk_joins_split_the_arms_second_difference_at_the_joins_between_chunks():
+    # chunks of 4: a ramp inside each chunk (no second difference) with a jump of 0.1 where a chunk starts
+    t = np.arange(12)
+    arm = 0.01 * t + 0.1 * (t // 4)
+    actions = np.stack([arm, 2 * arm, np.full(12, 0.7)], axis=1)  # two arm joints and the gripper (left out)
+    held = np.ones(12, bool)
+    out = carry_profile.chunk_joins(actions, held, chunk=4)
+    # joins: frames 3, 4, 7, 8, 11 (t or t + 1 starts a chunk; 11 has no t + 1): |d2| = 0.1 (joint 0), 0.2 (joint 1)
+    assert out["join"] == pytest.approx(0.15) and out["inside"] == pytest.approx(0.0, abs=1e-12)
+    assert carry_profile.chunk_joins(actions, np.zeros(12, bool), chunk=4) is None  # never held
+
+
+def test_profile_reads_the_chunk_from_the_policy_and_adds_the_join_columns(tmp_path):
+    it0 = tmp_path / "iter_000"
+    _episode(it0, 0, [0.0] + [0.05] * 11, [False] + [True] * 11)
+    t = np.arange(12)
+    np.savez(it0 / "rollouts" / "ep_0000.npz", action=np.stack([0.1 * (t // 3), np.zeros(12)], axis=1))
+    (it0 / "pretrained_model").mkdir()
+    (it0 / "pretrained_model" / "config.json").write_text(json.dumps({"backbone": {"n_action_steps": 3}}))
+    (row,) = carry_profile.run_profile(tmp_path)
+    assert row["join"] == pytest.approx(0.1) and row["inside"] == pytest.approx(0.0, abs=1e-12)
+    (row,) = carry_profile.run_profile(tmp_path, chunk=4)  # a wrong chunk blurs the split
+    assert row["inside"] > 0
