@@ -50,14 +50,14 @@ def chunk_joins(actions: np.ndarray, held: np.ndarray, chunk: int) -> dict | Non
     empty."""
     a = np.asarray(actions, float)[:, :-1]
     n = min(len(a), len(held))
-    join, inside = [], []
-    for t in range(1, n - 1):
-        if held[t]:
-            d2 = float(np.abs(a[t + 1] - 2 * a[t] + a[t - 1]).mean())
-            (join if t % chunk == 0 or (t + 1) % chunk == 0 else inside).append(d2)
-    if not join or not inside:
+    d2 = np.abs(np.diff(a[:n], 2, axis=0)).mean(1)  # frame t = 1 .. n - 2
+    t = np.arange(1, n - 1)
+    at_join = (t % chunk == 0) | ((t + 1) % chunk == 0)
+    kept = np.asarray(held[:n], bool)[1:n - 1]
+    join, inside = d2[kept & at_join], d2[kept & ~at_join]
+    if not len(join) or not len(inside):
         return None
-    return {"join": float(np.mean(join)), "inside": float(np.mean(inside))}
+    return {"join": float(join.mean()), "inside": float(inside.mean())}
 
 
 def policy_chunk(run_dir: Path) -> int | None:
