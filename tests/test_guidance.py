@@ -134,6 +134,9 @@ def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     (lambda: CFGConfig(smooth_from=0.5), "guidance.smooth_from"),
     (lambda: APGConfig(smooth_degree=1), "guidance.smooth_degree"),
     (lambda: CFGZeroStarConfig(smooth_degree=1), "guidance.smooth_degree"),
+    (lambda: CFGConfig(join_hold=-1), "guidance.join_hold"),
+    (lambda: CFGConfig(join_hold=1.5), "guidance.join_hold"),
+    (lambda: APGConfig(join_hold=True), "guidance.join_hold"),
 ])
 def test_bad_values_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):

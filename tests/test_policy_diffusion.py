@@ -393,6 +393,55 @@ def test_action_bounds_bound_every_sampled_action(plain_checkpoint):
     assert cfg.action_bounds == [[-1.0, 1.0], [0.0, 2.0]]
 
 
+def _two_chunks(policy, noise):
+    """select_action over two chunks from one reset: each chunk's whole sample, (B, horizon, D) twice."""
+    torch.manual_seed(5)
+    policy.reset()
+    model, plans = policy.backbone.diffusion, []
+    for _ in range(2 * policy.config.n_action_steps):
+        policy.select_action({k: v[:, -1] for k, v in obs_batch().items()}, noise=noise)
+        if model.last_sample is not None and (not plans or model.last_sample is not plans[-1]):
+            plans.append(model.last_sample)
+    return plans
+
+
+def test_join_hold_starts_each_chunk_where_the_previous_plan_was(plain_checkpoint):
+    """guidance.join_hold: the second chunk's entry 0 is what the first planned for that step (its entry
+    n_action_steps); the overlap moves towards that plan; the first chunk, and a chunk after reset(), are
+    sampled as without the hold, bit for bit."""
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+
+    _, ckpt = plain_checkpoint
+    noise = torch.randn(3, 8, 2)
+    chunks = {}
+    for hold in (0, 1, 4):
+        policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu",
+                                                      guidance=CFGConfig(scale=3.0, join_hold=hold)).eval()
+        chunks[hold] = _two_chunks(policy, noise)
+        assert len(chunks[hold]) == 2
+        after_reset = _two_chunks(policy, noise)[0]
+        torch.testing.assert_close(after_reset, chunks[0][0], atol=0, rtol=0)
+    k = 4  # n_action_steps: the first chunk's entry k is the second chunk's entry 0
+    for hold in (0, 1, 4):
+        torch.testing.assert_close(chunks[hold][0], chunks[0][0], atol=0, rtol=0)
+    gap = {h: (c[1][:, :4] - c[0][:, k:k + 4]).abs() for h, c in chunks.items()}  # (B, 4, D)
+    assert gap[0][:, 0].mean() > 0.1  # without the hold the chunks disagree at the join
+    for hold in (1, 4):
+        assert gap[hold][:, 0].max() < 1e-3 * max(1.0, chunks[hold][0].abs().max().item())
+    assert gap[4][:, 1:].mean() < gap[0][:, 1:].mean()  # the held entries after the join move to the plan too
+    assert not torch.equal(chunks[1][1][:, 1:], chunks[0][0][:, k + 1:k + 8])  # but the chunk is sampled anew
+
+
+def test_join_hold_refuses_a_plan_of_another_batch(plain_checkpoint):
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+
+    _, ckpt = plain_checkpoint
+    policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", guidance=CFGConfig(join_hold=2)).eval()
+    policy.backbone.diffusion.join_reference = torch.zeros(5, 2, 2)
+    with pytest.raises(ValueError, match=r"guidance\.join_hold.*\(5, 2, 2\).*\(3, 8, 2\).*reset"):
+        policy.predict_action_chunk(obs_batch())
+
+
 @pytest.mark.parametrize("bounds, match", [
     ([[-1, 1]], r"one \[low, high\] per action dimension \(2\), got 1"),
     ([[1, -1], [-1, 1]], r"low < high.*dimensions \[0\]"),

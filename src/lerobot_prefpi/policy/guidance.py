@@ -35,6 +35,9 @@ w, the samples whose two points — the first and the second half of ``near_dims
 (Euclidean, in the units ``near_units`` converts the normalised entries to; the driver's
 ``--guidance_near_within`` writes them from the policy's preprocessor, in the robot's units). On the WidowX
 sim with the cube's and the plate's x, y (``[0, 1, 7, 8]``): no guidance over the plate, for the place.
+And one across action chunks, the **join hold** (``join_hold``, diffusion backbone): each new chunk's first entries
+are held to the previous chunk's plan for the same time steps (inpainting in the predicted clean chunk, at every
+denoising step), so whatever guidance does to one chunk, the next one starts where it left off.
 And one over the chunk's time axis, the **smooth guidance term** (``smooth_degree``, ``smooth_from``): from
 progress ``smooth_from`` on, the guidance term ``pred_cond - pred_uncond`` is replaced by its least-squares fit,
 per sample and action dimension, by a polynomial of degree ``smooth_degree`` in the chunk's time, and only that
@@ -121,6 +124,12 @@ class CFGConfig(GuidanceConfig):
             w = 1 (module docstring). None = the whole term, at every step.
         smooth_from: the fraction of the sampling trajectory, in [0, 1), from which ``smooth_degree`` applies
             (0 = every guided step; 0.5 = the later half, the steps that shape a chunk's fine structure).
+        join_hold: diffusion backbone, ``select_action``: the first this many entries of each new action chunk
+            are held to what the previous chunk planned for the same time steps, with weights falling linearly
+            from 1 (entry 0: the action just executed) to ``1 / join_hold``, in the predicted clean chunk at
+            every denoising step (inpainting, as in real-time chunking); so guidance cannot make consecutive
+            chunks jump where they meet. 0 = off (LeRobot's sampling). Not a combination of the branches: it
+            applies whatever the type and w.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -138,6 +147,7 @@ class CFGConfig(GuidanceConfig):
     near_units: list[list[float]] | None = None  # per near_dims entry [scale, offset] to near_within's unit
     smooth_degree: int | None = None  # from smooth_from on, extrapolate only a polynomial fit of this degree ...
     smooth_from: float = 0.0  # ... over the chunk's time of the guidance term (the rest: w = 1); null = off
+    join_hold: int = 0  # diffusion: hold a new chunk's first join_hold entries to the previous chunk's plan; 0 = off
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -172,6 +182,10 @@ class CFGConfig(GuidanceConfig):
                              f"got {dims!r}.")
         self._check_near()
         self._check_smooth()
+        hold = self.join_hold
+        if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
+            raise ValueError(f"`guidance.join_hold` must be a number of chunk entries >= 0 (0 = off; 1 = the join "
+                             f"itself), got {hold!r}.")
 
     def _check_smooth(self) -> None:
         degree = self.smooth_degree

@@ -18,6 +18,11 @@ action chunk in normalised units, applied at every scheduler step in place of th
 scalar ``clip_sample_range`` (the predicted noise is made consistent with the clipped sample, as
 diffusers' ``use_clipped_model_output`` does). None leaves LeRobot's scheduler untouched.
 
+Join hold (``guidance.join_hold``): with ``select_action``, each new chunk's first entries are held to
+what the previous chunk planned for the same time steps (its entries ``n_action_steps ..``), in the
+predicted clean chunk at every scheduler step, with weights falling from 1 at entry 0 (the action just
+executed). The plan is kept on the policy and cleared by ``reset()``.
+
 Guided sampling: observation features are encoded once; at every scheduler step the UNet runs
 once on ``[uncond; cond]`` (2B) and the two noise predictions are combined by
 :class:`~lerobot_prefpi.policy.guidance.ClassifierFreeGuidance`. A step that needs only one
@@ -40,6 +45,7 @@ from lerobot.policies.diffusion.modeling_diffusion import (
 )
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import get_device_from_parameters, get_dtype_from_parameters
+from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot.utils.import_utils import require_package
 
 from lerobot_prefpi.policy.condition import CONDITION_KEY
@@ -98,6 +104,8 @@ class PrefPIDiffusionModel(DiffusionModel):
                                                nn.Linear(condition_mlp_dim, width))
             nn.init.zeros_(self.condition_mlp[-1].weight)
             nn.init.zeros_(self.condition_mlp[-1].bias)
+        self.join_reference: Tensor | None = None  # (B, n, action_dim): the previous plan for the next chunk's first n
+        self.last_sample: Tensor | None = None  # (B, horizon, action_dim): the chunk sampled last (normalised)
         bounds = None if action_bounds is None else torch.as_tensor(action_bounds, dtype=torch.float32)
         self.register_buffer("action_bounds", bounds, persistent=False)  # (action_dim, 2) or None
         if bounds is not None:  # the bounds replace the scheduler's scalar clip
@@ -138,16 +146,44 @@ class PrefPIDiffusionModel(DiffusionModel):
         out = self.unet(sample, timestep, global_cond=global_cond.cond if need_cond else global_cond.uncond)
         return self.guidance.combine(None if need_cond else out, out if need_cond else None, step, num_steps)
 
+    def edit_clean(self, model_output: Tensor, sample: Tensor, t: Tensor, edit) -> Tensor:
+        """``model_output`` made consistent with ``edit`` applied to the clean chunk it implies.
+
+        ``edit`` maps the predicted clean chunk (B, T, action_dim) to another; for epsilon
+        prediction the noise is recomputed from it (as diffusers' ``use_clipped_model_output``).
+        """
+        if self.config.prediction_type == "sample":
+            return edit(model_output)
+        alpha = self.noise_scheduler.alphas_cumprod[t].to(sample.device, sample.dtype)
+        a, s = alpha.sqrt(), (1 - alpha).sqrt()
+        return (sample - a * edit((sample - s * model_output) / a)) / s
+
     def bound(self, model_output: Tensor, sample: Tensor, t: Tensor) -> Tensor:
         """``model_output`` whose implied clean sample lies within ``action_bounds`` (per dimension)."""
         low, high = self.action_bounds.to(sample.dtype).unbind(-1)  # (action_dim,) each
-        if self.config.prediction_type == "sample":
-            return torch.maximum(torch.minimum(model_output, high), low)
-        alpha = self.noise_scheduler.alphas_cumprod[t].to(sample.device, sample.dtype)
-        a, s = alpha.sqrt(), (1 - alpha).sqrt()
-        x0 = (sample - s * model_output) / a
-        x0_bounded = torch.maximum(torch.minimum(x0, high), low)
-        return (sample - a * x0_bounded) / s
+        return self.edit_clean(model_output, sample, t, lambda x0: torch.maximum(torch.minimum(x0, high), low))
+
+    def hold(self, model_output: Tensor, sample: Tensor, t: Tensor, reference: Tensor) -> Tensor:
+        """``model_output`` whose implied clean chunk's first n entries are pulled to ``reference`` (B, n, D)
+        with :func:`join_weights` (1 at entry 0)."""
+        n = reference.shape[1]
+        m = join_weights(n, sample.device, sample.dtype).view(1, n, 1)
+
+        def pull(x0: Tensor) -> Tensor:
+            x0 = x0.clone()
+            x0[:, :n] = m * reference + (1 - m) * x0[:, :n]
+            return x0
+
+        return self.edit_clean(model_output, sample, t, pull)
+
+    def _join_reference(self, sample: Tensor) -> Tensor | None:
+        ref = self.join_reference
+        if ref is None:
+            return None
+        if ref.shape[0] != sample.shape[0] or ref.shape[2] != sample.shape[2] or ref.shape[1] > sample.shape[1]:
+            raise ValueError(f"`guidance.join_hold`: the previous chunk's plan has shape {tuple(ref.shape)}, the chunk "
+                             f"being sampled {tuple(sample.shape)} (call policy.reset() when the batch changes).")
+        return ref.to(sample.device, sample.dtype)
 
     def conditional_sample(
         self,
@@ -167,13 +203,17 @@ class PrefPIDiffusionModel(DiffusionModel):
         if sample is None:
             shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
             sample = torch.randn(size=shape, dtype=dtype, device=device, generator=generator)
+        reference = self._join_reference(sample)
         self.noise_scheduler.set_timesteps(self.num_inference_steps)
         timesteps = self.noise_scheduler.timesteps
         for i, t in enumerate(timesteps):
             model_output = self.denoise(sample, t, global_cond, i, len(timesteps))
+            if reference is not None:
+                model_output = self.hold(model_output, sample, t, reference)
             if self.action_bounds is not None:
                 model_output = self.bound(model_output, sample, t)
             sample = self.noise_scheduler.step(model_output, t, sample, generator=generator).prev_sample
+        self.last_sample = sample
         return sample
 
 
@@ -198,6 +238,36 @@ class GuidedDiffusionPolicy(DiffusionPolicy):
         self.diffusion = PrefPIDiffusionModel(config, guidance, condition_embed_dim, condition_path=condition_path,
                                               condition_mlp_dim=condition_mlp_dim, action_bounds=action_bounds)
         self.reset()
+
+    def reset(self) -> None:
+        """LeRobot's queues, and no previous plan for the join hold."""
+        super().reset()
+        self._plan: Tensor | None = None  # (B, horizon, action_dim): the last chunk sampled by select_action
+        self.diffusion.join_reference = None
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """LeRobot's ``select_action``; with ``guidance.join_hold`` a new chunk's first entries are held to what
+        the previous chunk planned for the same time steps."""
+        hold = getattr(self.diffusion.guidance.config, "join_hold", 0)
+        if len(self._queues[ACTION]) > 0:
+            return super().select_action(batch, noise=noise)
+        k = self.config.n_action_steps  # the previous chunk's entry k is the new chunk's entry 0
+        n = min(hold, self.config.horizon - k)
+        plan = self._plan
+        fits = plan is not None and plan.shape[0] == batch[OBS_STATE].shape[0]
+        self.diffusion.join_reference = plan[:, k:k + n] if hold and n > 0 and fits else None
+        try:
+            action = super().select_action(batch, noise=noise)
+        finally:
+            self.diffusion.join_reference = None
+        self._plan = self.diffusion.last_sample if hold else None
+        return action
+
+
+def join_weights(n: int, device=None, dtype=None) -> Tensor:
+    """The join hold's weights over a chunk's first n entries, (n,): 1, 1 - 1/n, ..., 1/n."""
+    return 1.0 - torch.arange(n, device=device, dtype=dtype) / n
 
 
 def _global_cond_dim(unet: nn.Module, config: DiffusionConfig) -> int:
