@@ -137,6 +137,8 @@ def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     (lambda: CFGConfig(join_hold=-1), "guidance.join_hold"),
     (lambda: CFGConfig(join_hold=1.5), "guidance.join_hold"),
     (lambda: APGConfig(join_hold=True), "guidance.join_hold"),
+    (lambda: CFGConfig(carry_after_stop=True), "guidance.carry_after_stop"),
+    (lambda: CFGConfig(stop=0.5, carry_after_stop=1), "guidance.carry_after_stop"),
 ])
 def test_bad_values_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -202,6 +204,23 @@ def test_smooth_term_combines_with_the_gate_and_unguided_dims():
     torch.testing.assert_close(out[0, :, 6], u[0, :, 6], rtol=0, atol=0)
     second = lambda x: x[2:] - 2 * x[1:-1] + x[:-2]  # noqa: E731  (over time, one sample)
     torch.testing.assert_close(second(out[0, :, :6]), second(c[0, :, :6]), atol=1e-5, rtol=0)
+
+
+def test_carried_term_is_the_guided_shift_only_where_guided():
+    """carry_after_stop: last_term is guided - cond for the guided samples and dims, zero where the gate and
+    unguided_dims leave them out; None at w = 1 and without the option."""
+    u, c = preds(shape=(2, 16, 7))
+    g = ClassifierFreeGuidance(CFGConfig(scale=8.0, stop=0.5, carry_after_stop=True, gate_dim=0, gate_below=0.0,
+                                         gate_off_scale=0.0, unguided_dims=[6]))
+    g.observe(torch.tensor([[-1.0], [1.0]]))  # sample 0 guided, sample 1 left out
+    g.combine(u, c, 0, N)
+    torch.testing.assert_close(g.last_term[0, :, :6], 7 * (c - u)[0, :, :6], rtol=0, atol=1e-5)
+    assert not g.last_term[1].any() and not g.last_term[0, :, 6].any()
+    g.combine(u, c, 5, N)  # past stop: w = 1 for the guided sample, nothing to carry from this step
+    assert g.last_term is None
+    g.config.carry_after_stop = False
+    g.combine(u, c, 0, N)
+    assert g.last_term is None
 
 
 def test_state_gate_guides_only_the_samples_below_the_threshold():

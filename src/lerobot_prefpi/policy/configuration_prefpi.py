@@ -216,9 +216,10 @@ class PrefPIConfig(PreTrainedConfig):
                 f"`policy.tokenizer_name` / `policy.vlm_size` apply to the flow backbones (pi0, pi05, smolvla); "
                 f"the backbone is {self.backbone_type!r}."
             )
-        if getattr(self.guidance, "join_hold", 0) and self.is_flow:
-            raise ValueError(f"`policy.guidance.join_hold` applies to the diffusion backbone; the backbone is "
-                             f"{self.backbone_type!r}: leave it 0.")
+        for name, off in (("join_hold", 0), ("carry_after_stop", False)):
+            if getattr(self.guidance, name, off) != off and self.is_flow:
+                raise ValueError(f"`policy.guidance.{name}` applies to the diffusion backbone; the backbone is "
+                                 f"{self.backbone_type!r}: leave it {str(off).lower()}.")
         if (self.condition_path != "embedding" or self.action_bounds is not None) and self.is_flow:
             raise ValueError(
                 f"`policy.condition_path` / `policy.action_bounds` apply to the diffusion backbone; the backbone "

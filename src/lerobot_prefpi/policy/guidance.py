@@ -38,6 +38,9 @@ sim with the cube's and the plate's x, y (``[0, 1, 7, 8]``): no guidance over th
 And one across action chunks, the **join hold** (``join_hold``, diffusion backbone): each new chunk's first entries
 are held to the previous chunk's plan for the same time steps (inpainting in the predicted clean chunk, at every
 denoising step), so whatever guidance does to one chunk, the next one starts where it left off.
+And one past the window, the **carried shift** (``carry_after_stop``, diffusion backbone): after ``stop`` the
+conditional branch refines the chunk alone, as without it, but the shift guidance made to the predicted clean chunk
+at the window's last step stays added.
 And one over the chunk's time axis, the **smooth guidance term** (``smooth_degree``, ``smooth_from``): from
 progress ``smooth_from`` on, the guidance term ``pred_cond - pred_uncond`` is replaced by its least-squares fit,
 per sample and action dimension, by a polynomial of degree ``smooth_degree`` in the chunk's time, and only that
@@ -130,6 +133,12 @@ class CFGConfig(GuidanceConfig):
             every denoising step (inpainting, as in real-time chunking); so guidance cannot make consecutive
             chunks jump where they meet. 0 = off (LeRobot's sampling). Not a combination of the branches: it
             applies whatever the type and w.
+        carry_after_stop: diffusion backbone: at the steps past ``stop`` (which must be < 1), the shift guidance
+            made to the predicted clean chunk at the window's last step, ``x0_guided - x0_cond`` (only where guided:
+            the gate's and ``unguided_dims``' entries carry nothing), is added to the conditional branch's predicted
+            clean chunk, instead of no guidance (the default) or a new one: the late steps refine the chunk on the
+            conditional branch alone while the window's coarse shift stays, so its difference in fine structure is
+            never extrapolated.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -148,6 +157,7 @@ class CFGConfig(GuidanceConfig):
     smooth_degree: int | None = None  # from smooth_from on, extrapolate only a polynomial fit of this degree ...
     smooth_from: float = 0.0  # ... over the chunk's time of the guidance term (the rest: w = 1); null = off
     join_hold: int = 0  # diffusion: hold a new chunk's first join_hold entries to the previous chunk's plan; 0 = off
+    carry_after_stop: bool = False  # diffusion: past stop, add the window's last clean-chunk shift, not a new one
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -182,6 +192,11 @@ class CFGConfig(GuidanceConfig):
                              f"got {dims!r}.")
         self._check_near()
         self._check_smooth()
+        if not isinstance(self.carry_after_stop, bool):
+            raise ValueError(f"`guidance.carry_after_stop` must be true or false, got {self.carry_after_stop!r}.")
+        if self.carry_after_stop and self.stop >= 1.0:
+            raise ValueError("`guidance.carry_after_stop` carries the guidance window's last shift past guidance.stop; "
+                             f"set guidance.stop < 1 (got {self.stop}), or leave carry_after_stop false.")
         hold = self.join_hold
         if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
             raise ValueError(f"`guidance.join_hold` must be a number of chunk entries >= 0 (0 = off; 1 = the join "
@@ -325,6 +340,7 @@ class ClassifierFreeGuidance:
         self._momentum = None
         self._gate: Tensor | None = None  # (B,) bool: the state gate of the chunk being sampled
         self._gate_any = self._gate_all = True  # whether any / all of its samples are guided (read once, in observe)
+        self.last_term: Tensor | None = None  # guided - pred_cond of the last combine, zero where not guided
 
     def observe(self, state: Tensor | None, batch: dict[str, Tensor] | None = None) -> Tensor | None:
         """Read the state gate from this chunk's ``observation.state`` (normalised), (B, D) or (B, T, D)
@@ -413,14 +429,18 @@ class ClassifierFreeGuidance:
         """
         if step == 0:
             self._momentum = None  # APG's momentum restarts with each trajectory
+        self.last_term = None
         gate, dims = self._gate, self._unguided_dims()
         if gate is None and not dims:
-            return self._combine(pred_uncond, pred_cond, step, num_steps)
+            guided = self._combine(pred_uncond, pred_cond, step, num_steps)
+            self._keep_term(guided, pred_cond, None, [])
+            return guided
         off = self._off_scale()
         left_out = pred_cond if off == 1.0 else pred_uncond if off == 0.0 else pred_uncond + off * (pred_cond - pred_uncond)
         if not self._gate_any:
             return left_out  # nobody guided (branches() asked for what gate_off_scale needs)
         guided = self._combine(pred_uncond, pred_cond, step, num_steps)
+        self._keep_term(guided, pred_cond, gate if not self._gate_all else None, dims)
         if not self._gate_all:
             if gate.shape[0] != guided.shape[0]:
                 raise ValueError(f"the state gate was read for a batch of {gate.shape[0]}, the prediction has "
@@ -433,6 +453,18 @@ class ClassifierFreeGuidance:
             guided = guided.clone()  # it may be pred_cond itself
             guided[..., dims] = left_out[..., dims]
         return guided
+
+    def _keep_term(self, guided: Tensor, pred_cond: Tensor | None, gate: Tensor | None, dims: list[int]) -> None:
+        """``last_term`` = ``guided - pred_cond``, zero for the rows ``gate`` leaves out and the ``dims`` (only with
+        ``carry_after_stop``, which reads it)."""
+        if not getattr(self.config, "carry_after_stop", False) or pred_cond is None or guided is pred_cond:
+            return  # nothing to carry (at w = 1 the guided prediction is the conditional one)
+        term = guided - pred_cond
+        if gate is not None:
+            term = term * gate.to(term.device, term.dtype).view(-1, *(1,) * (term.ndim - 1))
+        if dims:
+            term[..., dims] = 0
+        self.last_term = term
 
     def _unguided_dims(self) -> list[int]:
         dims = getattr(self.config, "unguided_dims", None)
