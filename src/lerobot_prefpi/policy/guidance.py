@@ -401,6 +401,10 @@ class ClassifierFreeGuidance:
             return 1.0 + (w - 1.0) * f
         return w
 
+    def past_stop(self, step: int, num_steps: int) -> bool:
+        """Whether this step lies past the guidance window (progress >= ``stop``)."""
+        return step / num_steps >= self.config.stop
+
     def branches(self, step: int, num_steps: int) -> tuple[bool, bool]:
         """Which branches this step needs: (uncond, cond)."""
         if self._zero_step(step):  # the guided samples predict zero; one (cheap) pass keeps callers simple

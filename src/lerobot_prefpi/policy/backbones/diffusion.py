@@ -157,9 +157,13 @@ class PrefPIDiffusionModel(DiffusionModel):
         """
         if self.config.prediction_type == "sample":
             return edit(model_output)
-        alpha = self.noise_scheduler.alphas_cumprod[t].to(sample.device, sample.dtype)
-        a, s = alpha.sqrt(), (1 - alpha).sqrt()
+        a, s = self._signal_noise(t, sample)
         return (sample - a * edit((sample - s * model_output) / a)) / s
+
+    def _signal_noise(self, t: Tensor, sample: Tensor) -> tuple[Tensor, Tensor]:
+        """sqrt(alpha_bar_t), sqrt(1 - alpha_bar_t): the clean chunk's and the noise's weights in the sample at t."""
+        alpha = self.noise_scheduler.alphas_cumprod[t].to(sample.device, sample.dtype)
+        return alpha.sqrt(), (1 - alpha).sqrt()
 
     def bound(self, model_output: Tensor, sample: Tensor, t: Tensor) -> Tensor:
         """``model_output`` whose implied clean sample lies within ``action_bounds`` (per dimension)."""
@@ -185,8 +189,8 @@ class PrefPIDiffusionModel(DiffusionModel):
             return None
         if self.config.prediction_type == "sample":
             return term
-        alpha = self.noise_scheduler.alphas_cumprod[t].to(sample.device, sample.dtype)
-        return -((1 - alpha).sqrt() / alpha.sqrt()) * term
+        a, s = self._signal_noise(t, sample)
+        return -(s / a) * term
 
     def _join_reference(self, sample: Tensor) -> Tensor | None:
         ref = self.join_reference
@@ -222,7 +226,7 @@ class PrefPIDiffusionModel(DiffusionModel):
         timesteps = self.noise_scheduler.timesteps
         for i, t in enumerate(timesteps):
             model_output = self.denoise(sample, t, global_cond, i, len(timesteps))
-            if carry and i / len(timesteps) >= self.guidance.config.stop:
+            if carry and self.guidance.past_stop(i, len(timesteps)):
                 if shift is not None:
                     model_output = self.edit_clean(model_output, sample, t, lambda x0: x0 + shift)
             elif carry:
