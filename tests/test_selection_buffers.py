@@ -67,6 +67,21 @@ def test_fifo_eviction_and_accumulation():
     assert len(again.preferred) == 3 and again.preferred[0] == EpisodeRef(1, 2)
 
 
+def test_uncond_window_keeps_the_newest_iterations_of_d_acc():
+    b = Buffers(preferred_size=4, negative_size=4)
+    b.add_iteration([EpisodeRef(0, 0), EpisodeRef(0, 2)], [EpisodeRef(0, 0)])
+    b.add_iteration([], [])  # iteration 1: no successful rollout
+    b.add_iteration([EpisodeRef(2, 1)], [EpisodeRef(2, 1)])
+    b.add_iteration([EpisodeRef(3, 0), EpisodeRef(3, 4)], [EpisodeRef(3, 4)])
+    assert b.unconditional() == b.accumulated == [EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(2, 1),
+                                                   EpisodeRef(3, 0), EpisodeRef(3, 4)]
+    assert b.unconditional(1) == [EpisodeRef(3, 0), EpisodeRef(3, 4)]
+    assert b.unconditional(2) == [EpisodeRef(2, 1), EpisodeRef(3, 0), EpisodeRef(3, 4)]  # iteration 1 held none
+    assert b.unconditional(9) == b.accumulated
+    with pytest.raises(ValueError, match=r"uncond_window.*>= 1.*got 0"):
+        b.unconditional(0)
+
+
 def test_mix_ratio_and_uniform_frames():
     uncond = [EpisodeRef(0, i) for i in range(10)]
     cond = [EpisodeRef(0, 1), EpisodeRef(0, 2)]

@@ -259,6 +259,9 @@ def test_bad_ranking_is_rejected_and_nothing_lost(base, tmp_path):
 def test_bad_configs(base, tmp_path):
     with pytest.raises(ValueError, match=r"top_fraction.*\(0, 1\].*1.5"):
         make_cfg(base, tmp_path / "a", top_fraction=1.5)
+    for bad in (0, -2, True):
+        with pytest.raises(ValueError, match=r"`uncond_window` must be an integer >= 1.*got"):
+            make_cfg(base, tmp_path / "a", uncond_window=bad)
     with pytest.raises(ValueError, match="exactly one rollout target"):
         SteerConfig(policy=make_cfg(base, tmp_path / "b").policy, output_dir=tmp_path / "b")
     # A policy whose features do not match the target: state-only policy, pixels-only env.

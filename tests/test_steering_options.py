@@ -217,7 +217,8 @@ def test_widowx_rollouts_record_the_side_and_front_views_for_people(tmp_path):
 
 def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, monkeypatch):
     """--train.anchor_dataset: its episodes are drawn in the uncond branch beside D_acc (prefpi);
-    ifbc ignores it; a dir that is no dataset is refused naming the field."""
+    --uncond_window narrows D_acc (not the anchor); ifbc ignores both; a dir that is no dataset is
+    refused naming the field."""
     from helpers import features_of, tiny_diffusion_backbone
 
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
@@ -243,10 +244,19 @@ def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, 
     cfg = type("Cfg", (), {})()
     cfg.dataset = type("D", (), {"repo_id": "local/tiny"})()
     cfg.train = TrainSettings(steps=1, batch_size=2, anchor_dataset=str(tmp_path / "demos"))
-    cfg.uncond_ratio, cfg.mix, cfg.progress = 0.4, "branch", False
+    cfg.uncond_ratio, cfg.mix, cfg.progress, cfg.uncond_window = 0.4, "branch", False, None
     train_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
     assert seen["uncond"] == [EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(ANCHOR, 0), EpisodeRef(ANCHOR, 1)]
     assert seen["cond"] == [EpisodeRef(0, 2)] and all(not t.startswith("[cfg]") for t in seen["tasks"])
+    # --uncond_window=1: D_acc's newest iteration only (the anchor stays, D+ is untouched)
+    tiny_dataset(tmp_path / "iter_001", n_episodes=2, episode_len=8, cond_episodes=(), seed=2)
+    later = Buffers(40, 40, accumulated=[EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(1, 1)],
+                    preferred=[EpisodeRef(0, 2), EpisodeRef(1, 1)])
+    cfg.uncond_window = 1
+    train_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000", 1: tmp_path / "iter_001"}, later, cfg)
+    assert seen["uncond"] == [EpisodeRef(1, 1), EpisodeRef(ANCHOR, 0), EpisodeRef(ANCHOR, 1)]
+    assert seen["cond"] == [EpisodeRef(0, 2), EpisodeRef(1, 1)]
+    cfg.uncond_window = None
     train_mod.finetune_method("ifbc", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
     assert seen["uncond"] == [EpisodeRef(0, 2)]
     with pytest.raises(ValueError, match=r"train.anchor_dataset.*meta/info.json"):

@@ -58,6 +58,16 @@ class Buffers:
                 if r not in fifo:
                     fifo.append(r)
 
+    def unconditional(self, window: int | None = None) -> list[EpisodeRef]:
+        """The episodes the unconditional branch trains on: D_acc, or with ``window`` = N only its episodes
+        from the newest N iterations D_acc holds (N = 1: the last policy's successful rollouts), in order."""
+        if window is None:
+            return list(self.accumulated)
+        if window < 1:
+            raise ValueError(f"`uncond_window` must be >= 1 (or None = all of D_acc), got {window}.")
+        newest = sorted({r.iteration for r in self.accumulated})[-window:]
+        return [r for r in self.accumulated if r.iteration in set(newest)]
+
     def iterations(self) -> list[int]:
         """The iterations whose rollouts the buffers hold, in order."""
         return sorted({r.iteration for r in [*self.accumulated, *self.preferred, *self.negative]})

@@ -104,6 +104,10 @@ class SteerConfig:
     buffer_size: int = 40  # FIFO capacity of the preferred buffer D+ [episodes]
     uncond_ratio: float = 0.4  # unconditional : conditional episode draws (the paper's 0.4 : 1)
     mix: str = "branch"  # branch: P(uncond) = r/(1+r) | episode: every D_acc episode weighs r, every D+ one 1
+    # the unconditional branch trains on D_acc's rollouts from its newest N iterations only (1: the last policy's
+    # successful rollouts, the same policy D+'s newest came from, so the branches differ by the ranking alone);
+    # null: all of D_acc (the paper's)
+    uncond_window: int | None = None
     # the guidance each deployed PrefPI policy samples with: --guidance.type=cfg|apg|cfg_zero_star, .scale, .start, .stop, .schedule
     guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))
     # guide each deployed PrefPI policy only while observation.state[guidance_gate_dim] is below this, in the
@@ -190,6 +194,8 @@ class SteerConfig:
                              "`eval_rollouts` > 0, got 0.")
         if self.uncond_ratio < 0:
             raise ValueError(f"`uncond_ratio` must be >= 0, got {self.uncond_ratio}.")
+        if self.uncond_window is not None and (isinstance(self.uncond_window, bool) or self.uncond_window < 1):
+            raise ValueError(f"`uncond_window` must be an integer >= 1 (or null = all of D_acc), got {self.uncond_window!r}.")
         if self.mix not in MIXES:
             raise ValueError(f"`mix` must be one of {MIXES}, got {self.mix!r}.")
         if self.action_margin is not None and not (0.0 <= self.action_margin < 10.0):

@@ -399,7 +399,7 @@ class SteeringRun:
 
 # SteerConfig fields that shape what a run collects and trains: a resumed run must keep them
 # (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
-_RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "seed",
+_RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "uncond_window", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
                  "guidance_gate_below", "guidance_gate_dim", "env", "gym", "robot", "dpo")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",

@@ -278,7 +278,7 @@ def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc,
         return dpo_finetune(policy, preprocessor, episodes, list(buffers.preferred), list(buffers.negative),
                             cfg.train, cfg.dpo, progress=cfg.progress, desc=desc)
     if method == "prefpi":
-        uncond, cond = [*buffers.accumulated, *anchor], list(buffers.preferred)
+        uncond, cond = [*buffers.unconditional(cfg.uncond_window), *anchor], list(buffers.preferred)
     else:
         uncond, cond = list(buffers.preferred) or buffers.accumulated, []
     return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
