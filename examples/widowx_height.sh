@@ -16,9 +16,10 @@ BASE_STEPS="${BASE_STEPS:-4000}"
 ITERATIONS="${ITERATIONS:-4}"
 ROLLOUTS="${ROLLOUTS:-30}"
 FT_STEPS="${FT_STEPS:-300}"
-GUIDANCE="${GUIDANCE:-16}"   # w, guided only while carrying (docs/benchmarks.md, issue 13, tenth session)
-STOP="${STOP:-0.7}"   # ... and only over the first 70% of the denoising steps: guided later, the carry rises whatever the ranking
+GUIDANCE="${GUIDANCE:-20}"   # w, guided only while carrying (docs/benchmarks.md, issue 13, tenth and thirteenth sessions)
+STOP="${STOP:-0.85}"   # ... and only over the first 85% of the denoising steps (later: the preferred branch alone)
 JOIN_HOLD="${JOIN_HOLD:-4}"   # each new action chunk's first 4 entries held to the previous chunk's plan (twelfth session)
+UNCOND_WINDOW="${UNCOND_WINDOW:-1}"   # the unconditional branch on the last policy's successful rollouts (thirteenth session)
 NEAR="${NEAR:-0.15}"   # no guidance while the cube is within this of the plate [m]: the place is the pinned branch's
 SCENE="${SCENE:-0.2}"   # cube/plate pose randomisation (1 = full workspace); small suits a CPU-sized demo set
 # and the cube always starts on the same side (--mirror_scene=false).
@@ -77,7 +78,7 @@ base() {
 }
 timed "2 base policy (lerobot-train, $BASE_STEPS steps)" base
 
-step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport, w = $GUIDANCE on the arm while carrying (fingers closed, cube > $NEAR m from the plate) over the first $STOP of the denoising steps (the later ones: the preferred branch alone; outside the carry, and for the gripper command, the unconditional branch), each action chunk starting on the previous one's plan (its first $JOIN_HOLD entries held), fine-tunes held near the base (EMA 0.995, reference penalty 10 on the unconditional branch, 1 on the preferred), then $ROLLOUTS rollouts of the final policy and $ROLLOUTS of the base on the same scenes -> $OUT/steer"
+step "3/3 PrefPI: $ITERATIONS iterations x $ROLLOUTS rollouts, preference = higher transport, w = $GUIDANCE on the arm while carrying (fingers closed, cube > $NEAR m from the plate) over the first $STOP of the denoising steps (the later ones: the preferred branch alone; outside the carry, and for the gripper command, the unconditional branch), each action chunk starting on the previous one's plan (its first $JOIN_HOLD entries held), the unconditional branch trained on the last $UNCOND_WINDOW iteration(s)' successful rollouts and the preferred one on D+, both held near the base in the approach and the place (EMA 0.995, reference penalty 10 on the unconditional branch, 1 on the preferred, on the frames with the gripper open and the second before it opens), then $ROLLOUTS rollouts of the final policy and $ROLLOUTS of the base on the same scenes -> $OUT/steer"
 steer() {
   local resume=false; [ -f "$OUT/steer/state.json" ] && resume=true
   $BIN/lerobot-prefpi-steer --policy.path="$BASE" --env.type=prefpi_widowx --env.obs_type=state \
@@ -87,7 +88,8 @@ steer() {
     --guidance.join_hold="$JOIN_HOLD" \
     --guidance_gate_below=0.9 --guidance_near_within="$NEAR" '--guidance_near_dims=[0,1,7,8]' --guidance.gate_off_scale=0 \
     '--guidance.unguided_dims=[6]' \
-    --train.ema_decay=0.995 --train.reference_weight=10 --train.reference_cond_weight=1 \
+    --uncond_window="$UNCOND_WINDOW" --train.ema_decay=0.995 --train.reference_weight=10 --train.reference_cond_weight=1 \
+    --train.reference_state_above=0.9 --train.reference_hold_before_s=1.0 \
     --eval_rollouts="$ROLLOUTS" --eval_base=true \
     --output_dir="$OUT/steer" --resume=$resume
 }
