@@ -82,6 +82,8 @@ def test_resume_with_other_settings_is_refused(base, tmp_path):  # noqa: F811
     changed.train.reference_weight = 1.0
     with pytest.raises(ValueError, match=r"other settings \(train.reference_weight: was 0.0, now 1.0"):
         run(changed, src)
+    with pytest.raises(ValueError, match=r"other settings \(uncond_window: was null, now 1\)"):
+        run(_with(one_iteration(base, out, resume=True), uncond_window=1), src)
     run(_with(one_iteration(base, out, resume=True, eval_rollouts=0), n_envs=1), src)  # these may change
 
 

@@ -65,8 +65,8 @@ class Buffers:
             return list(self.accumulated)
         if window < 1:
             raise ValueError(f"`uncond_window` must be >= 1 (or None = all of D_acc), got {window}.")
-        newest = sorted({r.iteration for r in self.accumulated})[-window:]
-        return [r for r in self.accumulated if r.iteration in set(newest)]
+        newest = set(sorted({r.iteration for r in self.accumulated})[-window:])
+        return [r for r in self.accumulated if r.iteration in newest]
 
     def iterations(self) -> list[int]:
         """The iterations whose rollouts the buffers hold, in order."""
