@@ -9,7 +9,7 @@
 # a finished one is skipped), JOBS of them side by side (one thread each); then each part's table and goal check,
 # also written to $OUT/table_<part>.txt.
 #   bash examples/widowx_height.sh                # the base policy, once
-#   JOBS=4 bash benchmarks/headline.sh            # 2-core CPU, 4 runs side by side: ~2 h for all three parts
+#   JOBS=4 bash benchmarks/headline.sh            # 2-core CPU: 2.5 h for all three parts (4-8 runs side by side)
 #   PARTS=up SEEDS="0" ITERATIONS=2 ROLLOUTS=20 bash benchmarks/headline.sh   # small
 # The settings below are examples/widowx_height.sh's steering line (tests/test_main_job.py keeps them equal).
 set -euo pipefail
