@@ -22,9 +22,6 @@ ITERATIONS="${ITERATIONS:-4}"
 ROLLOUTS="${ROLLOUTS:-50}"
 JOBS="${JOBS:-1}"
 GUIDANCE="${GUIDANCE:-20}"
-export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
-[ -d "$MENAGERIE_ROOT/trossen_wx250s" ] || unset MENAGERIE_ROOT
-export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
 if [ "$JOBS" -gt 1 ]; then export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"; fi
 [ -f "$POLICY/model.safetensors" ] || { echo "headline: no base policy at POLICY=$POLICY (run bash examples/widowx_height.sh)" >&2; exit 2; }
 
@@ -71,6 +68,6 @@ done
 while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || status=1; done
 for part in $PARTS; do
   # shellcheck disable=SC2086
-  bench "$part" --table-only --seeds $SEEDS --policy "$POLICY" | tee "$OUT/table_$part.txt"
+  bench "$part" --table-only --seeds $SEEDS | tee "$OUT/table_$part.txt"
 done
 exit $status
