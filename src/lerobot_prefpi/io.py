@@ -41,6 +41,10 @@ def atomic_write_json(path: Path, data: Any) -> None:
     _atomic(path, lambda f: f.write(json.dumps(data, indent=2, sort_keys=False).encode()))
 
 
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    _atomic(path, lambda f: f.write(data))
+
+
 def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     _atomic(path, lambda f: np.savez(f, **arrays))
 

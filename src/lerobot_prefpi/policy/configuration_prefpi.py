@@ -35,6 +35,7 @@ from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
 from lerobot_prefpi.policy import condition_prompt as _condition_prompt  # noqa: F401  (registers its processor step)
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
+from lerobot_prefpi.policy.guidance_weights import GuidanceWeightsConfig
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
 
 logger = logging.getLogger(__name__)
@@ -138,6 +139,9 @@ class PrefPIConfig(PreTrainedConfig):
         guidance: classifier-free guidance at inference: ``--policy.guidance.type=cfg`` (the
             paper's, w = scale, default 5), ``apg`` or ``cfg_zero_star``, each with an interval
             and a schedule of w over the denoising steps (``policy/guidance.py``).
+        guidance_weights: diffusion backbone: the learned where-to-guide weights' shape (``policy/guidance_weights.py``;
+            their values are buffers in the weights file): w(s, d) = 1 + (w - 1) m(s, d) per chunk; None = w
+            everywhere. The steering driver fits and sets them (``--weights.learned=true``).
         tokenizer_name: flow backbones: tokenizer (Hub id or local dir) replacing the backbone's
             (pi0/pi0.5: LeRobot's hard-coded ``google/paligemma-3b-pt-224``; SmolVLA:
             ``backbone.vlm_model_name``). Set it to a local copy to run offline.
@@ -158,6 +162,7 @@ class PrefPIConfig(PreTrainedConfig):
 
     # Inference
     guidance: GuidanceConfig = field(default_factory=CFGConfig)  # type: ignore[assignment]
+    guidance_weights: GuidanceWeightsConfig | None = None
     action_bounds: list[list[float]] | None = None
 
     # Flow backbones (pi0 / pi05 / smolvla)
@@ -220,6 +225,9 @@ class PrefPIConfig(PreTrainedConfig):
             if getattr(self.guidance, name, off) != off and self.is_flow:
                 raise ValueError(f"`policy.guidance.{name}` applies to the diffusion backbone; the backbone is "
                                  f"{self.backbone_type!r}: leave it {str(off).lower()}.")
+        if self.guidance_weights is not None and self.is_flow:
+            raise ValueError(f"`policy.guidance_weights` (learned where-to-guide weights) apply to the diffusion backbone; "
+                             f"the backbone is {self.backbone_type!r}: leave it null.")
         if (self.condition_path != "embedding" or self.action_bounds is not None) and self.is_flow:
             raise ValueError(
                 f"`policy.condition_path` / `policy.action_bounds` apply to the diffusion backbone; the backbone "

@@ -340,6 +340,7 @@ class ClassifierFreeGuidance:
         self._momentum = None
         self._gate: Tensor | None = None  # (B,) bool: the state gate of the chunk being sampled
         self._gate_any = self._gate_all = True  # whether any / all of its samples are guided (read once, in observe)
+        self._weights: Tensor | None = None  # (B, D) in [0, 1]: this chunk's where-to-guide weights (weigh), gate folded in
         self.last_term: Tensor | None = None  # guided - pred_cond of the last combine, zero where not guided
 
     def observe(self, state: Tensor | None, batch: dict[str, Tensor] | None = None) -> Tensor | None:
@@ -347,7 +348,7 @@ class ClassifierFreeGuidance:
         (the last step is the current one), and the near zone from ``batch[near_feature]`` (the same
         shapes); returns the (B,) bool mask (True = guided), None without either."""
         cfg = self.config
-        self._gate, self._gate_any, self._gate_all = None, True, True
+        self._gate, self._gate_any, self._gate_all, self._weights = None, True, True, None
         gate = None
         if getattr(cfg, "gate_dim", None) is not None:
             if state is None:
@@ -385,6 +386,33 @@ class ClassifierFreeGuidance:
         k = x.shape[-1] // 2
         return torch.linalg.vector_norm(x[:, :k] - x[:, k:], dim=-1) < cfg.near_within
 
+    def weigh(self, weights: Tensor | None) -> None:
+        """This chunk's where-to-guide weights m, (B, D) in [0, 1] per sample and action dimension (the learned
+        guidance weights, ``policy/guidance_weights.py``): each entry is sampled with ``off + m (w - off)``,
+        ``off`` = ``gate_off_scale`` (default 1: ``w(s, d) = 1 + (w - 1) m``). The state gate, the near zone
+        (read by :meth:`observe` before) and ``unguided_dims`` set their entries' m to 0. None: no weights."""
+        if weights is None:
+            self._weights = None
+            if self._gate is not None:
+                self._gate_any, self._gate_all = bool(self._gate.any()), bool(self._gate.all())
+            return
+        if weights.ndim != 2:
+            raise ValueError(f"guidance weights must be (batch, action_dim), got shape {tuple(weights.shape)}.")
+        m = weights.clamp(0.0, 1.0)
+        if self._gate is not None:
+            if self._gate.shape[0] != m.shape[0]:
+                raise ValueError(f"the state gate was read for a batch of {self._gate.shape[0]}, the guidance weights "
+                                 f"have {m.shape[0]}.")
+            m = m * self._gate.to(m.device, m.dtype)[:, None]
+        dims = self._unguided_dims()
+        if dims:
+            if not all(-m.shape[1] <= d < m.shape[1] for d in dims):
+                raise ValueError(f"`guidance.unguided_dims` must index the action (size {m.shape[1]}), got {dims}.")
+            m = m.clone()
+            m[:, dims] = 0
+        self._weights = m
+        self._gate_any, self._gate_all = bool((m > 0).any()), bool((m == 1).all())
+
     def effective_scale(self, step: int, num_steps: int) -> float:
         """w at this step: the scale on its schedule inside [start, stop), else 1."""
         cfg = self.config
@@ -408,12 +436,15 @@ class ClassifierFreeGuidance:
     def branches(self, step: int, num_steps: int) -> tuple[bool, bool]:
         """Which branches this step needs: (uncond, cond)."""
         if self._zero_step(step):  # the guided samples predict zero; one (cheap) pass keeps callers simple
-            left_out = not self._gate_all or bool(self._unguided_dims())
+            left_out = not self._gate_all or (self._weights is None and bool(self._unguided_dims()))
             return left_out and self._off_scale() != 1.0, True
         scale = self.effective_scale(step, num_steps)
         guided_any = self._gate_any
         scales = [scale] if guided_any else []  # the w of each group of samples in the batch
-        if not self._gate_all or (guided_any and self._unguided_dims()):
+        if self._weights is not None:  # unguided_dims are folded into the weights
+            if not self._gate_all:
+                scales.append(self._off_scale())  # the entries weighted below 1 mix in gate_off_scale's w
+        elif not self._gate_all or (guided_any and self._unguided_dims()):
             scales.append(self._off_scale())  # the samples the gate leaves out, the dims unguided_dims does
         if isinstance(self.config, CFGZeroStarConfig) and guided_any and scale != 1.0:
             return True, True  # the rescale of pred_uncond needs pred_cond even at w = 0
@@ -435,7 +466,7 @@ class ClassifierFreeGuidance:
             self._momentum = None  # APG's momentum restarts with each trajectory
         self.last_term = None
         gate, dims = self._gate, self._unguided_dims()
-        if gate is None and not dims:
+        if gate is None and not dims and self._weights is None:
             guided = self._combine(pred_uncond, pred_cond, step, num_steps)
             self._keep_term(guided, pred_cond, None, [])
             return guided
@@ -444,6 +475,8 @@ class ClassifierFreeGuidance:
         if not self._gate_any:
             return left_out  # nobody guided (branches() asked for what gate_off_scale needs)
         guided = self._combine(pred_uncond, pred_cond, step, num_steps)
+        if self._weights is not None:
+            return self._weighted(guided, left_out, pred_cond)
         self._keep_term(guided, pred_cond, gate if not self._gate_all else None, dims)
         if not self._gate_all:
             if gate.shape[0] != guided.shape[0]:
@@ -457,6 +490,21 @@ class ClassifierFreeGuidance:
             guided = guided.clone()  # it may be pred_cond itself
             guided[..., dims] = left_out[..., dims]
         return guided
+
+    def _weighted(self, guided: Tensor, left_out: Tensor, pred_cond: Tensor | None) -> Tensor:
+        """``left_out + m (guided - left_out)`` with this chunk's weights m (B, D) over the prediction (B, ..., D)."""
+        m = self._weights
+        if m.shape[0] != guided.shape[0] or m.shape[1] != guided.shape[-1]:
+            raise ValueError(f"the guidance weights have shape {tuple(m.shape)}, the prediction {tuple(guided.shape)}: "
+                             f"they need one weight per sample and action dimension.")
+        if self._gate_all:
+            out = guided
+        else:
+            m = m.to(guided.device, guided.dtype).view(m.shape[0], *(1,) * (guided.ndim - 2), m.shape[1])
+            out = left_out + m * (guided - left_out)
+        if getattr(self.config, "carry_after_stop", False) and pred_cond is not None and out is not pred_cond:
+            self.last_term = out - pred_cond
+        return out
 
     def _keep_term(self, guided: Tensor, pred_cond: Tensor | None, gate: Tensor | None, dims: list[int]) -> None:
         """``last_term`` = ``guided - pred_cond``, zero for the rows ``gate`` leaves out and the ``dims`` (only with

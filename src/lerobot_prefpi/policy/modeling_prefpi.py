@@ -35,6 +35,7 @@ from lerobot_prefpi.policy.condition import CONDITION_KEY, condition_from_tasks
 from lerobot_prefpi.policy.condition_prompt import TASK_AS_GIVEN_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
+from lerobot_prefpi.policy.guidance_weights import GuidanceWeights
 
 logger = logging.getLogger(__name__)
 
@@ -70,6 +71,8 @@ class PrefPIPolicy(PreTrainedPolicy):
         config.validate_features()
         self.guidance = ClassifierFreeGuidance(config.guidance)
         self.backbone = make_backbone(config, self.guidance)
+        if config.guidance_weights is not None:
+            self.set_guidance_weights(GuidanceWeights(config.guidance_weights))
         if config.init_from:
             self.load_backbone_weights(config.init_from)
             config.base_policy, config.init_from = config.init_from, None
@@ -130,10 +133,29 @@ class PrefPIPolicy(PreTrainedPolicy):
         batch[CONDITION_KEY] = condition
         return model.unet(noisy, timesteps, global_cond=model._prepare_global_conditioning(batch))
 
+    def set_guidance_weights(self, weights: GuidanceWeights | None) -> None:
+        """Sample with these learned where-to-guide weights (None: none) from the next chunk on; they are saved with
+        the policy (buffers in its state dict, their shape in ``config.guidance_weights``). Diffusion backbone."""
+        model = self._diffusion()
+        if weights is not None:
+            weights = weights.to(get_device_from_parameters(self))
+        model.guidance_weights = weights
+        self.config.guidance_weights = None if weights is None else weights.config
+
+    def guidance_features(self, batch: dict[str, Any]) -> Tensor:
+        """The observation features the learned guidance weights read, (B, F), for a normalised batch with the
+        observation history (B, n_obs_steps, ...) per feature. Diffusion backbone."""
+        model = self._diffusion()
+        batch = dict(batch)
+        if self.config.image_features:
+            batch[OBS_IMAGES] = torch.stack([batch[key] for key in self.config.image_features], dim=-4)
+        return model.observation_features(batch)
+
     def _diffusion(self):
         if self.config.backbone_type != "diffusion":
             raise NotImplementedError(
-                f"denoising predictions (--method=dpo, --train.reference_weight) need the diffusion backbone, "
+                f"denoising predictions (--method=dpo, --train.reference_weight) and learned guidance weights need the "
+                f"diffusion backbone, "
                 f"not {self.config.backbone_type!r}."
             )
         return self.backbone.diffusion
@@ -223,7 +245,7 @@ class PrefPIPolicy(PreTrainedPolicy):
 
 # Tensors PrefPI adds to a plain backbone (absent from plain checkpoints; initialised so that the
 # plain checkpoint's behaviour is reproduced).
-_NEW_TENSOR_PREFIXES = ("diffusion.condition_embedding.", "diffusion.condition_mlp.")
+_NEW_TENSOR_PREFIXES = ("diffusion.condition_embedding.", "diffusion.condition_mlp.", "diffusion.guidance_weights.")
 
 
 def _resolve_weights_file(path: str | Path) -> str:

@@ -25,6 +25,7 @@ from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig, check_near
 from lerobot_prefpi.steering.dpo import DPOSettings
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.train import TrainSettings
+from lerobot_prefpi.steering.weights import WeightsSettings
 
 # prefpi: the paper's method. ifbc: iterative filtered behaviour cloning (fine-tune on the preferred
 # buffer D+ only, unconditional, deployed without guidance: w = 0). dpo: iterative Diffusion-DPO
@@ -110,6 +111,9 @@ class SteerConfig:
     uncond_window: int | None = None
     # the guidance each deployed PrefPI policy samples with: --guidance.type=cfg|apg|cfg_zero_star, .scale, .start, .stop, .schedule
     guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))
+    # where to guide, learned from each iteration's ranked rollouts: --weights.learned=true deploys
+    # w(s, d) = 1 + (w - 1) m(s, d) with m fit on D+ against the unconditional branch's data and a null (steering/weights.py)
+    weights: WeightsSettings = field(default_factory=WeightsSettings)
     # guide each deployed PrefPI policy only while observation.state[guidance_gate_dim] is below this, in the
     # robot's units (the WidowX gripper opening: 0.9 = while the fingers are closed, i.e. carrying); null: always
     guidance_gate_below: float | None = None
@@ -211,6 +215,12 @@ class SteerConfig:
                 raise ValueError(f"`guidance_gate_below` gates PrefPI's guidance; --method={self.method} deploys "
                                  "its policy unguided. Unset it.")
         self._check_near()
+        if self.weights.learned and self.method != "prefpi":
+            raise ValueError(f"`weights.learned` weighs PrefPI's guidance; --method={self.method} deploys its policy "
+                             "unguided. Unset it.")
+        if self.train.reference_learned and not self.weights.learned:
+            raise ValueError("`train.reference_learned` holds frames by the learned guidance weights; set "
+                             "`weights.learned=true` too, or leave it false.")
         off = getattr(self.guidance, "gate_off_scale", 1.0)
         if (off != 1.0 and self.guidance_gate_below is None and getattr(self.guidance, "gate_dim", None) is None
                 and not getattr(self.guidance, "unguided_dims", None) and self.guidance_near_within is None

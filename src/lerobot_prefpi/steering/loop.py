@@ -67,6 +67,7 @@ ARTEFACTS = {
     "rank": "ranking.json",
     "select": "buffers.json",  # after selection.json
     "dataset": "dataset/meta/info.json",  # the dataset dir is moved into place complete
+    "weights": "weights.json",  # --weights.learned: after guidance_weights.safetensors
     "train": "train.json",  # after pretrained_model/
     "push": "push.json",
     "done": "metrics.json",
@@ -146,7 +147,8 @@ class SteeringRun:
         if not self.main:  # another process of a multi-process run: the fine-tune only
             self.procs.wait_for_everyone()
             buffers = Buffers.from_json(read_json(self.iter_dir(k) / ARTEFACTS["select"]))
-            self._train(k, *self._train_start(k, policy, pre, post), buffers)
+            weights = self._weights(k, policy, pre, buffers)
+            self._train(k, *self._train_start(k, policy, pre, post), buffers, weights)
             self.procs.wait_for_everyone()
             return {}
         with clock("rollout"):
@@ -157,9 +159,11 @@ class SteeringRun:
         preferred, buffers = self._select(k, ranking, success)               # D+_k, D+, D_acc
         with clock("dataset"):
             self._dataset(k, records, ranking, preferred, success)            # -> LeRobot dataset
+        with clock("weights"):
+            weights = self._weights(k, policy, pre, buffers)                 # where to guide (--weights.learned)
         self.procs.wait_for_everyone()
         with clock("train"):
-            train = self._train(k, *self._train_start(k, policy, pre, post), buffers)  # pi_{k+1}
+            train = self._train(k, *self._train_start(k, policy, pre, post), buffers, weights)  # pi_{k+1}
         with clock("push"):
             self._push(k)                                                     # -> Hub
         metrics = report.iteration_metrics(k, records, success, ranking, preferred, buffers, train)
@@ -302,7 +306,52 @@ class SteeringRun:
                                 use_videos=self.cfg.dataset.use_videos)
         self._note(k, "dataset")
 
-    def _train(self, k: int, policy, pre, post, buffers: Buffers) -> TrainResult | None:
+    def _weights(self, k: int, policy, pre, buffers: Buffers):
+        """Iteration k's learned guidance weights (--weights.learned), fit on pi_k's features of the unconditional
+        branch's episodes, D+ and null subsets of D_acc, or read back when fit already; None when off or when a
+        buffer is empty (pi_{k+1} then keeps pi_k's weights)."""
+        from lerobot_prefpi.steering import weights as where
+
+        cfg, d = self.cfg, self.iter_dir(k)
+        if not cfg.weights.learned:
+            return None
+        if self.finished(k, "weights"):
+            data = read_json(d / ARTEFACTS["weights"])
+            return None if data.get("skipped") else where.load_weights(d, data)
+        if not self.main:
+            raise RuntimeError(f"{d}: the main process did not write the guidance weights (weights.json).")
+        accepted, preferred = buffers.unconditional(cfg.uncond_window), list(buffers.preferred)
+        if not accepted or not preferred:
+            logger.warning("iteration %d: no guidance weights fit (accepted %d, preferred %d episodes); pi_%d keeps "
+                           "pi_%d's.", k, len(accepted), len(preferred), k + 1, k)
+            self._finish(k, "weights", {"skipped": True})
+            return None
+        features = self._episode_features(policy, pre, buffers)
+        module, report = where.fit_iteration_weights(features, accepted, preferred, buffers.accumulated, cfg.weights,
+                                                     seed=cfg.weights.seed + k,
+                                                     action_dim=int(policy.config.output_features["action"].shape[0]))
+        logger.info("iteration %d: guidance weights: mean m over D+ frames %s, over the accepted frames %s", k,
+                    report["mean_weight_preferred"], report["mean_weight_accepted"])
+        where.save_weights(module, report, d)
+        self._note(k, "weights")
+        return module
+
+    def _episode_features(self, policy, pre, buffers: Buffers):
+        from lerobot_prefpi.steering.weights import EpisodeFeatures
+
+        return EpisodeFeatures(policy, pre, {it: self.iter_dir(it) / "rollouts" for it in buffers.iterations()})
+
+    def _held_weights(self, policy, pre, buffers: Buffers, weights):
+        """--train.reference_learned: each training frame's reference-penalty weight, 1 - max_d m(s, d)."""
+        if weights is None or not self.cfg.train.reference_learned:
+            return None
+        from lerobot_prefpi.steering.weights import frame_weights
+
+        episodes = sorted({*buffers.unconditional(self.cfg.uncond_window), *buffers.preferred})
+        m = frame_weights(weights, self._episode_features(policy, pre, buffers), episodes)
+        return {r: 1.0 - v.max(dim=-1).values for r, v in m.items()}
+
+    def _train(self, k: int, policy, pre, post, buffers: Buffers, weights=None) -> TrainResult | None:
         d, cfg = self.iter_dir(k), self.cfg
         if self.finished(k, "train"):
             return TrainResult.from_json(read_json(d / ARTEFACTS["train"]))
@@ -310,10 +359,13 @@ class SteeringRun:
             logger.warning("iteration %d: D_acc and D+ are empty; pi_{k+1} = pi_k (checkpoint copied).", k)
             result = None
         else:
+            held = self._held_weights(policy, pre, buffers, weights)
             result = finetune_method(cfg.method, policy, pre, {it: self.iter_dir(it) / "dataset" for it in
                                                               buffers.iterations()}, buffers, cfg,
-                                     desc=f"iter {k} {cfg.method}", reference=self._reference(k))
+                                     desc=f"iter {k} {cfg.method}", reference=self._reference(k), held_weights=held)
             set_guidance(policy, self._deployed_guidance(policy, pre))  # pi_{k+1}'s (baselines: the uncond branch)
+        if weights is not None:
+            policy.set_guidance_weights(weights)  # pi_{k+1} samples with iteration k's m(s, d)
             if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)
         if self.main:
@@ -401,11 +453,11 @@ class SteeringRun:
 # (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
 _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "uncond_window", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
-                 "guidance_gate_below", "guidance_gate_dim", "env", "gym", "robot", "dpo")
+                 "guidance_gate_below", "guidance_gate_dim", "env", "gym", "robot", "dpo", "weights")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
                    "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference", "branch_difference_weight",
                    "init", "reference_state_above", "reference_state_dim", "reference_hold_before_s",
-                   "reference_cond_weight", "reference_noise_above")
+                   "reference_cond_weight", "reference_noise_above", "reference_learned")
 
 
 _UNRECORDED = object()  # a setting the run's state does not record (started by an older version)

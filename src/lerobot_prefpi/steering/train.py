@@ -83,6 +83,9 @@ class TrainSettings:
     # so the fine structure the late sampling steps refine comes from each branch's own data (D_acc, D+) rather
     # than one branch's from pi_0's; 0 = every timestep
     reference_noise_above: float = 0.0
+    # with reference_weight > 0 and --weights.learned: hold each training frame by 1 - max_d m(s, d), the learned
+    # guidance weights of that iteration (the frames where the preference lives train free, the rest is held)
+    reference_learned: bool = False
     # the weights each fine-tune starts from: previous = pi_k (the paper's warm start) | start = pi_0 every
     # iteration (pi_{k+1} is one fine-tune of the starting policy on D_acc and D+: the data compound, the weights'
     # drift does not)
@@ -135,6 +138,14 @@ class TrainSettings:
         if not (math.isfinite(self.branch_difference_weight) and self.branch_difference_weight >= 0):
             raise ValueError(f"`train.branch_difference_weight` must be a finite number >= 0 (0 = off), "
                              f"got {self.branch_difference_weight}.")
+        if not isinstance(self.reference_learned, bool):
+            raise ValueError(f"`train.reference_learned` must be true or false, got {self.reference_learned!r}.")
+        if self.reference_learned and self.reference_weight <= 0:
+            raise ValueError(f"`train.reference_learned` weighs the reference penalty's frames; it needs "
+                             f"`train.reference_weight` > 0, got {self.reference_weight}.")
+        if self.reference_learned and self.reference_state_above is not None:
+            raise ValueError("`train.reference_learned` and `train.reference_state_above` both choose the frames the "
+                             "reference penalty holds; give one.")
         if self.reference_state_above is None and self.reference_hold_before_s != 0:
             raise ValueError(f"`train.reference_hold_before_s` extends the frames `train.reference_state_above` holds; "
                              f"set that too, or leave it 0 (got {self.reference_hold_before_s}).")
@@ -170,10 +181,15 @@ class BranchedEpisodes(torch.utils.data.Dataset):
             modified: each draw gets a shallow copy with its own ``task``).
         held: labels an episode's frames for the reference penalty, ``(states (L, D), fps) -> (L,)``
             bool (:func:`reference_hold`); each item then has ``reference_held`` (a bool tensor).
+        held_weights: instead of ``held``, each episode's per-frame penalty weights, (L,) float (episodes
+            absent from it: 1); each item then has ``reference_held`` (a float tensor).
     """
 
-    def __init__(self, datasets: dict[int, object], token: str, cache_mb: int = 0, held=None):
-        self.datasets, self.token, self.held = datasets, token, held
+    def __init__(self, datasets: dict[int, object], token: str, cache_mb: int = 0, held=None,
+                 held_weights: dict[EpisodeRef, torch.Tensor] | None = None):
+        if held is not None and held_weights is not None:
+            raise ValueError("BranchedEpisodes: give `held` (a labelling) or `held_weights` (per-frame weights), not both.")
+        self.datasets, self.token, self.held, self.held_weights = datasets, token, held, held_weights
         self._held: dict[EpisodeRef, torch.Tensor] = {}
         self._starts = {
             it: [int(v) for v in ds.meta.episodes["dataset_from_index"]] for it, ds in datasets.items()
@@ -211,6 +227,9 @@ class BranchedEpisodes(torch.utils.data.Dataset):
         out = {**item, "task": add_condition(task, self.token) if draw.conditioned else task}
         if self.held is not None:
             out["reference_held"] = self.held_frames(draw.episode)[draw.frame]
+        elif self.held_weights is not None:
+            weights = self.held_weights.get(draw.episode)
+            out["reference_held"] = torch.tensor(1.0) if weights is None else weights[draw.frame].float()
         return out
 
 
@@ -243,7 +262,8 @@ class TrainResult:
 
 
 def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, Path], buffers: Buffers,
-                    cfg: SteerConfig, *, desc: str = "train", reference=None) -> TrainResult:
+                    cfg: SteerConfig, *, desc: str = "train", reference=None,
+                    held_weights: dict[EpisodeRef, torch.Tensor] | None = None) -> TrainResult:
     """pi_{k+1} from pi_k (in place) by ``method``, on the iteration datasets at ``dataset_roots``.
 
     - ``prefpi``: uncond branch on D_acc, ``[cfg]`` branch on D+, mixed ``cfg.uncond_ratio`` : 1;
@@ -252,6 +272,7 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
       both buffers hold episodes.
 
     ``reference``: the frozen starting policy for ``--train.reference_weight`` (prefpi only).
+    ``held_weights``: per episode, each frame's reference-penalty weight (``--train.reference_learned``).
     """
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
@@ -265,8 +286,10 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     delta = resolve_delta_timestamps(policy.config, metas[min(dataset_roots)])
     datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta) for it, root in roots.items()}
     anchor = [EpisodeRef(ANCHOR, e) for e in range(metas[ANCHOR].total_episodes)] if ANCHOR in roots else []
+    prefpi = method == "prefpi"
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb,
-                                held=reference_hold(cfg.train) if method == "prefpi" else None)
+                                held=reference_hold(cfg.train) if prefpi else None,
+                                held_weights=held_weights if prefpi else None)
     with training_view(policy, cfg.train, desc) as model:
         return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor, reference)
 
@@ -408,6 +431,9 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
     for step in bar:
         raw = next(batches)
         held = raw.pop("reference_held", None)  # (B,) bool, from the episodes' labels (reference_hold)
+        if penalty is not None and held is None and settings.reference_learned:
+            raise ValueError("`train.reference_learned` needs each frame's learned guidance weights: build "
+                             "BranchedEpisodes with held_weights (the driver does, with --weights.learned=true).")
         if penalty is not None and held is None and settings.reference_state_above is not None:
             raise ValueError("`train.reference_state_above` needs the episodes' frame labels: build BranchedEpisodes "
                              "with held=reference_hold(settings).")

@@ -30,6 +30,10 @@ Guided sampling: observation features are encoded once; at every scheduler step 
 once on ``[uncond; cond]`` (2B) and the two noise predictions are combined by
 :class:`~lerobot_prefpi.policy.guidance.ClassifierFreeGuidance`. A step that needs only one
 branch (w = 0, w = 1, or outside the guidance window) runs only that branch.
+
+Guidance weights (``PrefPIConfig.guidance_weights``, ``policy/guidance_weights.py``): with them, each chunk's
+m(s, d) is read from the same observation features before its first step; a chunk whose m is 0 for every
+sample and dimension runs the conditional branch alone (it costs what an unguided chunk costs).
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ from lerobot.utils.import_utils import require_package
 
 from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
+from lerobot_prefpi.policy.guidance_weights import GuidanceWeights
 
 
 CONDITION_PATHS = ("embedding", "mlp")
@@ -107,6 +112,7 @@ class PrefPIDiffusionModel(DiffusionModel):
                                                nn.Linear(condition_mlp_dim, width))
             nn.init.zeros_(self.condition_mlp[-1].weight)
             nn.init.zeros_(self.condition_mlp[-1].bias)
+        self.guidance_weights: GuidanceWeights | None = None  # learned where-to-guide weights m(s, d), read per chunk
         self.join_reference: Tensor | None = None  # (B, n, action_dim): the previous plan for the next chunk's first n
         self.last_sample: Tensor | None = None  # (B, horizon, action_dim): the chunk sampled last (normalised)
         bounds = None if action_bounds is None else torch.as_tensor(action_bounds, dtype=torch.float32)
@@ -129,10 +135,17 @@ class PrefPIDiffusionModel(DiffusionModel):
         condition = batch.get(CONDITION_KEY)
         if condition is not None:
             return self._condition(obs, self.condition_embedding(condition.to(obs.device)))
+        if self.guidance_weights is not None:  # this chunk's m(s, d), from the same observation features
+            self.guidance.weigh(self.guidance_weights(obs))
         emb = self.condition_embedding.weight.to(obs.dtype)  # (2, embed_dim)
         b = obs.shape[0]
         return GuidedConditioning(uncond=self._condition(obs, emb[0].expand(b, -1)),
                                   cond=self._condition(obs, emb[1].expand(b, -1)))
+
+    def observation_features(self, batch: dict[str, Tensor]) -> Tensor:
+        """The observation features the denoiser is conditioned on (LeRobot's global conditioning, without the
+        preference condition), (B, obs_dim): what the learned guidance weights read."""
+        return DiffusionModel._prepare_global_conditioning(self, batch)
 
     def denoise(self, sample: Tensor, t: Tensor, global_cond: GuidedConditioning, step: int,
                 num_steps: int) -> Tensor:

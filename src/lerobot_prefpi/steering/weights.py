@@ -1,0 +1,212 @@
+"""``--weights.learned=true``: each iteration, where to guide, estimated from the ranked rollouts.
+
+After the selection, the driver fits the policy's guidance weights m(s, d) (``policy/guidance_weights.py``)
+on the frames of the unconditional branch's episodes (head "accepted"), of D+ (head "preferred") and of
+``null_draws`` random subsets, with D+'s size, of the successful rollouts so far (D_acc, D+ among them:
+the null heads).
+Every frame contributes its observation features as the policy computes them (its normalised inputs with
+their history; camera embeddings included) and its action chunk (the policy's action indices, normalised,
+averaged over the chunk's time). The fitted weights
+
+- are deployed with pi_{k+1} (saved in its checkpoint): w(s, d) = 1 + (w - 1) m(s, d) per chunk;
+- with ``--train.reference_learned=true``, weigh the reference penalty per training frame by
+  ``1 - max_d m(s, d)``: the frames where the preference lives train free, the others are held to pi_0.
+
+Artefacts, written atomically (the phase is done when ``weights.json`` exists): ``iter_KKK/guidance_weights.safetensors``
+(the module's buffers) and ``iter_KKK/weights.json`` (its config, the fit's report: frames per head, their
+errors, the mean m over the accepted and the preferred frames per action dimension).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lerobot_prefpi.io import atomic_write_bytes, atomic_write_json
+from lerobot_prefpi.policy.guidance_weights import (
+    ACCEPTED,
+    PREFERRED,
+    GuidanceWeights,
+    GuidanceWeightsConfig,
+    fit_guidance_weights,
+)
+from lerobot_prefpi.steering.action_range import normalizer
+from lerobot_prefpi.steering.buffers import EpisodeRef
+from lerobot_prefpi.steering.rollout import load_episode
+
+WEIGHTS_FILE = "guidance_weights.safetensors"
+
+
+@dataclass
+class WeightsSettings:
+    """How the driver fits the guidance weights (``--weights.*``).
+
+    Attributes:
+        learned: fit and deploy them each iteration (PrefPI, diffusion backbone); false = w everywhere.
+        hidden_dim: the regressor's trunk width.
+        null_draws: random subsets of the successful rollouts (D+'s size) the preference's difference is
+            calibrated against.
+        z_low / z_high: the evidence (the preference's difference over the null draws' spread) at which m
+            starts rising from 0 / reaches 1.
+        steps / lr / weight_decay: the regressor's trunk fit (AdamW).
+        ridge: the heads' ridge penalty, per frame of their set.
+        seed: the null draws' and the fit's seed (iteration k uses seed + k).
+    """
+
+    learned: bool = False  # fit the where-to-guide weights m(s, d) each iteration and deploy w(s, d) = 1 + (w - 1) m
+    hidden_dim: int = 64  # regressor trunk width
+    null_draws: int = 16  # null subsets of D_acc with D+'s size
+    z_low: float = 1.5  # evidence (|preferred - accepted| / the null draws' spread) up to which m = 0 ...
+    z_high: float = 2.5  # ... and from which m = 1
+    steps: int = 800  # the regressor's trunk: AdamW steps on batches of 1024 frames
+    lr: float = 3e-3  # ... learning rate
+    weight_decay: float = 1e-4  # ... weight decay
+    ridge: float = 0.01  # the heads' ridge penalty per frame (their smoothness over the trunk's features)
+    seed: int = 0  # null draws and fit (iteration k: seed + k)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.learned, bool):
+            raise ValueError(f"`weights.learned` must be true or false, got {self.learned!r}.")
+        for name in ("hidden_dim", "null_draws", "steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"`weights.{name}` must be an integer >= 1, got {value!r}.")
+        for name in ("lr", "ridge"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"`weights.{name}` must be a finite number > 0, got {value!r}.")
+        if not (isinstance(self.weight_decay, (int, float)) and math.isfinite(self.weight_decay)
+                and self.weight_decay >= 0):
+            raise ValueError(f"`weights.weight_decay` must be a finite number >= 0, got {self.weight_decay!r}.")
+        # the shared fields' own checks, with the field names the driver takes
+        try:
+            GuidanceWeightsConfig(feature_dim=1, action_dim=1, null_draws=self.null_draws, z_low=self.z_low,
+                                  z_high=self.z_high)
+        except ValueError as e:
+            raise ValueError(str(e).replace("guidance_weights.", "weights.")) from None
+
+
+class EpisodeFeatures:
+    """Observation features and chunk targets of rollout episodes, as a policy sees them (cached per episode).
+
+    Args:
+        policy: a ``PrefPIPolicy`` with the diffusion backbone (its ``guidance_features``).
+        preprocessor: its LeRobot preprocessor (the normalisation stats).
+        rollout_dirs: iteration -> ``iter_KKK/rollouts``.
+    """
+
+    def __init__(self, policy, preprocessor, rollout_dirs: dict[int, Path]):
+        self.policy, self.rollout_dirs = policy, rollout_dirs
+        self.norm = normalizer(preprocessor)
+        cfg = policy.config
+        self.obs_offsets = np.asarray(cfg.observation_delta_indices or [0])
+        self.action_offsets = np.asarray(cfg.action_delta_indices)
+        self.keys = [k for k in (cfg.input_features or {}) if k.startswith("observation.")]
+        self._cache: dict[EpisodeRef, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __call__(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor]:
+        """(features (L, F), targets (L, A)) of one episode's frames."""
+        if ref not in self._cache:
+            self._cache[ref] = self._compute(ref)
+        return self._cache[ref]
+
+    @torch.no_grad()
+    def _compute(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor]:
+        from lerobot.processor import TransitionKey, create_transition
+
+        frames = load_episode(self.rollout_dirs[ref.iteration], ref.episode).frames
+        missing = [k for k in [*self.keys, "action"] if k not in frames]
+        if missing:
+            raise ValueError(f"guidance weights: rollout {ref} lacks {missing}, which the policy reads (it has "
+                             f"{sorted(frames)}).")
+        length = len(frames["action"])
+        obs = {}
+        for key in self.keys:
+            value = torch.from_numpy(np.asarray(frames[key]))
+            if key.startswith("observation.image"):  # (L, H, W, 3) uint8 -> (L, 3, H, W) float in [0, 1]
+                value = value.permute(0, 3, 1, 2).float() / 255.0
+            obs[key] = value.float()
+        out = self.norm(create_transition(observation=obs, action=torch.from_numpy(frames["action"]).float()))
+        obs, action = out[TransitionKey.OBSERVATION], out[TransitionKey.ACTION]
+        t = np.arange(length)
+        hist = torch.from_numpy(np.clip(t[:, None] + self.obs_offsets[None], 0, length - 1))  # (L, n_obs)
+        chunk = torch.from_numpy(np.clip(t[:, None] + self.action_offsets[None], 0, length - 1))  # (L, horizon)
+        targets = action[chunk].mean(1)  # (L, A)
+        device = next(iter(self.policy.parameters())).device
+        features = []
+        for start in range(0, length, 256):
+            rows = hist[start:start + 256]
+            batch = {k: v[rows].to(device) for k, v in obs.items()}
+            features.append(self.policy.guidance_features(batch).float().cpu())
+        return torch.cat(features), targets.float()
+
+
+def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeRef], preferred: Sequence[EpisodeRef],
+                          pool: Sequence[EpisodeRef], settings: WeightsSettings, seed: int,
+                          action_dim: int) -> tuple[GuidanceWeights, dict]:
+    """Fit m on the accepted episodes, D+ and ``null_draws`` random subsets, of D+'s size, of ``pool`` (the successful
+    rollouts; D+ included, so that with no preference D+ is one more such draw)."""
+    if not accepted or not preferred:
+        raise ValueError(f"guidance weights need accepted and preferred episodes, got {len(accepted)} and "
+                         f"{len(preferred)}.")
+    rng = np.random.default_rng(seed)
+    pool = sorted(set(pool) | set(preferred))  # every successful rollout: under no preference D+ is one more draw
+    size = min(len(preferred), len(pool))
+    nulls = [[pool[i] for i in rng.choice(len(pool), size=size, replace=False)] for _ in range(settings.null_draws)]
+    sets = [list(accepted), list(preferred), *nulls]
+    episodes = sorted({r for s in sets for r in s})
+    rows = {r: features(r) for r in episodes}
+    x = torch.cat([rows[r][0] for r in episodes])
+    y = torch.cat([rows[r][1] for r in episodes])
+    members = torch.zeros(len(x), len(sets), dtype=torch.bool)
+    start = 0
+    for r in episodes:
+        n = len(rows[r][0])
+        for h, s in enumerate(sets):
+            if r in s:
+                members[start:start + n, h] = True
+        start += n
+    config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, hidden_dim=settings.hidden_dim,
+                                   null_draws=settings.null_draws, z_low=settings.z_low, z_high=settings.z_high)
+    module, report = fit_guidance_weights(config, x, y, members, steps=settings.steps, lr=settings.lr,
+                                          weight_decay=settings.weight_decay, ridge=settings.ridge, seed=seed)
+    report.update(episodes_accepted=len(accepted), episodes_preferred=len(preferred), null_size=size,
+                  episodes_pool=len(pool))
+    return module, report
+
+
+def frame_weights(module: GuidanceWeights, features: EpisodeFeatures, episodes: Sequence[EpisodeRef]) -> dict[EpisodeRef, torch.Tensor]:
+    """Per training episode, each frame's m, (L, D)."""
+    with torch.no_grad():
+        return {r: module(features(r)[0]) for r in episodes}
+
+
+def save_weights(module: GuidanceWeights, report: dict, iter_dir: Path) -> dict:
+    """``guidance_weights.safetensors`` then ``weights.json`` (the phase's artefact), both atomically; returns the
+    json written."""
+    from safetensors.torch import save
+
+    tensors = {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+    atomic_write_bytes(iter_dir / WEIGHTS_FILE, save(tensors))
+    data = {"config": dataclasses.asdict(module.config), "report": report}
+    atomic_write_json(iter_dir / "weights.json", data)
+    return data
+
+
+def load_weights(iter_dir: Path, data: dict) -> GuidanceWeights:
+    """The module ``save_weights`` wrote in ``iter_dir``."""
+    from safetensors.torch import load_file
+
+    module = GuidanceWeights(GuidanceWeightsConfig(**data["config"]))
+    module.load_state_dict(load_file(str(iter_dir / WEIGHTS_FILE)))
+    return module
+
+
+__all__ = ["ACCEPTED", "PREFERRED", "EpisodeFeatures", "WeightsSettings", "fit_iteration_weights", "frame_weights",
+           "load_weights", "save_weights"]
