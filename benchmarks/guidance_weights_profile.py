@@ -69,6 +69,8 @@ def main() -> None:
     state = read_json(args.run / "state.json") or {}
     settings = state.get("settings", {})
     start = Path(state["start_policy"]) if k == 0 else args.run / f"iter_{k - 1:03d}" / "pretrained_model"
+    if not start.is_absolute() and not start.exists():  # a run started elsewhere: its path from the run's folders
+        start = next((q / start for q in args.run.resolve().parents if (q / start).exists()), start)
     policy, pre, _ = load_policy(start, device="cpu")
     buffers = Buffers.from_json(read_json(d / "buffers.json"))
     window = args.uncond_window if args.uncond_window is not None else settings.get("uncond_window")

@@ -24,7 +24,8 @@ with ``m`` estimated from the data the two branches were trained on, calibrated 
   where the preference's stands well above it;
 - times a global gate in [0, 1] per dimension: the preferred draw's overall evidence there (the mean over
   the fit's frames of ``min(z, z_high)^2``) must exceed every null draw's (each judged the same way against
-  the others) to count at all, and counts fully at 1.5 times the largest: a D+ that differs from the accepted data no more than a random
+  the others) to count at all, and counts fully at ``1 + gain_margin`` times the largest: a D+ that differs
+  from the accepted data no more than a random
   subset does gets m = 0 everywhere.
 
 Everything here is a tensor function; the steering driver collects the features and fits the module
@@ -62,8 +63,8 @@ class GuidanceWeightsConfig:
     action_dim: int
     hidden_dim: int = 64
     null_draws: int = 16
-    z_low: float = 1.5
-    z_high: float = 2.5
+    z_low: float = 1.0
+    z_high: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("feature_dim", "action_dim", "hidden_dim", "null_draws"):
@@ -149,7 +150,7 @@ class GuidanceWeights(nn.Module):
 
 def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, targets: Tensor, members: Tensor, *,
                          steps: int = 800, batch_size: int = 1024, lr: float = 3e-3, weight_decay: float = 1e-4,
-                         ridge: float = 1e-2, seed: int = 0) -> tuple[GuidanceWeights, dict]:
+                         ridge: float = 1e-2, gain_margin: float = 0.25, seed: int = 0) -> tuple[GuidanceWeights, dict]:
     """Fit the trunk on every frame, then each head by ridge regression on the trunk's features; returns the
     module and a report.
 
@@ -217,12 +218,12 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
             module.head_b[k].copy_(coef[-1].float())
         # the global gate per dimension: the preferred draw's overall evidence (mean over the frames of
         # min(z, z_high)^2) against the null draws' (each against the others): 0 up to the most extreme null
-        # draw, 1 at 1.5 times its value
+        # draw, 1 at (1 + gain_margin) times its value
         cap = config.z_high
         overall = module.evidence(x).clamp(max=cap).pow(2).mean(0)  # (D,)
         null_overall = module.null_evidence(x).clamp(max=cap).pow(2).mean(1)  # (R, D)
         top = null_overall.max(0).values.clamp_min(1e-12)
-        module.gain.copy_(((overall / top - 1.0) / 0.5).clamp(0.0, 1.0))
+        module.gain.copy_(((overall / top - 1.0) / gain_margin).clamp(0.0, 1.0))
         pred = module.predictions(x)  # (heads, N, D)
         err = (pred - y[None]).pow(2).mean(-1).T  # (N, heads)
         per_head = (err * members.float()).sum(0) / counts.float()

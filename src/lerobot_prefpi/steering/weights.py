@@ -56,14 +56,17 @@ class WeightsSettings:
             starts rising from 0 / reaches 1.
         steps / lr / weight_decay: the regressor's trunk fit (AdamW).
         ridge: the heads' ridge penalty, per frame of their set.
+        gain_margin: a dimension's global gate is 1 once the preferred draw's overall evidence there lies this
+            fraction above the most extreme null draw's (0 at the null's).
         seed: the null draws' and the fit's seed (iteration k uses seed + k).
     """
 
     learned: bool = False  # fit the where-to-guide weights m(s, d) each iteration and deploy w(s, d) = 1 + (w - 1) m
     hidden_dim: int = 64  # regressor trunk width
     null_draws: int = 16  # null subsets of D_acc with D+'s size
-    z_low: float = 1.5  # evidence (|preferred - accepted| / the null draws' spread) up to which m = 0 ...
-    z_high: float = 2.5  # ... and from which m = 1
+    z_low: float = 1.0  # evidence (|preferred - null mean| / the null draws' spread) up to which m = 0 ...
+    z_high: float = 2.0  # ... and from which m = 1
+    gain_margin: float = 0.25  # a dimension counts fully once its overall evidence is this far above the null's largest
     steps: int = 800  # the regressor's trunk: AdamW steps on batches of 1024 frames
     lr: float = 3e-3  # ... learning rate
     weight_decay: float = 1e-4  # ... weight decay
@@ -77,7 +80,7 @@ class WeightsSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"`weights.{name}` must be an integer >= 1, got {value!r}.")
-        for name in ("lr", "ridge"):
+        for name in ("lr", "ridge", "gain_margin"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"`weights.{name}` must be a finite number > 0, got {value!r}.")
@@ -175,7 +178,8 @@ def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeR
     config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, hidden_dim=settings.hidden_dim,
                                    null_draws=settings.null_draws, z_low=settings.z_low, z_high=settings.z_high)
     module, report = fit_guidance_weights(config, x, y, members, steps=settings.steps, lr=settings.lr,
-                                          weight_decay=settings.weight_decay, ridge=settings.ridge, seed=seed)
+                                          weight_decay=settings.weight_decay, ridge=settings.ridge,
+                                          gain_margin=settings.gain_margin, seed=seed)
     report.update(episodes_accepted=len(accepted), episodes_preferred=len(preferred), null_size=size,
                   episodes_pool=len(pool))
     return module, report
