@@ -29,6 +29,22 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# Env seeds of run seed s (iteration k's episode i then uses env seed + 100000 k + i): every choice of the recipe is
+# tuned on the tuning set, every reported number comes from the evaluation set, which no tuning used. Both stay
+# far apart (< 10 iterations x 1000 rollouts of one never reach another's).
+SEED_SETS = {"tuning": 1000, "evaluation": 2_000_000}
+SEED_STRIDE = 7919
+
+
+def env_seed(seed_set: str, seed: int) -> int:
+    """The first env seed of run seed ``seed`` in ``seed_set``."""
+    return SEED_SETS[seed_set] + SEED_STRIDE * seed
+
+
+def episode_seeds(seed_set: str, seeds, iterations: int, rollouts: int) -> set[int]:
+    """Every env seed the runs of ``seeds`` in ``seed_set`` use (the final evaluation's included)."""
+    return {env_seed(seed_set, s) + 100_000 * k + i for s in seeds for k in range(iterations + 1) for i in range(rollouts)}
+
 
 def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
     if not (out / "summary.json").is_file():
@@ -37,7 +53,7 @@ def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
                f"--env.mirror_scene={str(args.mirror).lower()}", f"--preference.type={args.preference}",
                f"--method={method}", f"--iterations={args.iterations}", f"--rollouts={args.rollouts}",
                f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
-               f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={1000 + 7919 * seed}",
+               f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={env_seed(args.seed_set, seed)}",
                f"--guidance.scale={args.w}", f"--eval_rollouts={args.eval_rollouts or args.rollouts}",
                *(["--preference.lower=true"] if args.lower_is_better else []),
                *args.extra, *(args.prefpi_extra if method == "prefpi" else []),
@@ -53,6 +69,9 @@ def main() -> None:
     p.add_argument("--policy", default=str(ROOT / "outputs/widowx_height/base/checkpoints/last/pretrained_model"))
     p.add_argument("--methods", nargs="+", default=["prefpi", "ifbc", "dpo"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--seed-set", choices=sorted(SEED_SETS), default="tuning",
+                   help="which env seeds the runs use: tuning (every choice is made on these: 1000 + 7919 s) or "
+                        "evaluation (the reported numbers: 2000000 + 7919 s; runs under <out>/<tag>_eval)")
     p.add_argument("--preference", default="height")
     p.add_argument("--metric", default="max_height_grasped")
     p.add_argument("--lower-is-better", action="store_true",
@@ -75,10 +94,14 @@ def main() -> None:
                    help="one more lerobot-prefpi-steer option for the PrefPI runs only (repeatable): options the driver "
                         "refuses for the baselines, e.g. --prefpi-extra=--guidance_gate_below=0.9")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
+    p.add_argument("--demos", type=Path, default=ROOT / "outputs/widowx_height/demos",
+                   help="the base policy's demonstrations (a LeRobot dataset dir): their highest --metric, read from "
+                        "its episodes' prefpi/metric/<metric> column, is what the final rollouts are counted against")
     p.add_argument("--demos-highest", type=float, default=None,
-                   help="the demonstrations' highest value of --metric, for the count of final rollouts above it "
-                        "(default: 0.14 m for max_height_grasped, where the main job's arcs peak at 6-14 cm; "
-                        "none for other metrics)")
+                   help="the demonstrations' highest value of --metric, when --demos does not record it")
+    p.add_argument("--goal-shift", type=float, default=None,
+                   help="the goal is a shift of the metric by at least this much the preferred way from the base on "
+                        "the same scenes (e.g. 0.04 m for the signed lateral displacement of --preference direction)")
     p.add_argument("--table-only", action="store_true",
                    help="tables of the runs already finished under --out (others left out); run nothing")
     args = p.parse_args()
@@ -90,7 +113,8 @@ def main() -> None:
         env["MENAGERIE_ROOT"] = str(menagerie)
     args.env = env
     inverted = "_lower" if args.lower_is_better and args.preference != "time" else ""
-    tag = f"{args.preference}{inverted}_K{args.iterations}_N{args.rollouts}"
+    held_out = "_eval" if args.seed_set == "evaluation" else ""
+    tag = f"{args.preference}{inverted}_K{args.iterations}_N{args.rollouts}{held_out}"
     results: dict[str, list[list[dict]]] = {}
     for method in args.methods:
         dirs = [args.out / tag / f"{method}_seed{s}" for s in args.seeds]
@@ -119,7 +143,9 @@ def main() -> None:
             cells = [f"{vals[:, k].mean():7.4f}±{vals[:, k].std():.3f} {100 * succ[k]:3.0f}±{100 * succ_sd[k]:.0f}%"
                      for k in range(vals.shape[1])]
             ratio = vals[:, -1].mean() / vals[:, 0].mean() if vals[:, 0].mean() else float("nan")
-            print(f"{method:>8} " + " ".join(f"{c:>24}" for c in cells) + f" {ratio:>14.2f}")
+            versus = (f"shift {vals[:, -1].mean() - vals[:, 0].mean():+.4f}" if signed_metric(m, vals[:, 0].mean())
+                      else f"{ratio:.2f}")
+            print(f"{method:>8} " + " ".join(f"{c:>24}" for c in cells) + f" {versus:>14}")
             summary[method].update({f"metric_mean{suffix}": vals.mean(0).tolist(),
                                     f"metric_std{suffix}": vals.std(0).tolist(),
                                     f"ratio_last_vs_first{suffix}": float(ratio)})
@@ -136,24 +162,25 @@ def main() -> None:
             f = np.array([run[-1][key][m]["mean"] for run in runs])
             ratio = float(f.mean() / b.mean()) if b.mean() else float("nan")
             summary[method].update({f"base_same_scenes_mean{suffix}": float(b.mean()),
-                                    f"ratio_same_scenes{suffix}": ratio})
-            parts.append(f"{label} {b.mean():.4f} -> {f.mean():.4f} ({ratio:.2f}x)")
+                                    f"ratio_same_scenes{suffix}": ratio,
+                                    f"shift_same_scenes{suffix}": float(f.mean() - b.mean())})
+            versus = f"shift {f.mean() - b.mean():+.4f}" if signed_metric(m, b.mean()) else f"{ratio:.2f}x"
+            parts.append(f"{label} {b.mean():.4f} -> {f.mean():.4f} ({versus})")
         summary[method]["base_same_scenes_success"] = float(np.mean([x["success_rate"] for x in same]))
         print(f"{method}: the base on the final evaluation's scenes (--eval_base), {m}: " + "; ".join(parts)
               + f"; base success there {100 * summary[method]['base_same_scenes_success']:.0f}%")
     sign = -1.0 if args.lower_is_better or args.preference == "time" else 1.0
     if "prefpi" in summary and "ifbc" in summary:
         for _, suffix, label in views:
-            a_, b_ = (summary[meth][f"metric_mean{suffix}"][-1] - summary[meth][f"metric_mean{suffix}"][0]
-                      for meth in ("prefpi", "ifbc"))
+            a_, b_ = (shift_of(summary[meth], suffix) for meth in ("prefpi", "ifbc"))
             pa, pb = sign * a_, sign * b_  # shifts in the preferred direction
             ratio = (f"prefpi / ifbc = {pa / pb:.2f}" if pa > 0 and pb > 0 else
                      "no ratio: " + " and ".join(f"{n} did not move it the preferred way"
                                                  for n, v in (("prefpi", pa), ("ifbc", pb)) if v <= 0))
             print(f"shift final - base over {label}: prefpi {a_:+.4f}, ifbc {b_:+.4f} "
                   f"(preferred: {'lower' if sign < 0 else 'higher'}), {ratio}")
-    if args.demos_highest is None and args.metric == "max_height_grasped":
-        args.demos_highest = 0.14
+    if args.demos_highest is None:
+        args.demos_highest = demos_highest(args.demos, m)
     for method, runs in results.items() if args.demos_highest is not None else ():
         # the final policies against the demonstrations' highest value
         finals = [final_values(d, m) for d in _run_dirs(args, tag, method, runs)]
@@ -163,14 +190,61 @@ def main() -> None:
         print(f"{method}: final policy's successful rollouts above the demos' highest {m} ({args.demos_highest:g}): "
               + ", ".join(f"{a}/{n}" for a, n in zip(above, n_ok, strict=True))
               + f" per seed; highest {max((max(f) for f in finals if f), default=float('nan')):.4f}")
-    if "prefpi" in summary and sign > 0:
+    if "prefpi" in summary and args.goal_shift is not None:
+        shift_goal(summary, args.goal_shift, sign, m)
+    elif "prefpi" in summary and sign > 0:
         goals(summary, args)
     elif "prefpi" in summary:
         control(summary)
     (args.out / tag).mkdir(parents=True, exist_ok=True)
+    summary["protocol"] = {"seed_set": args.seed_set, "seeds": args.seeds,
+                           "env_seeds": {s: env_seed(args.seed_set, s) for s in args.seeds},
+                           "demos_highest": args.demos_highest}
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
     _plot(summary, m, args.out / tag / "headline.png")
     print(f"wrote {args.out / tag / 'headline.json'} and headline.png")
+
+
+def signed_metric(metric: str, base_mean: float) -> bool:
+    """Whether the metric is compared by its shift (it takes signs, or its base is 0) rather than a ratio."""
+    return "signed" in metric or not base_mean
+
+
+def shift_of(s: dict, suffix: str) -> float:
+    """A method's final - base: against the base on the same scenes where --eval_base ran, else its iteration 0."""
+    if f"shift_same_scenes{suffix}" in s:
+        return s[f"shift_same_scenes{suffix}"]
+    return s[f"metric_mean{suffix}"][-1] - s[f"metric_mean{suffix}"][0]
+
+
+def shift_goal(summary: dict, goal: float, sign: float, metric: str) -> None:
+    """A shift goal: PrefPI's final policy moves the metric >= ``goal`` the preferred way, at >= 90% success."""
+    pre = summary["prefpi"]
+    print(f"\n== goal: prefpi moves {metric} by >= {goal:g} {'down' if sign < 0 else 'up'} from the base, "
+          ">= 90% success ==")
+    for suffix, label in (("", "all rollouts"), ("_successful", "successful rollouts")):
+        shift = shift_of(pre, suffix)
+        print(f"  over {label}: shift {shift:+.4f} (goal: {'met' if sign * shift >= goal else 'missed'})")
+    succ = pre["success"][-1]
+    print(f"  final success {100 * succ:.0f}% (goal >= 90%: {'met' if succ >= 0.9 else 'missed'})")
+
+
+def demos_highest(demos: Path, metric: str) -> float | None:
+    """The highest ``metric`` over the demonstrations at ``demos`` (their ``prefpi/metric/<metric>`` episode
+    column, which lerobot-prefpi-demos writes); None, with one line saying why, when there is none."""
+    import pandas as pd
+
+    files = sorted((Path(demos) / "meta" / "episodes").rglob("*.parquet"))
+    if not files:
+        print(f"(no demonstrations at --demos {demos}: the final rollouts are not counted against them)")
+        return None
+    column = f"prefpi/metric/{metric}"
+    frames = [pd.read_parquet(f) for f in files]
+    if not all(column in f.columns for f in frames):
+        print(f"(the demonstrations at {demos} do not record {column}: re-record them with lerobot-prefpi-demos, "
+              "or pass --demos-highest)")
+        return None
+    return float(max(f[column].max() for f in frames))
 
 
 def _run_dirs(args, tag: str, method: str, runs: list) -> list[Path]:
@@ -201,11 +275,10 @@ def goals(summary: dict, args) -> None:
         if f"ratio_same_scenes{suffix}" in pre:
             same = pre[f"ratio_same_scenes{suffix}"]
             parts.append(f"on the same scenes {same:.2f} (goal 2.0: {'met' if same >= 2 else 'missed'})")
-        shift = final - base
+        shift = shift_of(pre, suffix)
         for other, factor in (("ifbc", 1.5), ("dpo", 1.0)):
             if other in summary:
-                o = summary[other][f"metric_mean{suffix}"]
-                oshift = o[-1] - o[0]
+                oshift = shift_of(summary[other], suffix)
                 ok = shift > 0 and (shift >= factor * oshift if factor > 1 else shift > oshift)
                 parts.append(f"shift {shift:+.4f} vs {other} {oshift:+.4f} "
                              f"(goal {'>= 1.5x' if factor > 1 else '>'}: {'met' if ok else 'missed'})")

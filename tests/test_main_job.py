@@ -27,7 +27,7 @@ def test_shortest_main_job_prints_stages_and_tables_only(tmp_path):
     for needle in NOISE:
         assert needle not in out, (needle, out[-3000:])
     for stage in ("== 1/3 scripted demonstrations", "== 2/3 base diffusion policy", "== 3/3 PrefPI",
-                  "the final policy, evaluated", "final / base on the same scenes", "time per stage"):
+                  "the final policy, evaluated", "final vs base on the same scenes", "time per stage"):
         assert stage in out, stage
     assert re.search(r"^\s+total\s+\d+ s$", out, re.M), out[-1000:]
     job = tmp_path / "job"

@@ -148,3 +148,23 @@ def test_summary_reports_the_metric_over_successful_rollouts_too():
     table = summary_table([m], "max_height_grasped").splitlines()
     assert "mean (succ.)" in table[0]
     assert table[1].split()[:6] == ["0", "67%", "0.0933", "0.0680", "0.1600", "0.1400"]
+
+
+def test_summary_reports_a_shift_not_a_ratio_for_a_signed_metric_or_a_base_near_zero():
+    from types import SimpleNamespace
+
+    from lerobot_prefpi.steering.report import iteration_metrics, summary_table
+
+    bufs = SimpleNamespace(accumulated=[], preferred=[])
+
+    def metrics(k, values, evaluation=False):
+        recs = [SimpleNamespace(episode=i, metrics={"d": v, "h": abs(v) + 0.1}) for i, v in enumerate(values)]
+        m = iteration_metrics(k, recs, {i: True for i in range(len(values))}, None, [], bufs, None)
+        m["evaluation"] = evaluation
+        return m
+
+    base, final = metrics(0, [-0.01, 0.0, 0.012]), metrics(1, [0.03, 0.05, 0.04], evaluation=True)
+    signed = summary_table([base, final], "d", base_same_scenes=base).splitlines()[-1]
+    assert "successful shift +0.0393, all shift +0.0393" in signed, signed
+    positive = summary_table([base, final], "h", base_same_scenes=base).splitlines()[-1]
+    assert "successful 1.30x, all 1.30x" in positive, positive

@@ -25,7 +25,7 @@ def test_prefpi_extra_options_reach_the_prefpi_runs_only(tmp_path, monkeypatch):
     args = SimpleNamespace(policy="base", scene=0.2, mirror=False, preference="height", iterations=4, rollouts=50,
                            n_envs=10, ft_steps=300, batch_size=64, lr=3e-5, w=8.0, eval_rollouts=0, env={},
                            extra=["--train.ema_decay=0.995"], prefpi_extra=["--guidance_gate_below=0.9"],
-                           lower_is_better=False)
+                           lower_is_better=False, seed_set="tuning")
     for method in ("prefpi", "ifbc", "dpo"):
         assert steer_widowx.run_method(args, method, 1, tmp_path / method) == [{"iteration": 0}]
     assert "--guidance_gate_below=0.9" in seen["--method=prefpi"]
@@ -49,8 +49,8 @@ def test_lower_is_better_prefers_lower_in_every_run(tmp_path, monkeypatch):
     common = dict(policy="base", scene=0.2, mirror=False, preference="height", iterations=2, rollouts=10, n_envs=2,
                   ft_steps=10, batch_size=8, lr=3e-5, w=8.0, eval_rollouts=0, env={}, extra=[], prefpi_extra=[])
     for method in ("prefpi", "ifbc"):
-        steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=True), method, 0, tmp_path / f"lower_{method}")
-    steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=False), "prefpi", 0, tmp_path / "higher")
+        steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=True, seed_set="tuning"), method, 0, tmp_path / f"lower_{method}")
+    steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=False, seed_set="tuning"), "prefpi", 0, tmp_path / "higher")
     assert "--preference.lower=true" in seen["lower_prefpi"] and "--preference.lower=true" in seen["lower_ifbc"]
     assert not any("preference.lower" in c for c in seen["higher"])
 
@@ -62,3 +62,43 @@ def test_control_says_whether_the_final_policy_went_down(capsys):
     out = capsys.readouterr().out
     assert "prefpi: all rollouts 0.87x (down: met); successful rollouts 1.04x (not down: missed)" in out
     assert "ifbc: all rollouts 0.80x (down: met)" in out
+
+
+def test_the_tuning_and_evaluation_seed_sets_share_no_env_seed():
+    """Every env seed the headline's runs use (three seeds, up to 10 iterations x 1000 rollouts) lies in one set only."""
+    tuning = steer_widowx.episode_seeds("tuning", [0, 1, 2], 10, 1000)
+    evaluation = steer_widowx.episode_seeds("evaluation", [0, 1, 2], 10, 1000)
+    assert len(tuning) == len(evaluation) == 3 * 11 * 1000
+    assert not tuning & evaluation
+    assert steer_widowx.env_seed("tuning", 1) == 8919 and steer_widowx.env_seed("evaluation", 0) == 2_000_000
+
+
+def test_the_runs_env_seeds_come_from_the_seed_set(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_run(cmd, **kw):
+        seen.append(next(c for c in cmd if c.startswith("--seed=")))
+        out = Path(next(c for c in cmd if c.startswith("--output_dir=")).split("=", 1)[1])
+        out.mkdir(parents=True)
+        (out / "summary.json").write_text(json.dumps({"history": []}))
+
+    monkeypatch.setattr(steer_widowx.subprocess, "run", fake_run)
+    args = SimpleNamespace(policy="base", scene=0.2, mirror=False, preference="height", iterations=1, rollouts=4,
+                           n_envs=2, ft_steps=10, batch_size=8, lr=3e-5, w=2.0, eval_rollouts=0, env={}, extra=[],
+                           prefpi_extra=[], lower_is_better=False, seed_set="evaluation")
+    steer_widowx.run_method(args, "prefpi", 2, tmp_path / "a")
+    args.seed_set = "tuning"
+    steer_widowx.run_method(args, "prefpi", 2, tmp_path / "b")
+    assert seen == ["--seed=2015838", "--seed=16838"]
+
+
+def test_the_demos_highest_is_read_from_the_demos_dataset(tmp_path, capsys):
+    import pandas as pd
+
+    episodes = tmp_path / "demos" / "meta" / "episodes" / "chunk-000"
+    episodes.mkdir(parents=True)
+    pd.DataFrame({"episode_index": [0, 1], "prefpi/metric/max_height_grasped": [0.11, 0.137]}).to_parquet(
+        episodes / "file-000.parquet")
+    assert steer_widowx.demos_highest(tmp_path / "demos", "max_height_grasped") == 0.137
+    assert steer_widowx.demos_highest(tmp_path / "demos", "completion_time") is None
+    assert "do not record prefpi/metric/completion_time" in capsys.readouterr().out

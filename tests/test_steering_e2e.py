@@ -233,7 +233,7 @@ def test_base_on_the_final_evaluation_scenes_and_resume(base, tmp_path, monkeypa
     assert same == json.loads((d / "base_metrics.json").read_text())
     assert [h["iteration"] for h in summary["history"]] == [0, 1]
     printed = capsys.readouterr().out
-    assert "  0+ " in printed and "final / base on the same scenes" in printed
+    assert "  0+ " in printed and "final vs base on the same scenes" in printed
     run(cfg_(True), src)  # finished: nothing rolled out again
     assert len(list((d / "base_rollouts").glob("ep_*.npz"))) == 3
     with pytest.raises(ValueError, match="eval_base=true.*eval_rollouts` > 0, got 0"):

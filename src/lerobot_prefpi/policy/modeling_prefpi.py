@@ -160,13 +160,16 @@ class PrefPIPolicy(PreTrainedPolicy):
             )
         return self.backbone.diffusion
 
-    def denoising_error(self, batch: dict[str, Any], noise: Tensor, timesteps: Tensor) -> Tensor:
+    def denoising_error(self, batch: dict[str, Any], noise: Tensor, timesteps: Tensor,
+                        pred: Tensor | None = None) -> Tensor:
         """Per-sample denoising MSE of the unconditional branch, (B,), for given noise and timesteps.
 
         The quantity Diffusion-DPO compares between the policy and a frozen reference (same noise,
-        same timesteps); padded action steps are masked. Diffusion backbone only.
+        same timesteps); padded action steps are masked. ``pred``: the unconditional prediction
+        :meth:`denoising_prediction` gave for them, if already computed. Diffusion backbone only.
         """
-        pred = self.denoising_prediction(batch, noise, timesteps)
+        if pred is None:
+            pred = self.denoising_prediction(batch, noise, timesteps)
         target = noise if self.config.backbone.prediction_type == "epsilon" else batch["action"]
         err = ((pred - target) ** 2).mean(-1)  # (B, T)
         valid = (~batch["action_is_pad"]).float() if "action_is_pad" in batch else torch.ones_like(err)

@@ -61,10 +61,16 @@ def dpo_loss(d_w: torch.Tensor, d_l: torch.Tensor, s: DPOSettings) -> torch.Tens
 
 def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Sequence[EpisodeRef],
                  negative: Sequence[EpisodeRef], settings: TrainSettings, dpo: DPOSettings, *,
-                 progress: bool = True, desc: str = "dpo") -> TrainResult:
-    """Fine-tune ``policy`` in place with DPO against a frozen copy of itself; EMA weights at the end."""
+                 progress: bool = True, desc: str = "dpo", reference=None) -> TrainResult:
+    """Fine-tune ``policy`` in place with DPO against a frozen copy of itself; EMA weights at the end.
+
+    ``reference``: with ``settings.reference_weight > 0``, the frozen starting policy pi_0: the loss adds that
+    weight times the mean squared difference of the policy's and pi_0's noise predictions on the winners' and
+    the losers' frames (the same DPOK penalty PrefPI and IFBC get; the frames ``settings`` holds: all of them,
+    or those ``--train.reference_state_above`` picks)."""
     if not preferred or not negative:
         raise ValueError(f"dpo needs preferred and negative rollouts, got {len(preferred)} and {len(negative)}.")
+    anchor = reference if reference is not None and settings.reference_weight > 0 else None
     reference = copy.deepcopy(policy).eval().requires_grad_(False)
     lengths = {r: episodes.episode_length(r) for r in {*preferred, *negative}}
 
@@ -83,15 +89,22 @@ def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Se
     policy.train()
     result = TrainResult(steps=settings.steps, cond_fraction=0.0)
     for _ in tqdm(range(settings.steps), desc=desc, disable=not progress):
-        bw, bl = preprocessor(next(winners)), preprocessor(next(losers))
+        rw, rl = next(winners), next(losers)
+        held = [r.pop("reference_held", None) for r in (rw, rl)]
+        bw, bl = preprocessor(rw), preprocessor(rl)
         b = min(bw["action"].shape[0], bl["action"].shape[0])
         noise = torch.randn_like(bw["action"][:b])
         t = torch.randint(0, num_t, (b,), device=noise.device)
         bw, bl = _head(bw, b), _head(bl, b)
-        e_w, e_l = policy.denoising_error(bw, noise, t), policy.denoising_error(bl, noise, t)
+        p_w, p_l = policy.denoising_prediction(bw, noise, t), policy.denoising_prediction(bl, noise, t)
+        e_w, e_l = policy.denoising_error(bw, noise, t, pred=p_w), policy.denoising_error(bl, noise, t, pred=p_l)
         with torch.no_grad():
             r_w, r_l = reference.denoising_error(bw, noise, t), reference.denoising_error(bl, noise, t)
         loss = dpo_loss(e_w - r_w, e_l - r_l, dpo)
+        if anchor is not None:
+            loss = loss + settings.reference_weight * sum(
+                _anchor_penalty(anchor, batch, noise, t, pred, h[:b] if h is not None else None)
+                for batch, pred, h in ((bw, p_w, held[0]), (bl, p_l, held[1]))) / 2
         loss.backward()
         if settings.grad_clip_norm > 0:
             torch.nn.utils.clip_grad_norm_(params, settings.grad_clip_norm)
@@ -103,6 +116,17 @@ def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Se
     ema.copy_to_params()
     policy.eval()
     return result
+
+
+def _anchor_penalty(anchor, batch: dict, noise, t, pred, held) -> torch.Tensor:
+    """Mean squared difference of ``pred`` and the frozen ``anchor``'s unconditional prediction for the same
+    noised actions, over the frames ``held`` (bool or weights, (B,); None = all)."""
+    with torch.no_grad():
+        target = anchor.denoising_prediction(batch, noise, t)
+    per_sample = ((pred - target) ** 2).flatten(1).mean(1)
+    if held is not None:
+        per_sample = per_sample * held.to(per_sample.device, per_sample.dtype)
+    return per_sample.mean()
 
 
 def _head(batch: dict, b: int) -> dict:

@@ -192,8 +192,9 @@ class SteeringRun:
         return metrics
 
     def evaluate_base(self, k: int) -> dict[str, Any]:  # the main process only
-        """Roll out the starting policy pi_0 on the final evaluation's env seeds (``iter_K/base_rollouts/``),
-        deployed as iteration 0 deployed it, so pi_K and pi_0 are compared on the same scenes."""
+        """Roll out the starting policy pi_0 on the final evaluation's env seeds (``iter_K/base_rollouts/``), so
+        pi_K and pi_0 are compared on the same scenes. pi_0 is deployed plain (its unconditional branch, no
+        sampler option: the same policy whatever the method), so every method's ratios share one denominator."""
         path = self.iter_dir(k) / BASE_EVAL
         if path.is_file():
             return read_json(path)
@@ -201,7 +202,8 @@ class SteeringRun:
                     self.cfg.eval_rollouts, self.iter_dir(k) / "base_rollouts")
         clock = _PhaseClock()
         with clock("load"):
-            policy, pre, post = self._load(0)
+            policy, pre, post = load_policy(self._policy_path(0), device=self.cfg.device, guidance=CFGConfig(scale=0.0),
+                                            condition_path=self.cfg.condition_path, config=self.cfg.policy)
         with clock("rollout"):
             records = self._rollouts(k, policy, pre, post, self.cfg.eval_rollouts, subdir="base_rollouts")
         success = {r.episode: bool(r.success) for r in records}
@@ -240,9 +242,9 @@ class SteeringRun:
         return policy, pre, post
 
     def _reference(self, k: int):
-        """The frozen policy --train.reference_weight holds iteration k's fine-tune to (prefpi): pi_0, or pi_k
-        with --train.reference=previous; None when the penalty is off."""
-        if self.cfg.train.reference_weight <= 0 or self.cfg.method != "prefpi":
+        """The frozen policy --train.reference_weight holds iteration k's fine-tune to (every method): pi_0, or
+        pi_k with --train.reference=previous; None when the penalty is off."""
+        if self.cfg.train.reference_weight <= 0:
             return None
         reference = self._load(0 if self.cfg.train.reference == "start" else k)[0]
         if reference.config.backbone_type != "diffusion":

@@ -76,14 +76,22 @@ def summary_table(history: list[dict[str, Any]], metric: str | None,
         if final is not None and metric in final["metrics"]:
             ratios = [f"{name} {_ratio(final, base_same_scenes, key, metric)}"
                       for name, key in (("successful", "metrics_successful"), ("all", "metrics"))]
-            lines.append(f"     final / base on the same scenes, {metric}: " + ", ".join(ratios))
+            lines.append(f"     final vs base on the same scenes, {metric}: " + ", ".join(ratios))
     return "\n".join(lines)
 
 
 def _ratio(final: dict[str, Any], base: dict[str, Any], key: str, metric: str) -> str:
-    a = final.get(key, {}).get(metric, _stats([]))["mean"]
-    b = base.get(key, {}).get(metric, _stats([]))["mean"]
-    return f"{a / b:.2f}x" if np.isfinite(a) and np.isfinite(b) and b != 0 else "n/a"
+    """``final / base`` of the metric's mean; for a metric that takes signs, or a base whose mean lies within
+    one standard deviation of 0 (where a ratio says nothing), the shift ``final - base`` in the metric's unit."""
+    fs = final.get(key, {}).get(metric, _stats([]))
+    bs = base.get(key, {}).get(metric, _stats([]))
+    a, b = fs["mean"], bs["mean"]
+    if not (np.isfinite(a) and np.isfinite(b)):
+        return "n/a"
+    signed = min(fs.get("min", 0.0), bs.get("min", 0.0)) < 0 or "signed" in metric
+    if signed or b == 0 or abs(b) <= bs.get("std", 0.0):
+        return f"shift {a - b:+.4f}"
+    return f"{a / b:.2f}x"
 
 
 def summarize(out: Path, history: list[dict[str, Any]], metric: str | None = None,

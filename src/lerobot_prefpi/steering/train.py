@@ -59,9 +59,9 @@ class TrainSettings:
     # exponential moving average of the trained weights, deployed as pi_{k+1}: shadow <- d shadow + (1-d) w
     # after each step, starting from pi_k's weights; 0 = off (the last step's weights)
     ema_decay: float = 0.0
-    # prefpi, diffusion backbone: weight of a penalty keeping both branches near the starting policy pi_0,
-    # the mean squared difference of their noise predictions on the batch's frames (same noise and
-    # timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
+    # diffusion backbone: weight of a penalty keeping the fine-tune near the starting policy pi_0 (prefpi: both
+    # branches; ifbc, dpo: their one), the mean squared difference of their noise predictions on the batch's
+    # frames (same noise and timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
     reference_weight: float = 0.0
     # with reference_weight > 0: that penalty's weight on the [cfg] branch's samples (D+), the unconditional
     # branch's staying reference_weight; None = reference_weight for both. With the state gate's
@@ -271,7 +271,8 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     - ``dpo``: Diffusion-DPO of D+ against the negative FIFO (``steering/dpo.py``); like ifbc until
       both buffers hold episodes.
 
-    ``reference``: the frozen starting policy for ``--train.reference_weight`` (prefpi only).
+    ``reference``: the frozen starting policy for ``--train.reference_weight`` (every method: the baselines get
+    the penalty PrefPI gets, on their own training frames).
     ``held_weights``: per episode, each frame's reference-penalty weight (``--train.reference_learned``).
     """
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -288,8 +289,7 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     anchor = [EpisodeRef(ANCHOR, e) for e in range(metas[ANCHOR].total_episodes)] if ANCHOR in roots else []
     prefpi = method == "prefpi"
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb,
-                                held=reference_hold(cfg.train) if prefpi else None,
-                                held_weights=held_weights if prefpi else None)
+                                held=reference_hold(cfg.train), held_weights=held_weights if prefpi else None)
     with training_view(policy, cfg.train, desc) as model:
         return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor, reference)
 
@@ -299,13 +299,13 @@ def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc,
         from lerobot_prefpi.steering.dpo import dpo_finetune
 
         return dpo_finetune(policy, preprocessor, episodes, list(buffers.preferred), list(buffers.negative),
-                            cfg.train, cfg.dpo, progress=cfg.progress, desc=desc)
+                            cfg.train, cfg.dpo, progress=cfg.progress, desc=desc, reference=reference)
     if method == "prefpi":
         uncond, cond = [*buffers.unconditional(cfg.uncond_window), *anchor], list(buffers.preferred)
     else:
         uncond, cond = list(buffers.preferred) or buffers.accumulated, []
     return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
-                    mix=cfg.mix, progress=cfg.progress, desc=desc, reference=reference if method == "prefpi" else None)
+                    mix=cfg.mix, progress=cfg.progress, desc=desc, reference=reference)
 
 
 def uses_lora(policy, settings: TrainSettings) -> bool:

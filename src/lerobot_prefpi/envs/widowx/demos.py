@@ -6,7 +6,8 @@ successful episode with ``LeRobotDataset.create`` / ``add_frame`` / ``save_episo
 offset and release distance (toss) is spread evenly over ``[center - spread/2, center + spread/2]`` across the episodes
 (in a seeded random order). A failed expert episode is discarded and retried with the next seed.
 The per-episode behaviour parameters are stored as extra columns ``prefpi/<name>`` of
-``meta/episodes/*.parquet``.
+``meta/episodes/*.parquet``, and the episode's metrics as the preference scorers read a rollout's (judged at
+its first success) as ``prefpi/metric/<name>`` (e.g. ``prefpi/metric/max_height_grasped``).
 
 Dataset features: ``observation.state`` (7) [rad, gripper 0-1], ``observation.environment_state``
 (10), ``observation.images.<camera>`` (H, W, 3) as video or PNG images, ``action`` (7) [rad,
@@ -188,13 +189,15 @@ def record_demos(cfg: DemosConfig) -> DemosResult:
                 ds.add_frame(frame)
                 obs, _, terminated, truncated, info = env.step(action)
                 after += success  # steps recorded after the first successful one
+                if not success and info["is_success"]:
+                    judged = dict(info["episode_metrics"])  # as a rollout is judged: at its first success
                 success = success or bool(info["is_success"])
                 if terminated or truncated or (success and after >= cfg.post_success_steps):
                     break
             if success:
                 ds.save_episode()
                 seeds.append(seed)
-                params.append(p | {"seed": float(seed)})
+                params.append(p | {"seed": float(seed)} | {f"metric/{k}": float(v) for k, v in judged.items()})
                 logger.info("episode %d saved (seed %d, %s)", k, seed, p)
             else:
                 ds.clear_episode_buffer()
