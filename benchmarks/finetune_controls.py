@@ -94,7 +94,8 @@ def main() -> None:
     from lerobot_prefpi.steering.buffers import EpisodeRef
     from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint
     from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
-    from lerobot_prefpi.steering.train import BranchedEpisodes, TrainSettings, finetune
+    from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.train import BranchedEpisodes, finetune
 
     name = args.name or (f"eval_{args.checkpoint.parent.name}" if args.checkpoint else
                          f"{args.data}_{args.cond}_lr{args.lr:g}_r{args.ratio:g}" + ("_demos" if args.with_demos else ""))

@@ -7,7 +7,7 @@ the frames of each phase of the WidowX task (approach: before the cube is first 
 after: released), separately for D+'s and the accepted episodes' frames, and the fit's report.
 
     .venv/bin/python benchmarks/guidance_weights_profile.py outputs/widowx_height/steer --iteration 0
-    .venv/bin/python benchmarks/guidance_weights_profile.py RUN --iteration 2 --refit --z-low 1.0 --z-high 2.0
+    .venv/bin/python benchmarks/guidance_weights_profile.py RUN --iteration 2 --refit --ratio-low 1.25 --ratio-high 2
 
 The phases come from the rollouts' recorded ``grasped`` flags (the sim's privileged state, used here for the
 read-out only: the weights never see it).
@@ -44,9 +44,12 @@ def main() -> None:
     p.add_argument("run", type=Path)
     p.add_argument("--iteration", type=int, default=0)
     p.add_argument("--refit", action="store_true", help="fit again even when the iteration saved its weights")
-    p.add_argument("--z-low", type=float, default=None)
-    p.add_argument("--z-high", type=float, default=None)
+    p.add_argument("--ratio-low", type=float, default=None)
+    p.add_argument("--ratio-high", type=float, default=None)
+    p.add_argument("--region-ridge", type=float, default=None)
     p.add_argument("--null-draws", type=int, default=None)
+    p.add_argument("--ridge", type=float, default=None)
+    p.add_argument("--hidden-dim", type=int, default=None)
     p.add_argument("--uncond-window", type=int, default=None,
                    help="the accepted episodes: D_acc's newest N iterations (default: the run's --uncond_window)")
     args = p.parse_args()
@@ -56,13 +59,8 @@ def main() -> None:
     from lerobot_prefpi.io import read_json
     from lerobot_prefpi.steering.buffers import Buffers
     from lerobot_prefpi.steering.checkpoints import load_policy
-    from lerobot_prefpi.steering.weights import (
-        EpisodeFeatures,
-        WeightsSettings,
-        fit_iteration_weights,
-        frame_weights,
-        load_weights,
-    )
+    from lerobot_prefpi.steering.settings import WeightsSettings
+    from lerobot_prefpi.steering.weights import EpisodeFeatures, fit_iteration_weights, frame_weights, load_weights
 
     k = args.iteration
     d = args.run / f"iter_{k:03d}"
@@ -80,7 +78,9 @@ def main() -> None:
     if saved and not saved.get("skipped") and not args.refit:
         module, report = load_weights(d, saved), saved["report"]
     else:
-        kw = {name: v for name, v in (("z_low", args.z_low), ("z_high", args.z_high), ("null_draws", args.null_draws))
+        kw = {name: v for name, v in (("ratio_low", args.ratio_low), ("ratio_high", args.ratio_high),
+                                                  ("null_draws", args.null_draws), ("ridge", args.ridge),
+                                                  ("region_ridge", args.region_ridge), ("hidden_dim", args.hidden_dim))
               if v is not None}
         ws = WeightsSettings(learned=True, **kw)
         module, report = fit_iteration_weights(features, accepted, preferred, buffers.accumulated, ws, seed=ws.seed + k,

@@ -61,9 +61,9 @@ def test_a_preference_in_one_dimension_over_one_region_is_found_there():
     assert report["gain"][1] == 1.0 and max(report["gain"][0], report["gain"][2]) < 0.5, report
     m = module(states)  # at the states the episodes visit
     inside, outside = states[:, 0] > 0.6, states[:, 0] < -0.3
-    assert float(m[inside, 1].mean()) > 0.5, m[inside, 1].mean()
-    assert float(m[outside, 1].mean()) < 0.2, m[outside, 1].mean()
-    assert float(m[:, [0, 2]].mean()) < 0.05
+    assert float(m[inside, 1].mean()) > 0.4, m[inside, 1].mean()
+    assert float(m[outside, 1].mean()) < 0.1, m[outside, 1].mean()
+    assert float(m[:, [0, 2]].mean()) < 0.02
 
 
 def test_the_weighted_combination_is_w_per_entry():
@@ -186,7 +186,8 @@ def test_fitted_weights_travel_with_the_checkpoint(dataset, tmp_path):
 
 @pytest.mark.parametrize("kwargs, field", [
     (dict(feature_dim=0, action_dim=2), "guidance_weights.feature_dim"),
-    (dict(feature_dim=3, action_dim=2, z_low=2.0, z_high=1.0), "guidance_weights.z_high"),
+    (dict(feature_dim=3, action_dim=2, ratio_low=2.0, ratio_high=1.0), "guidance_weights.ratio_high"),
+    (dict(feature_dim=3, action_dim=2, z_cap=0.0), "guidance_weights.z_cap"),
     (dict(feature_dim=3, action_dim=2, null_draws=True), "guidance_weights.null_draws"),
 ])
 def test_bad_weights_config_names_the_field(kwargs, field):

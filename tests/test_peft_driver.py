@@ -14,7 +14,8 @@ from gymnasium import spaces
 
 from test_policy_flow import assets, make_policy, noise_for, observations, plain_twin, predict_plain, with_prompt  # noqa: F401
 
-from lerobot_prefpi.steering.train import TrainSettings, training_view
+from lerobot_prefpi.steering.settings import TrainSettings
+from lerobot_prefpi.steering.train import training_view
 
 TASK = "push the block"
 

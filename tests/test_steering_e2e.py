@@ -322,7 +322,8 @@ def test_guidance_sweep(base, tmp_path):
 def test_dpo_baseline(base, tmp_path):
     import torch
 
-    from lerobot_prefpi.steering.dpo import DPOSettings, dpo_loss
+    from lerobot_prefpi.steering.dpo import dpo_loss
+    from lerobot_prefpi.steering.settings import DPOSettings
 
     s = DPOSettings()
     # Lower error on winners than the reference and higher on losers lowers the loss; beyond the
@@ -368,6 +369,7 @@ def test_reference_weight_and_ema_in_the_driver(base, tmp_path, monkeypatch):
     not pi_k); --train.ema_decay reaches the fine-tune."""
     import torch
 
+    from lerobot_prefpi.steering import methods as methods_mod
     from lerobot_prefpi.steering import train as train_mod
     from lerobot_prefpi.steering.checkpoints import load_policy
 
@@ -379,7 +381,7 @@ def test_reference_weight_and_ema_in_the_driver(base, tmp_path, monkeypatch):
             p.requires_grad for p in ref.parameters()), {k: v.clone() for k, v in ref.state_dict().items()}))
         return real(policy, pre, episodes, uncond, cond, settings, **kw)
 
-    monkeypatch.setattr(train_mod, "finetune", spy)
+    monkeypatch.setattr(methods_mod, "finetune", spy)
     src = FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
     out = tmp_path / "run"
     cfg = make_cfg(base, out)
@@ -399,6 +401,7 @@ def test_reference_previous_holds_each_fine_tune_to_pi_k(base, tmp_path, monkeyp
     """--train.reference=previous: iteration k's penalty is against pi_k (its start), frozen."""
     import torch
 
+    from lerobot_prefpi.steering import methods as methods_mod
     from lerobot_prefpi.steering import train as train_mod
     from lerobot_prefpi.steering.checkpoints import load_policy
 
@@ -410,7 +413,7 @@ def test_reference_previous_holds_each_fine_tune_to_pi_k(base, tmp_path, monkeyp
         seen.append({k: v.clone() for k, v in ref.state_dict().items()})
         return real(policy, pre, episodes, uncond, cond, settings, **kw)
 
-    monkeypatch.setattr(train_mod, "finetune", spy)
+    monkeypatch.setattr(methods_mod, "finetune", spy)
     out = tmp_path / "run"
     cfg = make_cfg(base, out)
     cfg.train.reference_weight, cfg.train.reference = 1.0, "previous"
@@ -428,7 +431,9 @@ def test_init_start_fine_tunes_pi_0_every_iteration(base, tmp_path, monkeypatch)
     still accumulate, and the run's settings (with --train.branch_difference_weight) reach each fine-tune."""
     import torch
 
+    from lerobot_prefpi.steering import methods as methods_mod
     from lerobot_prefpi.steering import train as train_mod
+    from lerobot_prefpi.steering import settings as settings_mod
     from lerobot_prefpi.steering.checkpoints import load_policy
 
     real, seen = train_mod.finetune, []
@@ -437,7 +442,7 @@ def test_init_start_fine_tunes_pi_0_every_iteration(base, tmp_path, monkeypatch)
         seen.append(({k: v.clone() for k, v in policy.state_dict().items()}, len(uncond), settings))
         return real(policy, pre, episodes, uncond, cond, settings, **kw)
 
-    monkeypatch.setattr(train_mod, "finetune", spy)
+    monkeypatch.setattr(methods_mod, "finetune", spy)
     out = tmp_path / "run"
     cfg = make_cfg(base, out)
     cfg.train.init, cfg.train.branch_difference_weight = "start", 0.1
@@ -451,7 +456,7 @@ def test_init_start_fine_tunes_pi_0_every_iteration(base, tmp_path, monkeypatch)
     pi_1 = load_policy(out / "iter_000" / "pretrained_model")[0].state_dict()
     assert not all(torch.equal(pi_1[n], v) for n, v in start.items())
     with pytest.raises(ValueError, match=r"train.init.*\('previous', 'start'\).*got 'base'"):
-        train_mod.TrainSettings(init="base")
+        settings_mod.TrainSettings(init="base")
 
 
 def test_policy_overrides_on_the_command_line_reach_the_deployed_policy(base, tmp_path):

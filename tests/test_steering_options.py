@@ -223,9 +223,10 @@ def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, 
 
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+    from lerobot_prefpi.steering import methods as methods_mod
     from lerobot_prefpi.steering import train as train_mod
     from lerobot_prefpi.steering.buffers import Buffers
-    from lerobot_prefpi.steering.train import ANCHOR, TrainSettings
+    from lerobot_prefpi.steering.settings import ANCHOR, TrainSettings
 
     rollouts = tiny_dataset(tmp_path / "iter_000", n_episodes=3, episode_len=8, cond_episodes=())
     tiny_dataset(tmp_path / "demos", n_episodes=2, episode_len=8, cond_episodes=(), seed=1)
@@ -239,13 +240,13 @@ def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, 
         seen["tasks"] = {episodes[Draw(r, 0, False)]["task"] for r in uncond}
         return train_mod.TrainResult(steps=0)
 
-    monkeypatch.setattr(train_mod, "finetune", spy)
+    monkeypatch.setattr(methods_mod, "finetune", spy)
     buffers = Buffers(40, 40, accumulated=[EpisodeRef(0, 0), EpisodeRef(0, 2)], preferred=[EpisodeRef(0, 2)])
     cfg = type("Cfg", (), {})()
     cfg.dataset = type("D", (), {"repo_id": "local/tiny"})()
     cfg.train = TrainSettings(steps=1, batch_size=2, anchor_dataset=str(tmp_path / "demos"))
     cfg.uncond_ratio, cfg.mix, cfg.progress, cfg.uncond_window = 0.4, "branch", False, None
-    train_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
+    methods_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
     assert seen["uncond"] == [EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(ANCHOR, 0), EpisodeRef(ANCHOR, 1)]
     assert seen["cond"] == [EpisodeRef(0, 2)] and all(not t.startswith("[cfg]") for t in seen["tasks"])
     # --uncond_window=1: D_acc's newest iteration only (the anchor stays, D+ is untouched)
@@ -253,11 +254,11 @@ def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, 
     later = Buffers(40, 40, accumulated=[EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(1, 1)],
                     preferred=[EpisodeRef(0, 2), EpisodeRef(1, 1)])
     cfg.uncond_window = 1
-    train_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000", 1: tmp_path / "iter_001"}, later, cfg)
+    methods_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000", 1: tmp_path / "iter_001"}, later, cfg)
     assert seen["uncond"] == [EpisodeRef(1, 1), EpisodeRef(ANCHOR, 0), EpisodeRef(ANCHOR, 1)]
     assert seen["cond"] == [EpisodeRef(0, 2), EpisodeRef(1, 1)]
     cfg.uncond_window = None
-    train_mod.finetune_method("ifbc", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
+    methods_mod.finetune_method("ifbc", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
     assert seen["uncond"] == [EpisodeRef(0, 2)]
     with pytest.raises(ValueError, match=r"train.anchor_dataset.*meta/info.json"):
         TrainSettings(anchor_dataset=str(tmp_path / "nowhere"))
@@ -314,7 +315,8 @@ def test_ema_decay_deploys_the_average_of_the_trained_weights(tmp_path):
     off (0) the last step's weights; a decay outside [0, 1) is refused naming the field."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_prefpi.steering.train import TrainSettings, finetune
+    from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.train import finetune
 
     tiny_dataset(tmp_path / "ds", n_episodes=2, episode_len=10, cond_episodes=())
     episodes = BranchedEpisodes({0: LeRobotDataset("local/tiny", root=tmp_path / "ds")}, "[cfg]")
@@ -364,7 +366,8 @@ def test_reference_penalty_is_zero_at_the_reference_and_holds_the_fine_tune_to_i
     weight is refused naming the field."""
     import copy
 
-    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings, finetune
+    from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.train import ReferencePenalty, finetune
 
     policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
     reference = copy.deepcopy(policy).eval().requires_grad_(False)
@@ -405,7 +408,8 @@ def test_reference_cond_weight_holds_the_preferred_branch_by_its_own_weight(tmp_
     held); bad values are refused naming the field."""
     import copy
 
-    from lerobot_prefpi.steering.train import TrainSettings, finetune
+    from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.train import finetune
 
     policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
     reference = copy.deepcopy(policy).eval().requires_grad_(False)
@@ -458,7 +462,8 @@ def test_branch_difference_penalty_measures_the_guidance_term_and_shrinks_it(tmp
     refused naming the field."""
     import copy
 
-    from lerobot_prefpi.steering.train import BranchDifferencePenalty, TrainSettings, finetune
+    from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.train import BranchDifferencePenalty, finetune
 
     policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
 
@@ -515,7 +520,8 @@ def test_branch_difference_penalty_measures_the_guidance_term_and_shrinks_it(tmp
 def test_reference_hold_labels_the_frames_by_the_state_and_the_time_before_it_rises():
     """--train.reference_state_above / reference_hold_before_s as a labelling of one episode: held where
     the state entry is above the threshold, and in the given seconds before each rise above it."""
-    from lerobot_prefpi.steering.train import TrainSettings, reference_hold
+    from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.train import reference_hold
 
     assert reference_hold(TrainSettings()) is None
     gripper = np.array([1, 1, 1, .6, .6, .6, .6, .6, .6, 1, 1, .6, .6, 1], dtype=np.float32)
@@ -536,7 +542,8 @@ def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
     the full hold; the share held is recorded; bad settings are refused naming the field."""
     import copy
 
-    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings, finetune, reference_hold
+    from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.train import ReferencePenalty, finetune, reference_hold
 
     policy, pre, episodes, uncond, cond, _ = _tiny_branched_policy(tmp_path)
     settings = TrainSettings(reference_weight=1.0, reference_state_above=0.0)
@@ -730,7 +737,8 @@ def test_reference_noise_above_holds_only_the_noisy_timesteps(tmp_path):
     the schedule (the rest 0); 0 = all of them; bad values and a missing reference weight are refused by name."""
     import copy
 
-    from lerobot_prefpi.steering.train import ReferencePenalty, TrainSettings
+    from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.train import ReferencePenalty
 
     policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
     reference = copy.deepcopy(policy).eval().requires_grad_(False)

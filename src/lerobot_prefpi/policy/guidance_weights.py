@@ -1,32 +1,33 @@
 """Where to guide, learned from the ranked data: per state and action dimension weights m(s, d) in [0, 1].
 
 Guidance extrapolates the learned difference of the two branches, ``w (pred_cond - pred_uncond)``. Where
-the preferred data D+ and the accepted data (the unconditional branch's) ask for the same actions, that
-difference is the fine-tune's noise, and w multiplies it (on the WidowX sim: one offset shared by the
-approach, the carry and the place, which broke the grasp and the place at large w). The guidance
-weights deploy instead
+the preferred data D+ and the rest of the successful rollouts ask for the same actions, that difference is
+the fine-tune's noise, and w multiplies it (on the WidowX sim: one offset shared by the approach, the carry
+and the place, which broke the grasp and the place at large w). The guidance weights deploy instead
 
     w(s, d) = 1 + (w - 1) m(s, d)
 
-with ``m`` estimated from the data the two branches were trained on, calibrated against a null:
+with ``m`` estimated from the successful rollouts and their ranking, calibrated against a null:
 
-- a small MLP trunk over the policy's own observation features (what its denoiser is conditioned on:
-  normalised state, environment state and camera embeddings, its observation history included), fit to
-  each frame's action chunk (normalised, averaged over the chunk's time, per action dimension) on every
-  frame, then one head per set of episodes, the trunk's own plus a ridge regression of the set's residuals
-  on the trunk's features (shrunk towards no difference): head 0 on the accepted
-  episodes U (reported, not used by m), head 1 on D+, heads 2.. on ``null_draws`` random subsets, of
-  D+'s size, of all the successful rollouts (the permutation null: with no preference in the ranking, D+
-  is one more such draw; every head is fit the same way, so the null is a fair one);
-- per dimension the evidence ``z = |f_+(s) - mean_r f_r(s)| / (std_r f_r(s) + eps)``: how far D+'s
-  prediction lies from the null draws', in units of their own spread;
-- ``m = clip((z - z_low) / (z_high - z_low), 0, 1)``: 0 where the null shows as large a difference, 1
-  where the preference's stands well above it;
-- times a global gate in [0, 1] per dimension: the preferred draw's overall evidence there (the mean over
-  the fit's frames of ``min(z, z_high)^2``) must exceed every null draw's (each judged the same way against
-  the others) to count at all, and counts fully at ``1 + gain_margin`` times the largest: a D+ that differs
-  from the accepted data no more than a random
-  subset does gets m = 0 everywhere.
+1. **Per-frame evidence.** A small MLP trunk over the policy's own observation features (what its
+   denoiser is conditioned on: normalised state, environment state and camera embeddings, its
+   observation history included) is fit to each frame's action chunk (normalised, averaged over the
+   chunk's time, per action dimension) on every frame; then one head per set of episodes, the trunk's
+   own plus a ridge regression of the set's residuals on the trunk's features (shrunk towards no
+   difference): head 0 on the accepted episodes (the unconditional branch's; reported only), head 1 on
+   D+, heads 2.. on ``null_draws`` random subsets, of D+'s size, of all the successful rollouts (the
+   permutation null: with no preference in the ranking, D+ is one more such draw; every head is fit the
+   same way). At each frame, ``z = |f_+ - mean_r f_r| / std_r f_r``: how far D+'s prediction lies from
+   the null draws', in units of their spread; each null draw is judged the same way against the others.
+2. **Regional evidence.** One frame's ``z`` is noisy (few episodes pass near any one state), so the
+   evidence is pooled over similar states: ``min(z, z_cap)^2`` of D+ and of each null draw, regressed
+   (ridge, ``region_ridge``) on the trunk's features, gives the local mean evidence ``E_+(s)`` and
+   ``E_r(s)``.
+3. **The weight.** ``m = gain_d * clip((E_+ / max_r E_r - ratio_low) / (ratio_high - ratio_low), 0, 1)``:
+   0 where D+'s evidence is no larger than the most extreme null draw's there, 1 where it is
+   ``ratio_high`` times that; ``gain_d`` the same comparison over all frames at once (0 at the most
+   extreme null draw's overall evidence, 1 at ``1 + gain_margin`` times it), so a D+ that differs from
+   the successful rollouts no more than a random subset does gets m = 0 everywhere.
 
 Everything here is a tensor function; the steering driver collects the features and fits the module
 after each iteration's selection (``steering/weights.py``). The fitted module lives in the policy's
@@ -55,16 +56,18 @@ class GuidanceWeightsConfig:
         action_dim: action dimensions (one weight each).
         hidden_dim: the trunk's width (two layers).
         null_draws: null heads (random subsets of the successful rollouts, D+'s size).
-        z_low: m = 0 up to this evidence (the preference's difference over the null draws' spread) ...
-        z_high: ... and 1 from this evidence on (linear in between).
+        z_cap: a frame's evidence counts up to this (one frame cannot make a region).
+        ratio_low: m = 0 where D+'s regional evidence is at most this times the largest null draw's ...
+        ratio_high: ... and 1 from this times it on (linear in between).
     """
 
     feature_dim: int
     action_dim: int
-    hidden_dim: int = 64
+    hidden_dim: int = 8
     null_draws: int = 16
-    z_low: float = 1.0
-    z_high: float = 2.0
+    z_cap: float = 3.0
+    ratio_low: float = 1.5
+    ratio_high: float = 2.5
 
     def __post_init__(self) -> None:
         for name in ("feature_dim", "action_dim", "hidden_dim", "null_draws"):
@@ -74,12 +77,13 @@ class GuidanceWeightsConfig:
         if self.null_draws < 3:
             raise ValueError(f"`guidance_weights.null_draws` must be >= 3 (each null draw is judged against the "
                              f"others' spread), got {self.null_draws}.")
-        for name in ("z_low", "z_high"):
+        for name in ("z_cap", "ratio_low", "ratio_high"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"`guidance_weights.{name}` must be a finite number >= 0, got {value!r}.")
-        if self.z_high <= self.z_low:
-            raise ValueError(f"`guidance_weights.z_high` must be above z_low ({self.z_low}), got {self.z_high}.")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"`guidance_weights.{name}` must be a finite number > 0, got {value!r}.")
+        if self.ratio_high <= self.ratio_low:
+            raise ValueError(f"`guidance_weights.ratio_high` must be above ratio_low ({self.ratio_low}), got "
+                             f"{self.ratio_high}.")
 
     @property
     def heads(self) -> int:
@@ -103,6 +107,8 @@ class GuidanceWeights(nn.Module):
         self.register_buffer("b2", torch.zeros(h))
         self.register_buffer("head_w", torch.zeros(n, d, h))
         self.register_buffer("head_b", torch.zeros(n, d))
+        self.register_buffer("region_w", torch.zeros(n - 1, d, h))  # regional evidence: D+, then each null draw
+        self.register_buffer("region_b", torch.zeros(n - 1, d))
         self.register_buffer("gain", torch.zeros(d))  # the global evidence gate per dimension, in [0, 1]
 
     def hidden(self, features: Tensor) -> Tensor:
@@ -141,16 +147,22 @@ class GuidanceWeights(nn.Module):
         spread = ss.clamp_min(0).div(r - 2).mul(1 + 1 / (r - 1)).sqrt()
         return (null - centre).abs() / (spread + self.EPS)
 
+    def regional_evidence(self, features: Tensor) -> Tensor:
+        """The local mean evidence of D+ (row 0) and of each null draw (rows 1..), (1 + null_draws, B, D)."""
+        return torch.einsum("bh,ndh->nbd", self.hidden(features), self.region_w) + self.region_b[:, None]
+
     def forward(self, features: Tensor) -> Tensor:
         """m (B, D) in [0, 1]."""
         cfg = self.config
-        local = ((self.evidence(features) - cfg.z_low) / (cfg.z_high - cfg.z_low)).clamp(0.0, 1.0)
-        return self.gain * local
+        e = self.regional_evidence(features)
+        ratio = e[0] / e[1:].max(0).values.clamp_min(self.EPS)
+        return self.gain * ((ratio - cfg.ratio_low) / (cfg.ratio_high - cfg.ratio_low)).clamp(0.0, 1.0)
 
 
 def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, targets: Tensor, members: Tensor, *,
                          steps: int = 800, batch_size: int = 1024, lr: float = 3e-3, weight_decay: float = 1e-4,
-                         ridge: float = 1e-2, gain_margin: float = 0.25, seed: int = 0) -> tuple[GuidanceWeights, dict]:
+                         ridge: float = 1e-2, region_ridge: float = 0.1, gain_margin: float = 0.25,
+                         seed: int = 0) -> tuple[GuidanceWeights, dict]:
     """Fit the trunk on every frame, then each head by ridge regression on the trunk's features; returns the
     module and a report.
 
@@ -216,12 +228,16 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
             coef = base + torch.linalg.solve(a.T @ a + ridge * int(rows.sum()) * eye, a.T @ residual[rows])
             module.head_w[k].copy_(coef[:-1].T.float())
             module.head_b[k].copy_(coef[-1].float())
-        # the global gate per dimension: the preferred draw's overall evidence (mean over the frames of
-        # min(z, z_high)^2) against the null draws' (each against the others): 0 up to the most extreme null
-        # draw, 1 at (1 + gain_margin) times its value
-        cap = config.z_high
-        overall = module.evidence(x).clamp(max=cap).pow(2).mean(0)  # (D,)
-        null_overall = module.null_evidence(x).clamp(max=cap).pow(2).mean(1)  # (R, D)
+        # regional evidence: each draw's capped per-frame evidence, pooled over similar states (ridge on the trunk)
+        cap = config.z_cap
+        evidence = torch.cat([module.evidence(x)[None], module.null_evidence(x)]).clamp(max=cap).pow(2)  # (1+R, N, D)
+        solve = torch.linalg.solve(phi1.T @ phi1 + region_ridge * n * eye, phi1.T)  # (h + 1, N)
+        for k in range(config.heads - 1):
+            coef = solve @ evidence[k].double()  # (h + 1, D)
+            module.region_w[k].copy_(coef[:-1].T.float())
+            module.region_b[k].copy_(coef[-1].float())
+        # the global gate per dimension: D+'s overall evidence (the mean over all frames) against the null draws'
+        overall, null_overall = evidence[0].mean(0), evidence[1:].mean(1)  # (D,), (R, D)
         top = null_overall.max(0).values.clamp_min(1e-12)
         module.gain.copy_(((overall / top - 1.0) / gain_margin).clamp(0.0, 1.0))
         pred = module.predictions(x)  # (heads, N, D)

@@ -22,10 +22,8 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig
 
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig, check_near_zone
-from lerobot_prefpi.steering.dpo import DPOSettings
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
-from lerobot_prefpi.steering.train import TrainSettings
-from lerobot_prefpi.steering.weights import WeightsSettings
+from lerobot_prefpi.steering.settings import DPOSettings, TrainSettings, WeightsSettings
 
 # prefpi: the paper's method. ifbc: iterative filtered behaviour cloning (fine-tune on the preferred
 # buffer D+ only, unconditional, deployed without guidance: w = 0). dpo: iterative Diffusion-DPO

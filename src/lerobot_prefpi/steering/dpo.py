@@ -20,7 +20,6 @@ from __future__ import annotations
 import copy
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -29,26 +28,10 @@ from tqdm import tqdm
 from lerobot.utils.random_utils import set_seed
 
 from lerobot_prefpi.steering.buffers import BranchMixSampler, EpisodeRef
-from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, TrainSettings, WeightEMA, build_optimizer
+from lerobot_prefpi.steering.settings import DPOSettings, TrainSettings
+from lerobot_prefpi.steering.train import BranchedEpisodes, TrainResult, WeightEMA, build_optimizer
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class DPOSettings:
-    beta: float = 1.0  # DPO inverse temperature
-    kappa: float = 0.02  # cap on the unpreferred term
-    penalty: float = 1.0  # λ of the SmoothL1 penalty beyond the cap
-    negative_buffer_size: int = 50  # FIFO capacity of the lowest-ranked rollouts [episodes]
-    ema_decay: float = 0.995  # EMA of the fine-tuned weights (the deployed policy)
-
-    def __post_init__(self) -> None:
-        if self.beta <= 0 or self.kappa < 0 or self.penalty < 0:
-            raise ValueError(f"dpo: beta must be > 0 and kappa, penalty >= 0; got {self.beta}, {self.kappa}, {self.penalty}.")
-        if not (0.0 <= self.ema_decay < 1.0):
-            raise ValueError(f"`dpo.ema_decay` must be in [0, 1), got {self.ema_decay}.")
-        if self.negative_buffer_size < 1:
-            raise ValueError(f"`dpo.negative_buffer_size` must be >= 1, got {self.negative_buffer_size}.")
 
 
 def dpo_loss(d_w: torch.Tensor, d_l: torch.Tensor, s: DPOSettings) -> torch.Tensor:

@@ -58,7 +58,8 @@ from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write
 from lerobot_prefpi.steering.rollout import EpisodeRecord, PolicyRunner, finished_episodes, rollout_episodes
 from lerobot_prefpi.steering.targets import RolloutTarget, max_episode_steps
 from lerobot_prefpi.steering.state_gate import gated
-from lerobot_prefpi.steering.train import TrainResult, finetune_method
+from lerobot_prefpi.steering.methods import finetune_method
+from lerobot_prefpi.steering.train import TrainResult
 
 logger = logging.getLogger(__name__)
 

@@ -17,7 +17,6 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -29,145 +28,10 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
 from lerobot_prefpi.policy.condition import add_condition, strip_condition
-from lerobot_prefpi.policy.configuration_prefpi import PAPER_FINETUNE
-from lerobot_prefpi.steering.buffers import BranchMixSampler, Buffers, Draw, EpisodeRef
-
-if TYPE_CHECKING:
-    from lerobot_prefpi.steering.config import SteerConfig
+from lerobot_prefpi.steering.buffers import BranchMixSampler, Draw, EpisodeRef
+from lerobot_prefpi.steering.settings import TrainSettings
 
 logger = logging.getLogger(__name__)
-
-
-PEFT_CHOICES = ("auto", "paper", "none")
-REFERENCE_CHOICES = ("start", "previous")
-INIT_CHOICES = ("previous", "start")
-ANCHOR = -1  # the iteration key of --train.anchor_dataset's episodes
-
-
-@dataclass
-class TrainSettings:
-    """Fine-tune settings per iteration (defaults: the paper's)."""
-
-    steps: int = PAPER_FINETUNE.steps  # optimizer steps per iteration (paper: 3000)
-    batch_size: int = PAPER_FINETUNE.batch_size  # samples per step (paper: 12)
-    lr: float = PAPER_FINETUNE.lr  # AdamW learning rate, constant after the warmup (paper: 5e-5)
-    betas: tuple[float, float] = PAPER_FINETUNE.betas  # AdamW betas (paper: 0.9 0.95)
-    eps: float = 1e-8  # AdamW epsilon
-    weight_decay: float = PAPER_FINETUNE.weight_decay  # AdamW weight decay (paper: 1e-10)
-    warmup_steps: int = PAPER_FINETUNE.warmup_steps  # linear lr warmup [steps] (paper: 20)
-    grad_clip_norm: float = PAPER_FINETUNE.grad_clip_norm  # gradient-norm clip; 0 = none (paper: 1.0)
-    # exponential moving average of the trained weights, deployed as pi_{k+1}: shadow <- d shadow + (1-d) w
-    # after each step, starting from pi_k's weights; 0 = off (the last step's weights)
-    ema_decay: float = 0.0
-    # diffusion backbone: weight of a penalty keeping the fine-tune near the starting policy pi_0 (prefpi: both
-    # branches; ifbc, dpo: their one), the mean squared difference of their noise predictions on the batch's
-    # frames (same noise and timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
-    reference_weight: float = 0.0
-    # with reference_weight > 0: that penalty's weight on the [cfg] branch's samples (D+), the unconditional
-    # branch's staying reference_weight; None = reference_weight for both. With the state gate's
-    # gate_off_scale = 0 the [cfg] branch acts only where the gate guides, so it can be held less
-    reference_cond_weight: float | None = None
-    # the policy that penalty holds the fine-tune to: start = pi_0 (every iteration) | previous = pi_k (a trust
-    # region per iteration: the shift may compound over iterations, the drift too)
-    reference: str = "start"
-    # with reference_weight > 0: hold only the training frames whose own observation.state[reference_state_dim]
-    # is above this, in the dataset's units (e.g. the gripper opening: the approach and the release held, the
-    # carry, gripper closed on the object, free); None = every frame
-    reference_state_above: float | None = None
-    reference_state_dim: int = -1  # the observation.state entry --train.reference_state_above reads (-1 = last)
-    # with reference_state_above: also hold the frames up to this many seconds before that entry next rises above
-    # it (for the gripper: the descent and the release), so that only the lift and the transport are free
-    reference_hold_before_s: float = 0.0
-    # with reference_weight > 0: hold only the training samples whose diffusion timestep is at least this fraction
-    # of the noise schedule (the noisy ones, which set a chunk's coarse shape); below it both branches train free,
-    # so the fine structure the late sampling steps refine comes from each branch's own data (D_acc, D+) rather
-    # than one branch's from pi_0's; 0 = every timestep
-    reference_noise_above: float = 0.0
-    # with reference_weight > 0 and --weights.learned: hold each training frame by 1 - max_d m(s, d), the learned
-    # guidance weights of that iteration (the frames where the preference lives train free, the rest is held)
-    reference_learned: bool = False
-    # the weights each fine-tune starts from: previous = pi_k (the paper's warm start) | start = pi_0 every
-    # iteration (pi_{k+1} is one fine-tune of the starting policy on D_acc and D+: the data compound, the weights'
-    # drift does not)
-    init: str = "previous"
-    # prefpi, diffusion backbone: weight of an L1 penalty on the two branches' difference on every training
-    # frame, mean |eps_cond - eps_uncond| (the term guidance multiplies; the unconditional side held fixed),
-    # meant to keep the branches apart only where the preferred data pull them apart; 0 = off. On the WidowX
-    # sim it shrank the difference everywhere rather than confining it (docs/benchmarks.md)
-    branch_difference_weight: float = 0.0
-    num_workers: int = 0  # DataLoader worker processes
-    # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
-    cache_mb: int = 2048
-    seed: int = 0  # sampling and training seed
-    log_freq: int = 50  # progress-bar loss update every this many steps
-    # auto: the paper's LoRA preset for pi0 / pi05 backbones, a full fine-tune otherwise | paper | none
-    peft: str = "auto"
-    bf16: bool = True  # with the LoRA preset: PaliGemma + expert weights in bfloat16 (LeRobot's dtype=bfloat16)
-    gradient_checkpointing: bool = False  # pi0 / pi05: recompute activations in the backward pass (less memory)
-    # a local LeRobot dataset dir (e.g. the base policy's demonstrations) whose episodes join D_acc in the
-    # unconditional branch of every prefpi fine-tune: an anchor to the data the base was trained on
-    anchor_dataset: str | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("steps", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"`train.{name}` must be >= 1, got {getattr(self, name)}.")
-        if self.lr <= 0:
-            raise ValueError(f"`train.lr` must be > 0, got {self.lr}.")
-        for name in ("warmup_steps", "num_workers", "cache_mb"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"`train.{name}` must be >= 0, got {getattr(self, name)}.")
-        if not (0.0 <= self.ema_decay < 1.0):
-            raise ValueError(f"`train.ema_decay` must be in [0, 1) (0 = off), got {self.ema_decay}.")
-        if self.reference_weight < 0:
-            raise ValueError(f"`train.reference_weight` must be >= 0 (0 = off), got {self.reference_weight}.")
-        if self.reference_cond_weight is not None:
-            if not (math.isfinite(self.reference_cond_weight) and self.reference_cond_weight >= 0):
-                raise ValueError(f"`train.reference_cond_weight` must be a finite number >= 0 (or None = "
-                                 f"train.reference_weight), got {self.reference_cond_weight}.")
-            if self.reference_weight <= 0:
-                raise ValueError(f"`train.reference_cond_weight` weighs the reference penalty on the [cfg] branch; it "
-                                 f"needs `train.reference_weight` > 0 (the unconditional branch's), got "
-                                 f"{self.reference_weight}.")
-        if not (isinstance(self.reference_noise_above, (int, float)) and 0.0 <= self.reference_noise_above < 1.0):
-            raise ValueError(f"`train.reference_noise_above` must be a fraction of the noise schedule in [0, 1) "
-                             f"(0 = every timestep held), got {self.reference_noise_above!r}.")
-        if self.reference_noise_above > 0 and self.reference_weight <= 0:
-            raise ValueError(f"`train.reference_noise_above` chooses the timesteps the reference penalty holds; it "
-                             f"needs `train.reference_weight` > 0, got {self.reference_weight}.")
-        if not (math.isfinite(self.branch_difference_weight) and self.branch_difference_weight >= 0):
-            raise ValueError(f"`train.branch_difference_weight` must be a finite number >= 0 (0 = off), "
-                             f"got {self.branch_difference_weight}.")
-        if not isinstance(self.reference_learned, bool):
-            raise ValueError(f"`train.reference_learned` must be true or false, got {self.reference_learned!r}.")
-        if self.reference_learned and self.reference_weight <= 0:
-            raise ValueError(f"`train.reference_learned` weighs the reference penalty's frames; it needs "
-                             f"`train.reference_weight` > 0, got {self.reference_weight}.")
-        if self.reference_learned and self.reference_state_above is not None:
-            raise ValueError("`train.reference_learned` and `train.reference_state_above` both choose the frames the "
-                             "reference penalty holds; give one.")
-        if self.reference_state_above is None and self.reference_hold_before_s != 0:
-            raise ValueError(f"`train.reference_hold_before_s` extends the frames `train.reference_state_above` holds; "
-                             f"set that too, or leave it 0 (got {self.reference_hold_before_s}).")
-        if self.reference_state_above is not None:
-            if not math.isfinite(self.reference_state_above):
-                raise ValueError(f"`train.reference_state_above` must be a finite number (or None = every frame), "
-                                 f"got {self.reference_state_above}.")
-            if not (math.isfinite(self.reference_hold_before_s) and self.reference_hold_before_s >= 0):
-                raise ValueError(f"`train.reference_hold_before_s` must be a finite number >= 0 [s], "
-                                 f"got {self.reference_hold_before_s}.")
-            if self.reference_weight <= 0:
-                raise ValueError(f"`train.reference_state_above` chooses the frames the reference penalty holds; it "
-                                 f"needs `train.reference_weight` > 0, got {self.reference_weight}.")
-        if self.init not in INIT_CHOICES:
-            raise ValueError(f"`train.init` must be one of {INIT_CHOICES}, got {self.init!r}.")
-        if self.reference not in REFERENCE_CHOICES:
-            raise ValueError(f"`train.reference` must be one of {REFERENCE_CHOICES}, got {self.reference!r}.")
-        if self.peft not in PEFT_CHOICES:
-            raise ValueError(f"`train.peft` must be one of {PEFT_CHOICES}, got {self.peft!r}.")
-        if self.anchor_dataset is not None and not (Path(self.anchor_dataset) / "meta" / "info.json").is_file():
-            raise ValueError(f"`train.anchor_dataset` must be a local LeRobot dataset dir (with meta/info.json), "
-                             f"got {self.anchor_dataset!r}, which has none.")
 
 
 class BranchedEpisodes(torch.utils.data.Dataset):
@@ -259,53 +123,6 @@ class TrainResult:
             return None
         return cls(steps=data["steps"], losses=data["losses"], cond_fraction=data["cond_fraction"],
                    held_fraction=data.get("held_fraction", math.nan))  # runs before it have no held_fraction
-
-
-def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, Path], buffers: Buffers,
-                    cfg: SteerConfig, *, desc: str = "train", reference=None,
-                    held_weights: dict[EpisodeRef, torch.Tensor] | None = None) -> TrainResult:
-    """pi_{k+1} from pi_k (in place) by ``method``, on the iteration datasets at ``dataset_roots``.
-
-    - ``prefpi``: uncond branch on D_acc, ``[cfg]`` branch on D+, mixed ``cfg.uncond_ratio`` : 1;
-    - ``ifbc``: behaviour cloning of D+ alone, no condition (D_acc while D+ is empty);
-    - ``dpo``: Diffusion-DPO of D+ against the negative FIFO (``steering/dpo.py``); like ifbc until
-      both buffers hold episodes.
-
-    ``reference``: the frozen starting policy for ``--train.reference_weight`` (every method: the baselines get
-    the penalty PrefPI gets, on their own training frames).
-    ``held_weights``: per episode, each frame's reference-penalty weight (``--train.reference_learned``).
-    """
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-
-    roots = dict(dataset_roots)
-    if cfg.train.anchor_dataset is not None and method == "prefpi":
-        roots[ANCHOR] = Path(cfg.train.anchor_dataset)
-    metas = {it: LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root) for it, root in roots.items()}
-    for it, meta in metas.items():
-        check_dataset_features(policy.config, meta.features, roots[it])
-    delta = resolve_delta_timestamps(policy.config, metas[min(dataset_roots)])
-    datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta) for it, root in roots.items()}
-    anchor = [EpisodeRef(ANCHOR, e) for e in range(metas[ANCHOR].total_episodes)] if ANCHOR in roots else []
-    prefpi = method == "prefpi"
-    episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb,
-                                held=reference_hold(cfg.train), held_weights=held_weights if prefpi else None)
-    with training_view(policy, cfg.train, desc) as model:
-        return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor, reference)
-
-
-def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc, anchor=(), reference=None) -> TrainResult:
-    if method == "dpo" and buffers.preferred and buffers.negative:
-        from lerobot_prefpi.steering.dpo import dpo_finetune
-
-        return dpo_finetune(policy, preprocessor, episodes, list(buffers.preferred), list(buffers.negative),
-                            cfg.train, cfg.dpo, progress=cfg.progress, desc=desc, reference=reference)
-    if method == "prefpi":
-        uncond, cond = [*buffers.unconditional(cfg.uncond_window), *anchor], list(buffers.preferred)
-    else:
-        uncond, cond = list(buffers.preferred) or buffers.accumulated, []
-    return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,
-                    mix=cfg.mix, progress=cfg.progress, desc=desc, reference=reference)
 
 
 def uses_lora(policy, settings: TrainSettings) -> bool:

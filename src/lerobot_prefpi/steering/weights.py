@@ -20,9 +20,7 @@ errors, the mean m over the accepted and the preferred frames per action dimensi
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,60 +37,9 @@ from lerobot_prefpi.policy.guidance_weights import (
 from lerobot_prefpi.steering.action_range import normalizer
 from lerobot_prefpi.steering.buffers import EpisodeRef
 from lerobot_prefpi.steering.rollout import load_episode
+from lerobot_prefpi.steering.settings import WeightsSettings
 
 WEIGHTS_FILE = "guidance_weights.safetensors"
-
-
-@dataclass
-class WeightsSettings:
-    """How the driver fits the guidance weights (``--weights.*``).
-
-    Attributes:
-        learned: fit and deploy them each iteration (PrefPI, diffusion backbone); false = w everywhere.
-        hidden_dim: the regressor's trunk width.
-        null_draws: random subsets of the successful rollouts (D+'s size) the preference's difference is
-            calibrated against.
-        z_low / z_high: the evidence (the preference's difference over the null draws' spread) at which m
-            starts rising from 0 / reaches 1.
-        steps / lr / weight_decay: the regressor's trunk fit (AdamW).
-        ridge: the heads' ridge penalty, per frame of their set.
-        gain_margin: a dimension's global gate is 1 once the preferred draw's overall evidence there lies this
-            fraction above the most extreme null draw's (0 at the null's).
-        seed: the null draws' and the fit's seed (iteration k uses seed + k).
-    """
-
-    learned: bool = False  # fit the where-to-guide weights m(s, d) each iteration and deploy w(s, d) = 1 + (w - 1) m
-    hidden_dim: int = 64  # regressor trunk width
-    null_draws: int = 16  # null subsets of D_acc with D+'s size
-    z_low: float = 1.0  # evidence (|preferred - null mean| / the null draws' spread) up to which m = 0 ...
-    z_high: float = 2.0  # ... and from which m = 1
-    gain_margin: float = 0.25  # a dimension counts fully once its overall evidence is this far above the null's largest
-    steps: int = 800  # the regressor's trunk: AdamW steps on batches of 1024 frames
-    lr: float = 3e-3  # ... learning rate
-    weight_decay: float = 1e-4  # ... weight decay
-    ridge: float = 0.01  # the heads' ridge penalty per frame (their smoothness over the trunk's features)
-    seed: int = 0  # null draws and fit (iteration k: seed + k)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.learned, bool):
-            raise ValueError(f"`weights.learned` must be true or false, got {self.learned!r}.")
-        for name in ("hidden_dim", "null_draws", "steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"`weights.{name}` must be an integer >= 1, got {value!r}.")
-        for name in ("lr", "ridge", "gain_margin"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"`weights.{name}` must be a finite number > 0, got {value!r}.")
-        if not (isinstance(self.weight_decay, (int, float)) and math.isfinite(self.weight_decay)
-                and self.weight_decay >= 0):
-            raise ValueError(f"`weights.weight_decay` must be a finite number >= 0, got {self.weight_decay!r}.")
-        # the shared fields' own checks, with the field names the driver takes
-        try:
-            GuidanceWeightsConfig(feature_dim=1, action_dim=1, null_draws=self.null_draws, z_low=self.z_low,
-                                  z_high=self.z_high)
-        except ValueError as e:
-            raise ValueError(str(e).replace("guidance_weights.", "weights.")) from None
 
 
 class EpisodeFeatures:
@@ -176,10 +123,12 @@ def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeR
                 members[start:start + n, h] = True
         start += n
     config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, hidden_dim=settings.hidden_dim,
-                                   null_draws=settings.null_draws, z_low=settings.z_low, z_high=settings.z_high)
+                                   null_draws=settings.null_draws, z_cap=settings.z_cap, ratio_low=settings.ratio_low,
+                                   ratio_high=settings.ratio_high)
     module, report = fit_guidance_weights(config, x, y, members, steps=settings.steps, lr=settings.lr,
                                           weight_decay=settings.weight_decay, ridge=settings.ridge,
-                                          gain_margin=settings.gain_margin, seed=seed)
+                                          region_ridge=settings.region_ridge, gain_margin=settings.gain_margin,
+                                          seed=seed)
     report.update(episodes_accepted=len(accepted), episodes_preferred=len(preferred), null_size=size,
                   episodes_pool=len(pool))
     return module, report
@@ -212,5 +161,5 @@ def load_weights(iter_dir: Path, data: dict) -> GuidanceWeights:
     return module
 
 
-__all__ = ["ACCEPTED", "PREFERRED", "EpisodeFeatures", "WeightsSettings", "fit_iteration_weights", "frame_weights",
-           "load_weights", "save_weights"]
+__all__ = ["ACCEPTED", "PREFERRED", "EpisodeFeatures", "fit_iteration_weights", "frame_weights", "load_weights",
+           "save_weights"]
