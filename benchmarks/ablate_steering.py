@@ -91,13 +91,6 @@ ARMS: dict[str, list[str]] = {
     "ema995_ref1_w16": [*HOLD, "--guidance.scale=16"],
     "ema995_ref1_w16_init0": [*HOLD, "--guidance.scale=16", "--train.init=start"],
     "ema995_ref1_w16_init0_margin01": [*HOLD, "--guidance.scale=16", "--train.init=start", "--action_margin=0.1"],
-    # an L1 penalty on the branches' difference (run with --iterations 1: one fine-tune, pi_1 evaluated)
-    "ema995_ref1_w8_bd002": [*HOLD, "--guidance.scale=8", "--train.branch_difference_weight=0.02"],
-    "ema995_ref1_w8_bd01": [*HOLD, "--guidance.scale=8", "--train.branch_difference_weight=0.1"],
-    "ema995_ref1_w8_mlp_bd01": [*HOLD, "--guidance.scale=8", "--condition_path=mlp",
-                                "--train.branch_difference_weight=0.1"],
-    # the base policy's own demonstrations in the unconditional branch beside D_acc (an anchor)
-    "anchor_demos": [*POST, f"--train.anchor_dataset={ROOT / 'outputs/widowx_height/demos'}"],
 }
 
 

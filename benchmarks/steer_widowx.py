@@ -1,19 +1,22 @@
-"""The headline experiment in simulation: PrefPI vs IFBC vs DPO from one base policy.
+"""The headline experiment in simulation: PrefPI vs IFBC vs DPO from one base policy, one recipe.
 
-Demonstrations with transport heights spread around 10 cm -> one base diffusion policy (the
-README's main job makes both: `bash examples/widowx_height.sh`) -> for each method and seed, K
-iterations of N rollouts ranked by the same scripted scorer -> a table and an overlay plot of the
-metric and the success rate per iteration, methods side by side.
+Demonstrations with transport heights spread around 10 cm -> one base diffusion policy (the README's main job
+makes both: `bash examples/widowx_height.sh`) -> for each method and seed, K iterations of N rollouts ranked by
+the same scripted scorer, every run reading the recipe file (examples/configs/widowx_steer.yaml: the baselines
+take it with their --method and no guidance weights, so they get every regulariser it has) -> a table and an
+overlay plot of the metric and the success rate per iteration, methods side by side. The runs' env seeds
+come from a named set: tuning (every choice of the recipe was made on these) or evaluation (disjoint; the
+reported numbers).
 
-    # paper scale (3 x 50 labels), height preference, 2 seeds:
-    .venv/bin/python benchmarks/steer_widowx.py --iterations 3 --rollouts 50 --seeds 0 1
+    # paper scale (3 x 50 labels), height preference, three seeds, the evaluation seeds:
+    .venv/bin/python benchmarks/steer_widowx.py --iterations 3 --rollouts 50 --seeds 0 1 2 --seed-set evaluation
     # the speed preference (completion time, faster preferred):
     .venv/bin/python benchmarks/steer_widowx.py --preference time --metric completion_time
+    # farther left (the signed lateral displacement; its goal is a shift, not a ratio):
+    .venv/bin/python benchmarks/steer_widowx.py --preference direction --metric lateral_displacement_signed \
+        --goal-shift 0.04 --methods prefpi
     # small and quick:
     .venv/bin/python benchmarks/steer_widowx.py --iterations 2 --rollouts 20 --ft-steps 200 --methods prefpi ifbc
-
-Goals (issue 7): PrefPI >= 2.0x the base height after 3 x 50 rollouts at >= 90% success, and a shift
->= 1.5x IFBC's. Write what you measured (and where it fell short) in docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -46,19 +49,31 @@ def episode_seeds(seed_set: str, seeds, iterations: int, rollouts: int) -> set[i
     return {env_seed(seed_set, s) + 100_000 * k + i for s in seeds for k in range(iterations + 1) for i in range(rollouts)}
 
 
+# what a baseline run changes in the PrefPI recipe: its method, and no guidance weights (it deploys w = 0)
+BASELINE_OVERRIDES = ("--weights.learned=false", "--train.reference_learned=false")
+
+
+def run_command(args, method: str, seed: int, out: Path) -> list[str]:
+    """The driver command of one (method, seed) run: the recipe file, the run's seeds and sizes, and the options
+    given on this script's command line (the others stay the recipe's)."""
+    given = {"scene": "--env.scene_randomization", "n_envs": "--n_envs", "ft_steps": "--train.steps",
+             "batch_size": "--train.batch_size", "lr": "--train.lr", "w": "--guidance.scale"}
+    return [str(Path(sys.executable).parent / "lerobot-prefpi-steer"), f"--config_path={args.recipe}",
+            f"--policy.path={args.policy}", f"--preference.type={args.preference}", f"--method={method}",
+            f"--iterations={args.iterations}", f"--rollouts={args.rollouts}",
+            f"--eval_rollouts={args.eval_rollouts or args.rollouts}", "--eval_base=true",
+            f"--train.seed={seed}", f"--seed={env_seed(args.seed_set, seed)}",
+            *(f"{flag}={getattr(args, name)}" for name, flag in given.items() if getattr(args, name) is not None),
+            *(["--env.mirror_scene=true"] if args.mirror else []),
+            *(["--preference.lower=true"] if args.lower_is_better else []),
+            *(BASELINE_OVERRIDES if method != "prefpi" else ()),
+            *args.extra, *(args.prefpi_extra if method == "prefpi" else []),
+            f"--output_dir={out}", "--progress=false", f"--resume={str((out / 'state.json').is_file()).lower()}"]
+
+
 def run_method(args, method: str, seed: int, out: Path) -> list[dict]:
     if not (out / "summary.json").is_file():
-        cmd = [str(Path(sys.executable).parent / "lerobot-prefpi-steer"), f"--policy.path={args.policy}",
-               "--env.type=prefpi_widowx", "--env.obs_type=state", f"--env.scene_randomization={args.scene}",
-               f"--env.mirror_scene={str(args.mirror).lower()}", f"--preference.type={args.preference}",
-               f"--method={method}", f"--iterations={args.iterations}", f"--rollouts={args.rollouts}",
-               f"--n_envs={args.n_envs}", f"--train.steps={args.ft_steps}", f"--train.batch_size={args.batch_size}",
-               f"--train.lr={args.lr}", f"--train.seed={seed}", f"--seed={env_seed(args.seed_set, seed)}",
-               f"--guidance.scale={args.w}", f"--eval_rollouts={args.eval_rollouts or args.rollouts}",
-               *(["--preference.lower=true"] if args.lower_is_better else []),
-               *args.extra, *(args.prefpi_extra if method == "prefpi" else []),
-               f"--output_dir={out}", "--progress=false",
-               f"--resume={str((out / 'state.json').is_file()).lower()}"]
+        cmd = run_command(args, method, seed, out)
         print(" ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, env=args.env, stdout=subprocess.DEVNULL)
     return json.loads((out / "summary.json").read_text())["history"]
@@ -81,13 +96,15 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--rollouts", type=int, default=50)
     p.add_argument("--eval-rollouts", type=int, default=0, help="rollouts of the final policy (default: --rollouts)")
-    p.add_argument("--n-envs", type=int, default=10)
-    p.add_argument("--scene", type=float, default=0.2, help="--env.scene_randomization (the main job's demos: 0.2)")
-    p.add_argument("--mirror", action="store_true", help="--env.mirror_scene=true (the main job's demos: false)")
-    p.add_argument("--ft-steps", type=int, default=300)
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=3e-5)
-    p.add_argument("--w", type=float, default=5.0)
+    p.add_argument("--recipe", type=Path, default=ROOT / "examples/configs/widowx_steer.yaml",
+                   help="the steering recipe every run reads (--config_path); the options below override it")
+    p.add_argument("--n-envs", type=int, default=None)
+    p.add_argument("--scene", type=float, default=None, help="--env.scene_randomization (default: the recipe's)")
+    p.add_argument("--mirror", action="store_true", help="--env.mirror_scene=true (default: the recipe's)")
+    p.add_argument("--ft-steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--w", type=float, default=None, help="--guidance.scale (default: the recipe's)")
     p.add_argument("--extra", action="append", default=[], metavar="OPTION",
                    help="one more lerobot-prefpi-steer option for every run (repeatable), e.g. --extra=--guidance.type=apg")
     p.add_argument("--prefpi-extra", action="append", default=[], metavar="OPTION",

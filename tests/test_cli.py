@@ -50,8 +50,6 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
     (["--env.type=prefpi_widowx", "--guidance.type=apq"], r"--guidance\.type='apq' is not one of: apg, cfg, cfg_zero_star"),
     (["--env.type=prefpi_widowx", "--top_fraction=1.5"], r"`top_fraction` must be in \(0, 1\], got 1\.5"),
     (["--env.type=prefpi_widowx", "--guidance.join_hold=-1"], r"`guidance\.join_hold` must be a number of chunk entries"),
-    (["--env.type=prefpi_widowx", "--guidance.carry_after_stop=true"],
-     r"`guidance\.carry_after_stop` carries .* set guidance\.stop < 1 \(got 1\.0\)"),
     (["--env.type=prefpi_widowx", "--guidance_gate_below=nan"], r"`guidance_gate_below` must be a finite number"),
     (["--env.type=prefpi_widowx", "--guidance_gate_below=0.9", "--guidance.gate_dim=6", "--guidance.gate_below=0"],
      r"give the state gate once"),
@@ -74,8 +72,6 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
      r"`guidance_near_within` shapes PrefPI's guidance; --method=dpo"),
     (["--env.type=prefpi_widowx", "--train.reference_cond_weight=0.3"],
      r"`train.reference_cond_weight` .* needs `train.reference_weight` > 0"),
-    (["--env.type=prefpi_widowx", "--train.reference_weight=1", "--train.reference_noise_above=1.2"],
-     r"`train.reference_noise_above` must be a fraction of the noise schedule in \[0, 1\) .*got 1.2"),
 ])
 def test_steer_bad_arguments_end_in_one_line(base, monkeypatch, capsys, tmp_path, args, message):
     code, err = run_main(monkeypatch, capsys, "steer", [f"--policy.path={base}", *args,
@@ -86,6 +82,18 @@ def test_steer_bad_arguments_end_in_one_line(base, monkeypatch, capsys, tmp_path
     import re
 
     assert re.search(message, lines[0]), lines[0]
+
+
+@pytest.mark.parametrize("flag", ["--train.branch_difference_weight=0.1", "--guidance.smooth_degree=1",
+                                  "--guidance.smooth_from=0.5", "--guidance.carry_after_stop=true",
+                                  "--train.reference_noise_above=0.5", "--train.anchor_dataset=x"])
+def test_removed_options_are_unknown_arguments(base, monkeypatch, capsys, tmp_path, flag):
+    """Options measured without a gain and removed: the driver's parser (draccus) refuses them as unknown."""
+    code, err = run_main(monkeypatch, capsys, "steer", [f"--policy.path={base}", "--env.type=prefpi_widowx", flag,
+                                                        f"--output_dir={tmp_path / 'out'}"])
+    assert code == 2 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].endswith(f"error: unrecognized arguments: {flag}"), err
+    assert not (tmp_path / "out").exists()
 
 
 def test_missing_checkpoint_says_so(monkeypatch, capsys, tmp_path):

@@ -128,17 +128,9 @@ def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     (lambda: CFGConfig(unguided_dims=[]), "guidance.unguided_dims"),
     (lambda: CFGConfig(unguided_dims=[6, 6]), "guidance.unguided_dims"),
     (lambda: CFGConfig(unguided_dims=[1.5]), "guidance.unguided_dims"),
-    (lambda: CFGConfig(smooth_degree=-1), "guidance.smooth_degree"),
-    (lambda: CFGConfig(smooth_degree=1.5), "guidance.smooth_degree"),
-    (lambda: CFGConfig(smooth_degree=1, smooth_from=1.0), "guidance.smooth_from"),
-    (lambda: CFGConfig(smooth_from=0.5), "guidance.smooth_from"),
-    (lambda: APGConfig(smooth_degree=1), "guidance.smooth_degree"),
-    (lambda: CFGZeroStarConfig(smooth_degree=1), "guidance.smooth_degree"),
     (lambda: CFGConfig(join_hold=-1), "guidance.join_hold"),
     (lambda: CFGConfig(join_hold=1.5), "guidance.join_hold"),
     (lambda: APGConfig(join_hold=True), "guidance.join_hold"),
-    (lambda: CFGConfig(carry_after_stop=True), "guidance.carry_after_stop"),
-    (lambda: CFGConfig(stop=0.5, carry_after_stop=1), "guidance.carry_after_stop"),
 ])
 def test_bad_values_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -163,64 +155,25 @@ def test_configs_choose_by_type_and_old_configs_load_as_cfg():
         draccus.parse(Holder, args=["--guidance.type=cgf"])
 
 
-def test_smooth_degree_one_adds_no_jerk_and_keeps_the_terms_line():
-    """guidance.smooth_degree = 1: the guided chunk's second differences over time are the conditional branch's,
-    and a guidance term that is a line in time is extrapolated whole (the formula is plain CFG's)."""
-    u, c = preds(shape=(3, 16, 7))
-    g = ClassifierFreeGuidance(CFGConfig(scale=8.0, smooth_degree=1))
-    out = g.combine(u, c, 0, N)
-    second = lambda x: x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]  # noqa: E731
-    torch.testing.assert_close(second(out), second(c), atol=1e-5, rtol=0)
-    plain = u + 8 * (c - u)
-    assert (second(plain) - second(c)).abs().max() > 1.0  # plain CFG multiplies the rough part by 8
-    t = torch.linspace(-1, 1, 16).view(1, 16, 1)
-    line = u + (0.3 + 0.7 * t) * torch.arange(1, 8).view(1, 1, 7)  # a cond whose term is a line in time
-    torch.testing.assert_close(g.combine(u, line, 0, N), u + 8 * (line - u), atol=1e-5, rtol=0)
-    # degree 0: the term's mean over the chunk, per sample and dimension
-    g.config.smooth_degree = 0
-    mean = (c - u).mean(dim=1, keepdim=True)
-    torch.testing.assert_close(g.combine(u, c, 0, N), c + 7 * mean.expand_as(c), atol=1e-5, rtol=0)
+def test_a_config_saved_with_removed_guidance_fields_at_their_defaults_loads_without_them(tmp_path):
+    """smooth_degree, smooth_from, carry_after_stop (removed): a prefpi config.json an older version saved with
+    them at their defaults reads as without them; one that set them is refused, named."""
+    import json
 
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
+    from lerobot_prefpi.policy.guidance import REMOVED_GUIDANCE_FIELDS
 
-def test_smooth_from_leaves_the_early_steps_whole_and_degree_beyond_the_chunk_is_plain_cfg():
-    u, c = preds(shape=(2, 8, 3))
-    g = ClassifierFreeGuidance(CFGConfig(scale=5.0, smooth_degree=1, smooth_from=0.5))
-    torch.testing.assert_close(g.combine(u, c, 4, N), u + 5 * (c - u), rtol=0, atol=0)  # progress 0.4: whole
-    assert not torch.allclose(g.combine(u, c, 5, N), u + 5 * (c - u))  # progress 0.5: smoothed
-    assert g.branches(5, N) == (True, True)
-    g.config.smooth_degree = 7  # a degree-7 fit of 8 points is the term itself
-    torch.testing.assert_close(g.combine(u, c, 9, N), u + 5 * (c - u), atol=1e-5, rtol=0)
-    with pytest.raises(ValueError, match=r"guidance\.smooth_degree.*\(batch, time, action\)"):
-        ClassifierFreeGuidance(CFGConfig(scale=5.0, smooth_degree=1)).combine(u[:, 0], c[:, 0], 0, N)
-
-
-def test_smooth_term_combines_with_the_gate_and_unguided_dims():
-    u, c = preds(shape=(2, 16, 7))
-    g = ClassifierFreeGuidance(CFGConfig(scale=8.0, smooth_degree=1, gate_dim=0, gate_below=0.0,
-                                         gate_off_scale=0.0, unguided_dims=[6]))
-    g.observe(torch.tensor([[-1.0], [1.0]]))  # sample 0 guided, sample 1 left out
-    out = g.combine(u, c, 0, N)
-    torch.testing.assert_close(out[1], u[1], rtol=0, atol=0)
-    torch.testing.assert_close(out[0, :, 6], u[0, :, 6], rtol=0, atol=0)
-    second = lambda x: x[2:] - 2 * x[1:-1] + x[:-2]  # noqa: E731  (over time, one sample)
-    torch.testing.assert_close(second(out[0, :, :6]), second(c[0, :, :6]), atol=1e-5, rtol=0)
-
-
-def test_carried_term_is_the_guided_shift_only_where_guided():
-    """carry_after_stop: last_term is guided - cond for the guided samples and dims, zero where the gate and
-    unguided_dims leave them out; None at w = 1 and without the option."""
-    u, c = preds(shape=(2, 16, 7))
-    g = ClassifierFreeGuidance(CFGConfig(scale=8.0, stop=0.5, carry_after_stop=True, gate_dim=0, gate_below=0.0,
-                                         gate_off_scale=0.0, unguided_dims=[6]))
-    g.observe(torch.tensor([[-1.0], [1.0]]))  # sample 0 guided, sample 1 left out
-    g.combine(u, c, 0, N)
-    torch.testing.assert_close(g.last_term[0, :, :6], 7 * (c - u)[0, :, :6], rtol=0, atol=1e-5)
-    assert not g.last_term[1].any() and not g.last_term[0, :, 6].any()
-    g.combine(u, c, 5, N)  # past stop: w = 1 for the guided sample, nothing to carry from this step
-    assert g.last_term is None
-    g.config.carry_after_stop = False
-    g.combine(u, c, 0, N)
-    assert g.last_term is None
+    PrefPIConfig(guidance=APGConfig(scale=3.0))._save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert not set(saved["guidance"]) & set(REMOVED_GUIDANCE_FIELDS)
+    saved["guidance"].update({"smooth_degree": None, "smooth_from": 0.0, "carry_after_stop": False})
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    cfg = read_config(tmp_path)
+    assert isinstance(cfg, PrefPIConfig) and cfg.guidance == APGConfig(scale=3.0)
+    saved["guidance"].update({"smooth_degree": 1, "carry_after_stop": True})
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match=r"removed: smooth_degree=1, carry_after_stop=true; .*smooth_degree=null"):
+        read_config(tmp_path)
 
 
 def test_state_gate_guides_only_the_samples_below_the_threshold():

@@ -18,13 +18,15 @@ N_EP, LEN, PREF = 40, 50, 12
 
 
 def synthetic_episodes(seed=0):
-    """40 episodes of 50 frames: straight paths of a 2-D state in random directions, 3 action dims that
-    depend on the state alone (plus noise)."""
+    """40 episodes of 50 frames of one task: a 2-D state that every episode moves through from left to right
+    (its phases: s0 from about -1 to 1.5) along its own path (its scene: a start and a slant in s1), 3 action
+    dims that depend on the state alone (plus noise)."""
     g = np.random.default_rng(seed)
     xs, ys = [], []
     for _ in range(N_EP):
-        start, angle = g.uniform(-1, 1, 2), g.uniform(0, 2 * np.pi)
-        s = start + 1.5 * np.linspace(0, 1, LEN)[:, None] * np.array([np.cos(angle), np.sin(angle)])
+        start = np.array([g.uniform(-1.2, -0.8), g.uniform(-0.5, 0.5)])
+        angle = g.uniform(-0.3, 0.3)
+        s = start + 2.5 * np.linspace(0, 1, LEN)[:, None] * np.array([np.cos(angle), np.sin(angle)])
         y = np.stack([np.sin(s[:, 0]), s[:, 1] ** 2, 0.5 * s[:, 0] * s[:, 1]], 1) + 0.05 * g.standard_normal((LEN, 3))
         xs.append(s)
         ys.append(y)
@@ -32,15 +34,16 @@ def synthetic_episodes(seed=0):
 
 
 def fit(xs, ys, preferred, seed=1):
+    """m fit on all 40 episodes: D+ = ``preferred``, the accepted episodes all, 16 random stand-ins for D+."""
     g = np.random.default_rng(seed)
-    cfg = GuidanceWeightsConfig(feature_dim=2, action_dim=3, null_draws=16)
-    nulls = [sorted(g.choice(N_EP, PREF, replace=False)) for _ in range(cfg.null_draws)]  # D+'s size, from all
-    sets = [list(range(N_EP)), list(preferred), *nulls]
-    episode = np.repeat(np.arange(N_EP), LEN)
-    members = torch.tensor(np.stack([np.isin(episode, s) for s in sets], 1))
+    cfg = GuidanceWeightsConfig(feature_dim=2, action_dim=3, regions=8)
+    mask = lambda ids: torch.tensor(np.isin(np.arange(N_EP), ids))  # noqa: E731
+    draws = [mask(g.choice(N_EP, PREF, replace=False)) for _ in range(16)]
     x = torch.tensor(np.concatenate(xs), dtype=torch.float32)
     y = torch.tensor(np.concatenate(ys), dtype=torch.float32)
-    module, report = fit_guidance_weights(cfg, x, y, members, steps=400, seed=seed)
+    episode = torch.arange(N_EP).repeat_interleave(LEN)
+    module, report = fit_guidance_weights(cfg, x, y, episode, mask(preferred), torch.ones(N_EP, dtype=torch.bool),
+                                          draws, seed=seed)
     return module, report, x
 
 
@@ -48,8 +51,8 @@ def test_a_random_subset_as_preferred_gives_weights_near_zero():
     xs, ys = synthetic_episodes()
     preferred = sorted(np.random.default_rng(7).choice(N_EP, PREF, replace=False))
     module, report, states = fit(xs, ys, preferred)
-    assert float(module(states).mean()) < 0.05, report
-    assert max(report["mean_weight_preferred"]) < 0.05 and max(report["mean_weight_accepted"]) < 0.05
+    assert float(module(states).mean()) < 0.05, report.to_json()
+    assert max(max(row) for row in report.weights) < 0.5
 
 
 def test_a_preference_in_one_dimension_over_one_region_is_found_there():
@@ -58,12 +61,11 @@ def test_a_preference_in_one_dimension_over_one_region_is_found_there():
     for e in preferred:
         ys[e][xs[e][:, 0] > 0.3, 1] += 0.5  # D+ asks for more of dim 1, only where s0 > 0.3
     module, report, states = fit(xs, ys, preferred)
-    assert report["gain"][1] == 1.0 and max(report["gain"][0], report["gain"][2]) < 0.5, report
     m = module(states)  # at the states the episodes visit
     inside, outside = states[:, 0] > 0.6, states[:, 0] < -0.3
     assert float(m[inside, 1].mean()) > 0.4, m[inside, 1].mean()
     assert float(m[outside, 1].mean()) < 0.1, m[outside, 1].mean()
-    assert float(m[:, [0, 2]].mean()) < 0.02
+    assert float(m[:, [0, 2]].mean()) < 0.05
 
 
 def test_the_weighted_combination_is_w_per_entry():
@@ -165,17 +167,15 @@ def test_fitted_weights_travel_with_the_checkpoint(dataset, tmp_path):
     policy = make_policy(dataset)
     g = torch.Generator().manual_seed(0)
     x = torch.randn(200, 14, generator=g)
-    y = torch.randn(200, 2, generator=g)
-    cfg = GuidanceWeightsConfig(feature_dim=14, action_dim=2, null_draws=3)
-    members = torch.ones(200, cfg.heads, dtype=torch.bool)
-    members[100:, 1] = False
-    module, _ = fit_guidance_weights(cfg, x, y, members, steps=20)
-    with torch.no_grad():  # make m non-trivial: the preferred head far from the others, dimension 1 at half gain
-        module.head_b[1] += 10.0
-        module.gain.copy_(torch.tensor([1.0, 0.5]))
+    episode = torch.arange(20).repeat_interleave(10)
+    preferred = torch.arange(20) < 8
+    y = torch.randn(200, 2, generator=g) + 3.0 * preferred[episode, None] * torch.tensor([1.0, 0.0])  # D+ differs in dim 0
+    draws = [torch.randperm(20, generator=g) < 8 for _ in range(8)]
+    cfg = GuidanceWeightsConfig(feature_dim=14, action_dim=2, regions=2)
+    module, report = fit_guidance_weights(cfg, x, y, episode, preferred, torch.ones(20, dtype=torch.bool), draws)
     policy.set_guidance_weights(module)
     m = module(policy.guidance_features(obs_batch()))
-    assert (m[:, 0] == 1).all() and (m[:, 1] == 0.5).all()
+    assert (m[:, 0] > 0.9).all() and (m[:, 1] == 0).all(), report.to_json()
     before = chunk(policy)
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = PrefPIPolicy.from_pretrained(tmp_path / "ckpt").eval()
@@ -186,9 +186,8 @@ def test_fitted_weights_travel_with_the_checkpoint(dataset, tmp_path):
 
 @pytest.mark.parametrize("kwargs, field", [
     (dict(feature_dim=0, action_dim=2), "guidance_weights.feature_dim"),
-    (dict(feature_dim=3, action_dim=2, ratio_low=2.0, ratio_high=1.0), "guidance_weights.ratio_high"),
-    (dict(feature_dim=3, action_dim=2, z_cap=0.0), "guidance_weights.z_cap"),
-    (dict(feature_dim=3, action_dim=2, null_draws=True), "guidance_weights.null_draws"),
+    (dict(feature_dim=3, action_dim=2, regions=0), "guidance_weights.regions"),
+    (dict(feature_dim=3, action_dim=True), "guidance_weights.action_dim"),
 ])
 def test_bad_weights_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):

@@ -1,44 +1,40 @@
-"""benchmarks/headline.sh: its PrefPI settings are the main job's, and bad input stops it with a message that names
-the variable (the runs themselves are benchmarks/steer_widowx.py's, tested in test_steer_widowx_bench.py)."""
+"""benchmarks/headline.sh and the main job read one recipe file, which parses into the driver's config and names no
+task phase, index or distance; bad input stops the headline with a message that names the variable (the runs
+themselves are benchmarks/steer_widowx.py's, tested in test_steer_widowx_bench.py)."""
 
 from __future__ import annotations
 
 import os
-import re
 import subprocess
 from pathlib import Path
+
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 HEADLINE = ROOT / "benchmarks" / "headline.sh"
 MAIN_JOB = ROOT / "examples" / "widowx_height.sh"
-# the steering options that make the recipe (sizes, seeds and paths aside)
-RECIPE = re.compile(r"""--((?:guidance[._][\w.]+)|uncond_window|train\.(?:ema_decay|reference_\w+))=("\$\w+"|[^\s'"]+)""")
+RECIPE = ROOT / "examples" / "configs" / "widowx_steer.yaml"
+# settings that tell the guidance where the preference lives (the user's knowledge, not the method's)
+HAND_SET = ("guidance_gate_below", "guidance_near_within", "guidance_near_dims", "unguided_dims", "gate_dim",
+            "near_dims", "reference_state_above", "reference_hold_before_s")
 
 
-def _defaults(script: str) -> dict[str, str]:
-    return dict(re.findall(r'^(\w+)="\$\{\1:-([^}]*)\}"', script, flags=re.M))
+def _keys(tree, prefix=""):
+    for key, value in tree.items():
+        yield prefix + key
+        if isinstance(value, dict):
+            yield from _keys(value, f"{prefix}{key}.")
 
 
-def _recipe(text: str, defaults: dict[str, str]) -> dict[str, str]:
-    out = {}
-    for name, value in RECIPE.findall(text):
-        value = value.strip('"')
-        out[name] = defaults[value[1:]] if value.startswith("$") else value
-    return out
+def test_the_main_job_and_the_headline_read_the_recipe_file():
+    assert "--config_path=$CONFIGS/widowx_steer.yaml" in MAIN_JOB.read_text()
+    assert 'RECIPE="${RECIPE:-examples/configs/widowx_steer.yaml}"' in HEADLINE.read_text()
 
 
-def test_headline_runs_the_main_jobs_steering_settings():
-    main = MAIN_JOB.read_text()
-    start = main.index("$BIN/lerobot-prefpi-steer")
-    steer = main[start:main.index("--output_dir", start)]
-    main_recipe = _recipe(steer, _defaults(main))
-    head = HEADLINE.read_text()
-    arrays = re.search(r"^PREFPI=\((.*?)\)\nALL=\((.*?)\)$", head, flags=re.M | re.S)
-    assert arrays, "benchmarks/headline.sh lost its PREFPI / ALL arrays"
-    head_recipe = _recipe(arrays.group(1) + " " + arrays.group(2), {})
-    head_recipe["guidance.scale"] = _defaults(head)["GUIDANCE"]
-    assert len(main_recipe) >= 12, main_recipe
-    assert head_recipe == main_recipe
+def test_the_recipe_names_no_phase_index_or_distance():
+    keys = list(_keys(yaml.safe_load(RECIPE.read_text())))
+    assert "weights.learned" in keys
+    assert not [k for k in keys if k.rsplit(".", 1)[-1] in HAND_SET], keys
 
 
 def _run(tmp_path, **env):
@@ -53,11 +49,13 @@ def test_headline_without_a_base_policy_names_POLICY(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_headline_refuses_an_unknown_part_before_running_anything(tmp_path):
+def test_headline_refuses_an_unknown_part_or_seed_set_before_running_anything(tmp_path):
     policy = tmp_path / "base"
     policy.mkdir()
     (policy / "model.safetensors").write_bytes(b"")
     proc = _run(tmp_path, POLICY=str(policy), PARTS="up sideways")
     assert proc.returncode == 2
-    assert "PARTS has 'sideways'" in proc.stderr and "up, lower or time" in proc.stderr
+    assert "PARTS has 'sideways'" in proc.stderr and "up, lower, time, left or right" in proc.stderr
     assert not (tmp_path / "out" / "logs").exists()
+    proc = _run(tmp_path, POLICY=str(policy), SEED_SET="mine")
+    assert proc.returncode == 2 and "SEED_SET is 'mine'; expected tuning or evaluation" in proc.stderr

@@ -432,54 +432,6 @@ def test_join_hold_starts_each_chunk_where_the_previous_plan_was(plain_checkpoin
     assert not torch.equal(chunks[1][1][:, 1:], chunks[0][0][:, k + 1:k + 8])  # but the chunk is sampled anew
 
 
-def _ddim_policy(dataset, guidance):
-    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
-
-    inp, out = features_of(dataset)
-    torch.manual_seed(0)
-    policy = PrefPIPolicy(PrefPIConfig(backbone=tiny_diffusion_backbone(noise_scheduler_type="DDIM", clip_sample=False),
-                                       input_features=inp,
-                                       output_features=out, condition_embed_dim=8, device="cpu", guidance=guidance))
-    with torch.no_grad():  # the condition matters (fresh FiLM columns are zero)
-        for p in policy.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    return policy.eval()
-
-
-def test_carry_after_stop_adds_the_windows_last_clean_shift_to_the_late_steps(dataset):
-    """guidance.carry_after_stop: the steps past stop take the cond branch's prediction with the clean-chunk shift
-    of the window's last guided step added (checked against a loop written out here); at w = 1 it changes nothing."""
-    noise = torch.randn(3, 8, 2)
-    cfg = CFGConfig(scale=3.0, stop=0.6, carry_after_stop=True)  # 5 DDIM steps: 0, 1, 2 guided; 3, 4 carried
-    policy = _ddim_policy(dataset, cfg)
-    got = _chunk(policy, noise)  # no clip_sample: the comparison sees every step's shift whole
-    model = policy.backbone.diffusion
-    gc = model._prepare_global_conditioning(obs_batch())
-    sched = model.noise_scheduler
-    sched.set_timesteps(model.num_inference_steps)
-    x, shift = noise.clone(), None
-    for i, t in enumerate(sched.timesteps):
-        tt = torch.full((3,), t, dtype=torch.long)
-        eps_c = model.unet(x, tt, global_cond=gc.cond)
-        a = sched.alphas_cumprod[t]
-        if i < 3:
-            eps = eps_c + 2.0 * (eps_c - model.unet(x, tt, global_cond=gc.uncond))
-            shift = -((1 - a).sqrt() / a.sqrt()) * (eps - eps_c)
-        else:
-            x0 = (x - (1 - a).sqrt() * eps_c) / a.sqrt() + shift
-            eps = (x - a.sqrt() * x0) / (1 - a).sqrt()
-        x = sched.step(eps, t, x).prev_sample
-    torch.testing.assert_close(got, x[:, 1:5], atol=1e-5, rtol=1e-4)
-    plain = _ddim_policy(dataset, CFGConfig(scale=3.0, stop=0.6))
-    assert (got - _chunk(plain, noise)).abs().max() > 1e-3  # the carried shift matters
-    for carry in (True, False):  # at w = 1 there is no shift to carry: bit for bit the same
-        plain.config.guidance = plain.guidance.config = CFGConfig(scale=1.0, stop=0.6, carry_after_stop=carry)
-        if carry:
-            w1 = _chunk(plain, noise)
-        else:
-            torch.testing.assert_close(_chunk(plain, noise), w1, atol=0, rtol=0)
-
-
 def test_join_hold_refuses_a_plan_of_another_batch(plain_checkpoint):
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 

@@ -25,13 +25,27 @@ def test_prefpi_extra_options_reach_the_prefpi_runs_only(tmp_path, monkeypatch):
     args = SimpleNamespace(policy="base", scene=0.2, mirror=False, preference="height", iterations=4, rollouts=50,
                            n_envs=10, ft_steps=300, batch_size=64, lr=3e-5, w=8.0, eval_rollouts=0, env={},
                            extra=["--train.ema_decay=0.995"], prefpi_extra=["--guidance_gate_below=0.9"],
-                           lower_is_better=False, seed_set="tuning")
+                           lower_is_better=False, seed_set="tuning", recipe="recipe.yaml")
     for method in ("prefpi", "ifbc", "dpo"):
         assert steer_widowx.run_method(args, method, 1, tmp_path / method) == [{"iteration": 0}]
     assert "--guidance_gate_below=0.9" in seen["--method=prefpi"]
     for method in ("--method=ifbc", "--method=dpo"):
         assert "--guidance_gate_below=0.9" not in seen[method] and "--train.ema_decay=0.995" in seen[method]
     assert "--seed=8919" in seen["--method=prefpi"] and "--iterations=4" in seen["--method=dpo"]
+    # every run reads the recipe; the baselines leave its guidance weights off, PrefPI keeps them
+    assert all("--config_path=recipe.yaml" in cmd for cmd in seen.values())
+    for method in ("--method=ifbc", "--method=dpo"):
+        assert "--weights.learned=false" in seen[method] and "--train.reference_learned=false" in seen[method]
+    assert not any(c.startswith("--weights.") for c in seen["--method=prefpi"])
+
+
+def test_only_the_options_given_override_the_recipe():
+    args = SimpleNamespace(policy="base", scene=None, mirror=False, preference="height", iterations=2, rollouts=10,
+                           n_envs=None, ft_steps=None, batch_size=None, lr=None, w=12.0, eval_rollouts=0, extra=[],
+                           prefpi_extra=[], lower_is_better=False, seed_set="tuning", recipe="recipe.yaml")
+    cmd = steer_widowx.run_command(args, "prefpi", 0, Path("out"))
+    assert "--guidance.scale=12.0" in cmd
+    assert not any(c.startswith(("--train.steps", "--train.lr", "--n_envs", "--env.")) for c in cmd), cmd
 
 
 def test_lower_is_better_prefers_lower_in_every_run(tmp_path, monkeypatch):
@@ -47,7 +61,8 @@ def test_lower_is_better_prefers_lower_in_every_run(tmp_path, monkeypatch):
 
     monkeypatch.setattr(steer_widowx.subprocess, "run", fake_run)
     common = dict(policy="base", scene=0.2, mirror=False, preference="height", iterations=2, rollouts=10, n_envs=2,
-                  ft_steps=10, batch_size=8, lr=3e-5, w=8.0, eval_rollouts=0, env={}, extra=[], prefpi_extra=[])
+                  ft_steps=10, batch_size=8, lr=3e-5, w=8.0, eval_rollouts=0, env={}, extra=[], prefpi_extra=[],
+                  recipe="recipe.yaml")
     for method in ("prefpi", "ifbc"):
         steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=True, seed_set="tuning"), method, 0, tmp_path / f"lower_{method}")
     steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=False, seed_set="tuning"), "prefpi", 0, tmp_path / "higher")
@@ -85,7 +100,7 @@ def test_the_runs_env_seeds_come_from_the_seed_set(tmp_path, monkeypatch):
     monkeypatch.setattr(steer_widowx.subprocess, "run", fake_run)
     args = SimpleNamespace(policy="base", scene=0.2, mirror=False, preference="height", iterations=1, rollouts=4,
                            n_envs=2, ft_steps=10, batch_size=8, lr=3e-5, w=2.0, eval_rollouts=0, env={}, extra=[],
-                           prefpi_extra=[], lower_is_better=False, seed_set="evaluation")
+                           prefpi_extra=[], lower_is_better=False, seed_set="evaluation", recipe="recipe.yaml")
     steer_widowx.run_method(args, "prefpi", 2, tmp_path / "a")
     args.seed_set = "tuning"
     steer_widowx.run_method(args, "prefpi", 2, tmp_path / "b")

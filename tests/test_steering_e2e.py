@@ -428,7 +428,7 @@ def test_reference_previous_holds_each_fine_tune_to_pi_k(base, tmp_path, monkeyp
 
 def test_init_start_fine_tunes_pi_0_every_iteration(base, tmp_path, monkeypatch):
     """--train.init=start: every fine-tune starts from pi_0's weights (the default, from pi_k); the data
-    still accumulate, and the run's settings (with --train.branch_difference_weight) reach each fine-tune."""
+    still accumulate, and the run's settings (with --train.ema_decay) reach each fine-tune."""
     import torch
 
     from lerobot_prefpi.steering import methods as methods_mod
@@ -445,13 +445,13 @@ def test_init_start_fine_tunes_pi_0_every_iteration(base, tmp_path, monkeypatch)
     monkeypatch.setattr(methods_mod, "finetune", spy)
     out = tmp_path / "run"
     cfg = make_cfg(base, out)
-    cfg.train.init, cfg.train.branch_difference_weight = "start", 0.1
+    cfg.train.init, cfg.train.ema_decay = "start", 0.5
     run(cfg, FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json")))
     assert len(seen) == K >= 2
     start = {k: v for k, v in load_policy(base)[0].state_dict().items() if "condition_embedding" not in k}
     for k, (weights, _, settings) in enumerate(seen):
         assert all(torch.equal(weights[n], v) for n, v in start.items()), f"iteration {k}'s fine-tune did not start at pi_0"
-        assert settings.init == "start" and settings.branch_difference_weight == 0.1
+        assert settings.init == "start" and settings.ema_decay == 0.5
     assert seen[-1][1] >= seen[0][1]  # D_acc kept growing
     pi_1 = load_policy(out / "iter_000" / "pretrained_model")[0].state_dict()
     assert not all(torch.equal(pi_1[n], v) for n, v in start.items())

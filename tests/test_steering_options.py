@@ -215,10 +215,9 @@ def test_widowx_rollouts_record_the_side_and_front_views_for_people(tmp_path):
         assert data["side"].shape == (3, 32, 32, 3)
 
 
-def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, monkeypatch):
-    """--train.anchor_dataset: its episodes are drawn in the uncond branch beside D_acc (prefpi);
-    --uncond_window narrows D_acc (not the anchor); ifbc ignores both; a dir that is no dataset is
-    refused naming the field."""
+def test_prefpi_trains_the_unconditional_branch_on_d_acc_and_ifbc_on_d_plus(tmp_path, monkeypatch):
+    """prefpi: D_acc in the uncond branch, D+ in the [cfg] one; --uncond_window narrows D_acc (not D+);
+    ifbc trains on D+ alone, without the condition."""
     from helpers import features_of, tiny_diffusion_backbone
 
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
@@ -226,10 +225,9 @@ def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, 
     from lerobot_prefpi.steering import methods as methods_mod
     from lerobot_prefpi.steering import train as train_mod
     from lerobot_prefpi.steering.buffers import Buffers
-    from lerobot_prefpi.steering.settings import ANCHOR, TrainSettings
+    from lerobot_prefpi.steering.settings import TrainSettings
 
     rollouts = tiny_dataset(tmp_path / "iter_000", n_episodes=3, episode_len=8, cond_episodes=())
-    tiny_dataset(tmp_path / "demos", n_episodes=2, episode_len=8, cond_episodes=(), seed=1)
     inp, out = features_of(rollouts)
     policy = PrefPIPolicy(PrefPIConfig(backbone=tiny_diffusion_backbone(), input_features=inp,
                                        output_features=out, device="cpu"))
@@ -244,24 +242,22 @@ def test_anchor_dataset_joins_the_unconditional_branch_of_prefpi_only(tmp_path, 
     buffers = Buffers(40, 40, accumulated=[EpisodeRef(0, 0), EpisodeRef(0, 2)], preferred=[EpisodeRef(0, 2)])
     cfg = type("Cfg", (), {})()
     cfg.dataset = type("D", (), {"repo_id": "local/tiny"})()
-    cfg.train = TrainSettings(steps=1, batch_size=2, anchor_dataset=str(tmp_path / "demos"))
+    cfg.train = TrainSettings(steps=1, batch_size=2)
     cfg.uncond_ratio, cfg.mix, cfg.progress, cfg.uncond_window = 0.4, "branch", False, None
     methods_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
-    assert seen["uncond"] == [EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(ANCHOR, 0), EpisodeRef(ANCHOR, 1)]
+    assert seen["uncond"] == [EpisodeRef(0, 0), EpisodeRef(0, 2)]
     assert seen["cond"] == [EpisodeRef(0, 2)] and all(not t.startswith("[cfg]") for t in seen["tasks"])
-    # --uncond_window=1: D_acc's newest iteration only (the anchor stays, D+ is untouched)
+    # --uncond_window=1: D_acc's newest iteration only (D+ is untouched)
     tiny_dataset(tmp_path / "iter_001", n_episodes=2, episode_len=8, cond_episodes=(), seed=2)
     later = Buffers(40, 40, accumulated=[EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(1, 1)],
                     preferred=[EpisodeRef(0, 2), EpisodeRef(1, 1)])
     cfg.uncond_window = 1
     methods_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000", 1: tmp_path / "iter_001"}, later, cfg)
-    assert seen["uncond"] == [EpisodeRef(1, 1), EpisodeRef(ANCHOR, 0), EpisodeRef(ANCHOR, 1)]
+    assert seen["uncond"] == [EpisodeRef(1, 1)]
     assert seen["cond"] == [EpisodeRef(0, 2), EpisodeRef(1, 1)]
     cfg.uncond_window = None
     methods_mod.finetune_method("ifbc", policy, None, {0: tmp_path / "iter_000"}, buffers, cfg)
     assert seen["uncond"] == [EpisodeRef(0, 2)]
-    with pytest.raises(ValueError, match=r"train.anchor_dataset.*meta/info.json"):
-        TrainSettings(anchor_dataset=str(tmp_path / "nowhere"))
 
 
 def test_weight_ema_formula_and_bad_decay():
@@ -452,69 +448,6 @@ def test_reference_cond_weight_holds_the_preferred_branch_by_its_own_weight(tmp_
         TrainSettings(reference_weight=1.0, reference_cond_weight=float("nan"))
     with pytest.raises(ValueError, match=r"train.reference_cond_weight.*needs `train.reference_weight` > 0.*got 0.0"):
         TrainSettings(reference_cond_weight=0.3)
-
-
-def test_branch_difference_penalty_measures_the_guidance_term_and_shrinks_it(tmp_path):
-    """--train.branch_difference_weight: the penalty is mean |eps_cond - eps_uncond| on the batch's noised
-    actions (0 when the branches coincide), its gradient reaches the conditional side only; a fine-tune with
-    it ends with branches nearer each other than one without; with the reference penalty too both hooks
-    work; a fine-tune without a conditional branch (ifbc) runs with it set; a negative or non-finite weight is
-    refused naming the field."""
-    import copy
-
-    from lerobot_prefpi.steering.settings import TrainSettings
-    from lerobot_prefpi.steering.train import BranchDifferencePenalty, finetune
-
-    policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
-
-    def penalty_of(p, backward=False):  # after one training forward of p on the batch, as in finetune
-        pen = BranchDifferencePenalty(p)
-        try:
-            p(batch)
-            value = pen(batch)
-            if backward:
-                value.backward()
-            return value.item()
-        finally:
-            pen.close()
-
-    assert penalty_of(policy) == 0.0  # a fresh prefpi policy: both branches are the plain policy, no guidance term
-    unused = BranchDifferencePenalty(policy)
-    with pytest.raises(RuntimeError, match="no UNet forward"):
-        unused(batch)
-    unused.close()
-
-    def after_finetune(weight, reference=None, start=policy):
-        torch.manual_seed(1)
-        p = copy.deepcopy(start).train().requires_grad_(True)
-        settings = TrainSettings(steps=15, batch_size=4, lr=1e-2, warmup_steps=0, branch_difference_weight=weight,
-                                 reference_weight=0.0 if reference is None else 1.0)
-        finetune(p, pre, episodes, uncond, cond, settings, uncond_ratio=0.4, progress=False, reference=reference)
-        assert not p.backbone.diffusion.unet._forward_hooks  # the penalties' hooks are removed
-        return p
-
-    moved = after_finetune(0.0)
-    torch.manual_seed(2)
-    assert penalty_of(moved) > 0
-    moved.zero_grad()
-    penalty_of(moved, backward=True)
-    emb = moved.backbone.diffusion.condition_embedding.weight
-    assert emb.grad[1].abs().sum() > 0 and emb.grad[0].abs().sum() == 0  # the conditional side only
-
-    def difference_after(weight, reference=None):
-        p = after_finetune(weight, reference, start=moved)
-        torch.manual_seed(2)
-        return penalty_of(p)
-
-    free, held = difference_after(0.0), difference_after(1.0)
-    assert free > 0 and held < 0.8 * free  # 0.59 on torch 2.11 CPU numerics (was < 0.5 on an earlier dependency set)
-    assert difference_after(1.0, reference=copy.deepcopy(moved).eval().requires_grad_(False)) < free
-    p = copy.deepcopy(policy).train()
-    finetune(p, pre, episodes, uncond, [], TrainSettings(steps=2, batch_size=4, warmup_steps=0, branch_difference_weight=1.0),
-             uncond_ratio=0.4, progress=False)  # ifbc-style: one branch, nothing to penalise
-    for bad in (-1.0, float("nan")):
-        with pytest.raises(ValueError, match=r"train.branch_difference_weight.*>= 0.*got"):
-            TrainSettings(branch_difference_weight=bad)
 
 
 def test_reference_hold_labels_the_frames_by_the_state_and_the_time_before_it_rises():
@@ -732,52 +665,29 @@ def test_guidance_near_within_writes_the_zone_in_the_robots_units():
         gated(CFGConfig(), SimpleNamespace(input_features={}), pre, None, -1, 0.5, [0, 1])
 
 
-def test_reference_noise_above_holds_only_the_noisy_timesteps(tmp_path):
-    """--train.reference_noise_above: the penalty counts only the samples noised at a timestep >= that fraction of
-    the schedule (the rest 0); 0 = all of them; bad values and a missing reference weight are refused by name."""
-    import copy
+def test_a_run_recorded_with_removed_settings_at_their_old_defaults_resumes():
+    """--train.branch_difference_weight, reference_noise_above, anchor_dataset and guidance.smooth_degree,
+    smooth_from, carry_after_stop (removed): a run's state that records them at their old defaults resumes as
+    without them; recorded at anything else, they are a change, named."""
+    import json
+    from types import SimpleNamespace
 
+    import draccus
+
+    from lerobot_prefpi.policy.guidance import CFGConfig
+    from lerobot_prefpi.steering.loop import _GONE, changed_settings
     from lerobot_prefpi.steering.settings import TrainSettings
-    from lerobot_prefpi.steering.train import ReferencePenalty
 
-    policy, pre, episodes, uncond, cond, batch = _tiny_branched_policy(tmp_path)
-    reference = copy.deepcopy(policy).eval().requires_grad_(False)
-    moved = copy.deepcopy(policy)
-    with torch.no_grad():
-        for p in moved.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    steps = moved._diffusion().noise_scheduler.config.num_train_timesteps
-
-    def run(noise_above):
-        pen = ReferencePenalty(moved, reference, noise_above=noise_above)
-        try:
-            torch.manual_seed(5)  # the same noise and timesteps for every call
-            moved(batch)
-            timesteps = pen._last[1].clone()
-            return pen(batch).item(), timesteps
-        finally:
-            pen.close()
-
-    full, t = run(0.0)
-    assert full > 0 and len(t) == 4
-    cut = float(t.float().median()) / steps  # a cut through the batch's timesteps: some held, some free
-    kept = t >= math.ceil(cut * steps)
-    assert 0 < kept.sum() < 4
-    part, t2 = run(cut)
-    assert torch.equal(t, t2)
-    singles = []
-    for i in range(4):  # each sample's share of the full penalty (weights 1 for it, 0 for the others)
-        pen = ReferencePenalty(moved, reference)
-        try:
-            torch.manual_seed(5)
-            moved(batch)
-            singles.append(pen(batch, torch.arange(4) == i).item())
-        finally:
-            pen.close()
-    assert part == pytest.approx(sum(v for v, k in zip(singles, kept.tolist()) if k), rel=1e-5)
-    assert run(0.999)[0] <= part
-    for bad in (-0.1, 1.0, 1.5):
-        with pytest.raises(ValueError, match="train.reference_noise_above"):
-            TrainSettings(reference_weight=1.0, reference_noise_above=bad)
-    with pytest.raises(ValueError, match="train.reference_noise_above.*reference_weight"):
-        TrainSettings(reference_noise_above=0.5)
+    cfg = SimpleNamespace(train=TrainSettings(), guidance=CFGConfig(scale=8.0, stop=0.5))
+    now = {"train.seed": 0, "guidance": json.loads(json.dumps(draccus.encode(cfg.guidance)))}
+    old = {**now, "train.branch_difference_weight": 0.0, "train.reference_noise_above": 0.0,
+           "train.anchor_dataset": None,
+           "guidance": {**now["guidance"], "smooth_degree": None, "smooth_from": 0.0, "carry_after_stop": False}}
+    assert changed_settings(old, now, cfg) == {}
+    assert changed_settings({**old, "train.branch_difference_weight": 0.1}, now, cfg) == {
+        "train.branch_difference_weight": (0.1, _GONE)}
+    assert changed_settings({**old, "train.anchor_dataset": "demos"}, now, cfg) == {
+        "train.anchor_dataset": ("demos", _GONE)}
+    carried = {**old, "guidance": {**old["guidance"], "carry_after_stop": True}}
+    assert list(changed_settings(carried, now, cfg)) == ["guidance"]
+    assert list(changed_settings({**old, "train.no_such_setting": 1}, now, cfg)) == ["train.no_such_setting"]

@@ -261,6 +261,19 @@ def test_missing_menagerie_model_error_says_how_to_fix(monkeypatch, tmp_path):
     assert "internet" in str(e.value) and "trossen_wx250s" in str(e.value)
 
 
+def test_a_missing_menagerie_model_ends_a_cli_in_one_line(monkeypatch, tmp_path, capsys):
+    from lerobot_prefpi.envs.widowx import scene
+    from lerobot_prefpi.scripts import cli
+
+    monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
+    monkeypatch.delenv("PREFPI_DEBUG", raising=False)
+    with pytest.raises(SystemExit) as e:
+        cli.run(scene.load_robot_spec, "lerobot-prefpi-steer")
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("lerobot-prefpi-steer: error: Could not load the MuJoCo Menagerie")
+
+
 def test_physics_blow_up_ends_episode_as_failure(raw_env, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
     raw_env.reset(seed=0)

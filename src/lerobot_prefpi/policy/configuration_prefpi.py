@@ -22,6 +22,7 @@ import dataclasses
 import json
 import logging
 import math
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ from lerobot.optim import AdamWConfig, LRSchedulerConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
 from lerobot_prefpi.policy import condition_prompt as _condition_prompt  # noqa: F401  (registers its processor step)
-from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
+from lerobot_prefpi.policy.guidance import REMOVED_GUIDANCE_FIELDS, CFGConfig, GuidanceConfig
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeightsConfig
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
 
@@ -221,10 +222,9 @@ class PrefPIConfig(PreTrainedConfig):
                 f"`policy.tokenizer_name` / `policy.vlm_size` apply to the flow backbones (pi0, pi05, smolvla); "
                 f"the backbone is {self.backbone_type!r}."
             )
-        for name, off in (("join_hold", 0), ("carry_after_stop", False)):
-            if getattr(self.guidance, name, off) != off and self.is_flow:
-                raise ValueError(f"`policy.guidance.{name}` applies to the diffusion backbone; the backbone is "
-                                 f"{self.backbone_type!r}: leave it {str(off).lower()}.")
+        if getattr(self.guidance, "join_hold", 0) != 0 and self.is_flow:
+            raise ValueError(f"`policy.guidance.join_hold` applies to the diffusion backbone; the backbone is "
+                             f"{self.backbone_type!r}: leave it 0.")
         if self.guidance_weights is not None and self.is_flow:
             raise ValueError(f"`policy.guidance_weights` (learned where-to-guide weights) apply to the diffusion backbone; "
                              f"the backbone is {self.backbone_type!r}: leave it null.")
@@ -318,6 +318,29 @@ class PrefPIConfig(PreTrainedConfig):
         saved = dataclasses.replace(self, init_from=None, base_policy=self.base_policy or self.init_from)
         with open(Path(save_directory) / CONFIG_NAME, "w") as f:
             json.dump(draccus.encode(saved, PreTrainedConfig), f, indent=4)
+
+
+def read_config(path: str | Path, cli_overrides: list[str] | None = None) -> PreTrainedConfig:
+    """``PreTrainedConfig.from_pretrained(path, cli_overrides=...)``, where a local prefpi ``config.json`` saved by
+    an older version with guidance fields this one removed (``REMOVED_GUIDANCE_FIELDS``) reads as without them
+    when they hold their old defaults; set otherwise it is refused, named."""
+    file = Path(path) / CONFIG_NAME
+    saved = json.loads(file.read_text()) if file.is_file() else None
+    guidance = saved.get("guidance") if isinstance(saved, dict) and saved.get("type") == "prefpi" else None
+    stale = [k for k in REMOVED_GUIDANCE_FIELDS if k in guidance] if isinstance(guidance, dict) else []
+    if not stale:
+        return PreTrainedConfig.from_pretrained(path, cli_overrides=list(cli_overrides or []))
+    used = {k: guidance[k] for k in stale if guidance[k] != REMOVED_GUIDANCE_FIELDS[k]}
+    if used:
+        raise ValueError(f"{file} sets policy.guidance options this version removed: "
+                         + ", ".join(f"{k}={json.dumps(v)}" for k, v in used.items())
+                         + "; set them back to their defaults there ("
+                         + ", ".join(f"{k}={json.dumps(REMOVED_GUIDANCE_FIELDS[k])}" for k in used)
+                         + ") to load it without them.")
+    saved["guidance"] = {k: v for k, v in guidance.items() if k not in stale}
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / CONFIG_NAME).write_text(json.dumps(saved))
+        return PreTrainedConfig.from_pretrained(tmp, cli_overrides=list(cli_overrides or []))
 
 
 def _check_bounds(bounds: Any) -> list[list[float]]:

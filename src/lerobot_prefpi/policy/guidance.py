@@ -38,16 +38,6 @@ sim with the cube's and the plate's x, y (``[0, 1, 7, 8]``): no guidance over th
 And one across action chunks, the **join hold** (``join_hold``, diffusion backbone): each new chunk's first entries
 are held to the previous chunk's plan for the same time steps (inpainting in the predicted clean chunk, at every
 denoising step), so whatever guidance does to one chunk, the next one starts where it left off.
-And one past the window, the **carried shift** (``carry_after_stop``, diffusion backbone): after ``stop`` the
-conditional branch refines the chunk alone, as without it, but the shift guidance made to the predicted clean chunk
-at the window's last step stays added.
-And one over the chunk's time axis, the **smooth guidance term** (``smooth_degree``, ``smooth_from``): from
-progress ``smooth_from`` on, the guidance term ``pred_cond - pred_uncond`` is replaced by its least-squares fit,
-per sample and action dimension, by a polynomial of degree ``smooth_degree`` in the chunk's time, and only that
-fit is extrapolated: ``pred = pred_cond + (w - 1) fit`` (the rest of the term keeps w = 1, the conditional
-branch's). With degree 1 the guided chunk's second differences over time are the conditional branch's: guidance
-shifts and tilts a chunk but adds no jerk within it (the prediction's map to the sample is affine per element in
-DDPM/DDIM and flow-matching steps, so neither does the sample's). Only ``cfg`` has it.
 
 Variants (``--policy.guidance.type=``), the combination formulas taken from diffusers'
 ``diffusers.guiders`` (pinned in pyproject: its API is marked experimental), not re-derived:
@@ -78,6 +68,9 @@ import torch
 from torch import Tensor
 
 SCHEDULES = ("constant", "linear_decay", "cosine_decay", "linear_rise")
+# CFGConfig fields an older version had, with their defaults there (measured without a gain, removed): a saved
+# config or a resumed run's settings that hold one of them at that default read as without it
+REMOVED_GUIDANCE_FIELDS = {"smooth_degree": None, "smooth_from": 0.0, "carry_after_stop": False}
 
 
 class GuidanceConfig(draccus.ChoiceRegistry):
@@ -122,23 +115,12 @@ class CFGConfig(GuidanceConfig):
             guidance (``gate_off_scale``'s w), whatever the state gate says.
         near_units: per entry of ``near_dims``, ``[scale, offset]`` taking the normalised entry to the
             unit ``near_within`` is in (``x = scale * n + offset``); None = the normalised units.
-        smooth_degree: with it, at the steps from ``smooth_from`` on, only the guidance term's least-squares
-            polynomial fit of this degree (>= 0) over the chunk's time axis is extrapolated; the residual takes
-            w = 1 (module docstring). None = the whole term, at every step.
-        smooth_from: the fraction of the sampling trajectory, in [0, 1), from which ``smooth_degree`` applies
-            (0 = every guided step; 0.5 = the later half, the steps that shape a chunk's fine structure).
         join_hold: diffusion backbone, ``select_action``: the first this many entries of each new action chunk
             are held to what the previous chunk planned for the same time steps, with weights falling linearly
             from 1 (entry 0: the action just executed) to ``1 / join_hold``, in the predicted clean chunk at
             every denoising step (inpainting, as in real-time chunking); so guidance cannot make consecutive
             chunks jump where they meet. 0 = off (LeRobot's sampling). Not a combination of the branches: it
             applies whatever the type and w.
-        carry_after_stop: diffusion backbone: at the steps past ``stop`` (which must be < 1), the shift guidance
-            made to the predicted clean chunk at the window's last step, ``x0_guided - x0_cond`` (only where guided:
-            the gate's and ``unguided_dims``' entries carry nothing), is added to the conditional branch's predicted
-            clean chunk, instead of no guidance (the default) or a new one: the late steps refine the chunk on the
-            conditional branch alone while the window's coarse shift stays, so its difference in fine structure is
-            never extrapolated.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -154,10 +136,7 @@ class CFGConfig(GuidanceConfig):
     near_dims: list[int] | None = None  # ... 2k entries: two points; samples whose points are ...
     near_within: float | None = None  # ... closer than this are left out of guidance (gate_off_scale's w)
     near_units: list[list[float]] | None = None  # per near_dims entry [scale, offset] to near_within's unit
-    smooth_degree: int | None = None  # from smooth_from on, extrapolate only a polynomial fit of this degree ...
-    smooth_from: float = 0.0  # ... over the chunk's time of the guidance term (the rest: w = 1); null = off
     join_hold: int = 0  # diffusion: hold a new chunk's first join_hold entries to the previous chunk's plan; 0 = off
-    carry_after_stop: bool = False  # diffusion: past stop, add the window's last clean-chunk shift, not a new one
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -191,28 +170,10 @@ class CFGConfig(GuidanceConfig):
             raise ValueError(f"`guidance.unguided_dims` must be a non-empty list of distinct action indices (or null), "
                              f"got {dims!r}.")
         self._check_near()
-        self._check_smooth()
-        if not isinstance(self.carry_after_stop, bool):
-            raise ValueError(f"`guidance.carry_after_stop` must be true or false, got {self.carry_after_stop!r}.")
-        if self.carry_after_stop and self.stop >= 1.0:
-            raise ValueError("`guidance.carry_after_stop` carries the guidance window's last shift past guidance.stop; "
-                             f"set guidance.stop < 1 (got {self.stop}), or leave carry_after_stop false.")
         hold = self.join_hold
         if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
             raise ValueError(f"`guidance.join_hold` must be a number of chunk entries >= 0 (0 = off; 1 = the join "
                              f"itself), got {hold!r}.")
-
-    def _check_smooth(self) -> None:
-        degree = self.smooth_degree
-        if degree is not None and (isinstance(degree, bool) or not isinstance(degree, int) or degree < 0):
-            raise ValueError(f"`guidance.smooth_degree` must be a polynomial degree >= 0 (1 = a line over the chunk: "
-                             f"no added jerk) or null, got {degree!r}.")
-        start = self.smooth_from
-        if isinstance(start, bool) or not isinstance(start, (int, float)) or not 0.0 <= start < 1.0:
-            raise ValueError(f"`guidance.smooth_from` must be a fraction of the denoising steps in [0, 1), got {start!r}.")
-        if degree is None and start != 0.0:
-            raise ValueError(f"`guidance.smooth_from` says from where `guidance.smooth_degree` applies; set "
-                             f"smooth_degree too or leave smooth_from 0 (got {start}).")
 
     def _check_near(self) -> None:
         dims, within, units = self.near_dims, self.near_within, self.near_units
@@ -244,39 +205,6 @@ def check_near_zone(dims, within, feature: str, dims_field: str, within_field: s
         raise ValueError(f"`{within_field}` must be a finite distance > 0{unit}, got {within!r}.")
 
 
-def _refuse_smooth(config: CFGConfig, name: str) -> None:
-    if config.smooth_degree is not None:
-        raise ValueError(f"`guidance.smooth_degree` smooths the plain CFG term; --guidance.type={name} combines the "
-                         f"branches its own way: use --guidance.type=cfg, or leave smooth_degree null "
-                         f"(got {config.smooth_degree}).")
-
-
-def polynomial_fit(term: Tensor, degree: int) -> Tensor:
-    """The least-squares fit of ``term`` (B, T, D) along T by polynomials of ``degree`` in time, (B, T, D);
-    ``degree >= T - 1`` returns ``term`` itself."""
-    if term.ndim != 3:
-        raise ValueError(f"`guidance.smooth_degree` fits the guidance term over the chunk's time axis: it needs a "
-                         f"(batch, time, action) prediction, got shape {tuple(term.shape)}.")
-    t = term.shape[1]
-    if degree >= t - 1:
-        return term
-    return torch.einsum("ts,bsd->btd", _projection(t, degree, term.device, term.dtype), term)
-
-
-_PROJECTIONS: dict[tuple, Tensor] = {}
-
-
-def _projection(t: int, degree: int, device, dtype) -> Tensor:
-    """(T, T) orthogonal projection onto the polynomials of ``degree`` on T equally spaced times."""
-    key = (t, degree, str(device), dtype)
-    if key not in _PROJECTIONS:
-        x = torch.linspace(-1.0, 1.0, t, dtype=torch.float64)
-        v = torch.stack([x ** k for k in range(degree + 1)], dim=1)  # (T, degree + 1)
-        q, _ = torch.linalg.qr(v)
-        _PROJECTIONS[key] = (q @ q.T).to(device=device, dtype=dtype)
-    return _PROJECTIONS[key]
-
-
 @GuidanceConfig.register_subclass("apg")
 @dataclass
 class APGConfig(CFGConfig):
@@ -297,7 +225,6 @@ class APGConfig(CFGConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _refuse_smooth(self, "apg")
         if not math.isfinite(self.norm_threshold) or self.norm_threshold < 0:
             raise ValueError(f"`guidance.norm_threshold` must be >= 0 (0 = no cap), got {self.norm_threshold}.")
         if not math.isfinite(self.eta) or self.eta < 0:
@@ -320,7 +247,6 @@ class CFGZeroStarConfig(CFGConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _refuse_smooth(self, "cfg_zero_star")
         if self.zero_init_steps < 0:
             raise ValueError(f"`guidance.zero_init_steps` must be >= 0, got {self.zero_init_steps}.")
 
@@ -341,7 +267,6 @@ class ClassifierFreeGuidance:
         self._gate: Tensor | None = None  # (B,) bool: the state gate of the chunk being sampled
         self._gate_any = self._gate_all = True  # whether any / all of its samples are guided (read once, in observe)
         self._weights: Tensor | None = None  # (B, D) in [0, 1]: this chunk's where-to-guide weights (weigh), gate folded in
-        self.last_term: Tensor | None = None  # guided - pred_cond of the last combine, zero where not guided
 
     def observe(self, state: Tensor | None, batch: dict[str, Tensor] | None = None) -> Tensor | None:
         """Read the state gate from this chunk's ``observation.state`` (normalised), (B, D) or (B, T, D)
@@ -429,10 +354,6 @@ class ClassifierFreeGuidance:
             return 1.0 + (w - 1.0) * f
         return w
 
-    def past_stop(self, step: int, num_steps: int) -> bool:
-        """Whether this step lies past the guidance window (progress >= ``stop``)."""
-        return step / num_steps >= self.config.stop
-
     def branches(self, step: int, num_steps: int) -> tuple[bool, bool]:
         """Which branches this step needs: (uncond, cond)."""
         if self._zero_step(step):  # the guided samples predict zero; one (cheap) pass keeps callers simple
@@ -464,20 +385,16 @@ class ClassifierFreeGuidance:
         """
         if step == 0:
             self._momentum = None  # APG's momentum restarts with each trajectory
-        self.last_term = None
         gate, dims = self._gate, self._unguided_dims()
         if gate is None and not dims and self._weights is None:
-            guided = self._combine(pred_uncond, pred_cond, step, num_steps)
-            self._keep_term(guided, pred_cond, None, [])
-            return guided
+            return self._combine(pred_uncond, pred_cond, step, num_steps)
         off = self._off_scale()
         left_out = pred_cond if off == 1.0 else pred_uncond if off == 0.0 else pred_uncond + off * (pred_cond - pred_uncond)
         if not self._gate_any:
             return left_out  # nobody guided (branches() asked for what gate_off_scale needs)
         guided = self._combine(pred_uncond, pred_cond, step, num_steps)
         if self._weights is not None:
-            return self._weighted(guided, left_out, pred_cond)
-        self._keep_term(guided, pred_cond, gate if not self._gate_all else None, dims)
+            return self._weighted(guided, left_out)
         if not self._gate_all:
             if gate.shape[0] != guided.shape[0]:
                 raise ValueError(f"the state gate was read for a batch of {gate.shape[0]}, the prediction has "
@@ -491,32 +408,16 @@ class ClassifierFreeGuidance:
             guided[..., dims] = left_out[..., dims]
         return guided
 
-    def _weighted(self, guided: Tensor, left_out: Tensor, pred_cond: Tensor | None) -> Tensor:
+    def _weighted(self, guided: Tensor, left_out: Tensor) -> Tensor:
         """``left_out + m (guided - left_out)`` with this chunk's weights m (B, D) over the prediction (B, ..., D)."""
         m = self._weights
         if m.shape[0] != guided.shape[0] or m.shape[1] != guided.shape[-1]:
             raise ValueError(f"the guidance weights have shape {tuple(m.shape)}, the prediction {tuple(guided.shape)}: "
                              f"they need one weight per sample and action dimension.")
         if self._gate_all:
-            out = guided
-        else:
-            m = m.to(guided.device, guided.dtype).view(m.shape[0], *(1,) * (guided.ndim - 2), m.shape[1])
-            out = left_out + m * (guided - left_out)
-        if getattr(self.config, "carry_after_stop", False) and pred_cond is not None and out is not pred_cond:
-            self.last_term = out - pred_cond
-        return out
-
-    def _keep_term(self, guided: Tensor, pred_cond: Tensor | None, gate: Tensor | None, dims: list[int]) -> None:
-        """``last_term`` = ``guided - pred_cond``, zero for the rows ``gate`` leaves out and the ``dims`` (only with
-        ``carry_after_stop``, which reads it)."""
-        if not getattr(self.config, "carry_after_stop", False) or pred_cond is None or guided is pred_cond:
-            return  # nothing to carry (at w = 1 the guided prediction is the conditional one)
-        term = guided - pred_cond
-        if gate is not None:
-            term = term * gate.to(term.device, term.dtype).view(-1, *(1,) * (term.ndim - 1))
-        if dims:
-            term[..., dims] = 0
-        self.last_term = term
+            return guided
+        m = m.to(guided.device, guided.dtype).view(m.shape[0], *(1,) * (guided.ndim - 2), m.shape[1])
+        return left_out + m * (guided - left_out)
 
     def _unguided_dims(self) -> list[int]:
         dims = getattr(self.config, "unguided_dims", None)
@@ -552,9 +453,6 @@ class ClassifierFreeGuidance:
                 self._momentum = MomentumBuffer(cfg.momentum)
             return normalized_guidance(pred_cond, pred_uncond, scale, self._momentum, cfg.eta,
                                        cfg.norm_threshold, use_original_formulation=False)
-        degree = getattr(cfg, "smooth_degree", None)
-        if degree is not None and step / num_steps >= cfg.smooth_from:
-            return pred_cond + (scale - 1.0) * polynomial_fit(pred_cond - pred_uncond, degree)
         return pred_uncond + scale * (pred_cond - pred_uncond)
 
     def combine_batched(self, pred: Tensor, step: int, num_steps: int) -> Tensor:

@@ -1,33 +1,34 @@
 """Where to guide, learned from the ranked data: per state and action dimension weights m(s, d) in [0, 1].
 
 Guidance extrapolates the learned difference of the two branches, ``w (pred_cond - pred_uncond)``. Where
-the preferred data D+ and the rest of the successful rollouts ask for the same actions, that difference is
-the fine-tune's noise, and w multiplies it (on the WidowX sim: one offset shared by the approach, the carry
+the preferred rollouts D+ and the other successful ones ask for the same actions, that difference is the
+fine-tune's noise, and w multiplies it (on the WidowX sim: one offset shared by the approach, the carry
 and the place, which broke the grasp and the place at large w). The guidance weights deploy instead
 
     w(s, d) = 1 + (w - 1) m(s, d)
 
-with ``m`` estimated from the successful rollouts and their ranking, calibrated against a null:
+with ``m`` estimated from the successful rollouts and their ranking:
 
-1. **Per-frame evidence.** A small MLP trunk over the policy's own observation features (what its
-   denoiser is conditioned on: normalised state, environment state and camera embeddings, its
-   observation history included) is fit to each frame's action chunk (normalised, averaged over the
-   chunk's time, per action dimension) on every frame; then one head per set of episodes, the trunk's
-   own plus a ridge regression of the set's residuals on the trunk's features (shrunk towards no
-   difference): head 0 on the accepted episodes (the unconditional branch's; reported only), head 1 on
-   D+, heads 2.. on ``null_draws`` random subsets, of D+'s size, of all the successful rollouts (the
-   permutation null: with no preference in the ranking, D+ is one more such draw; every head is fit the
-   same way). At each frame, ``z = |f_+ - mean_r f_r| / std_r f_r``: how far D+'s prediction lies from
-   the null draws', in units of their spread; each null draw is judged the same way against the others.
-2. **Regional evidence.** One frame's ``z`` is noisy (few episodes pass near any one state), so the
-   evidence is pooled over similar states: ``min(z, z_cap)^2`` of D+ and of each null draw, regressed
-   (ridge, ``region_ridge``) on the trunk's features, gives the local mean evidence ``E_+(s)`` and
-   ``E_r(s)``.
-3. **The weight.** ``m = gain_d * clip((E_+ / max_r E_r - ratio_low) / (ratio_high - ratio_low), 0, 1)``:
-   0 where D+'s evidence is no larger than the most extreme null draw's there, 1 where it is
-   ``ratio_high`` times that; ``gain_d`` the same comparison over all frames at once (0 at the most
-   extreme null draw's overall evidence, 1 at ``1 + gain_margin`` times it), so a D+ that differs from
-   the successful rollouts no more than a random subset does gets m = 0 everywhere.
+1. **Regions of like states.** k-means (``regions`` centres) over the policy's own observation features
+   of every successful frame (what its denoiser is conditioned on: normalised state, environment state
+   and camera embeddings, its observation history included), standardised. On the WidowX sim the regions
+   come out as the task's phases and places (the approach, the lift, the carry, the place).
+2. **Evidence per region, episodes as units.** In each region, every episode that visits it gives its mean
+   action chunk there (normalised, averaged over the chunk's time, per action dimension); Welch's t of
+   D+'s episodes against the other successful episodes, per dimension. One frame's difference is noise;
+   an episode's mean over a region is the unit the ranking chose.
+3. **Calibrated against a null.** The same t for ``null_draws`` stand-ins for D+ (random successful
+   rollouts, as many from each iteration as D+ holds from it: with no preference in the ranking, D+ is
+   one more such draw) gives the null's spread; ``m_region = clip((|t| - t_low) / (t_high - t_low), 0, 1)``
+   with ``t_low`` the larger of ``t_floor`` and the null draws' ``null_quantile`` of |t| over every
+   region and dimension, ``t_high = t_low + t_span``. Regions that fewer than ``min_episodes`` episodes of
+   either side visit get 0.
+4. **Only the way the branches point.** 0 where the difference guidance extrapolates (D+ against the
+   unconditional branch's episodes, whose newer policy may have moved past D+'s older rollouts) points
+   against the ranking's (D+ against the other successful rollouts).
+5. **Smooth across regions.** ``m(s) = sum_c softmax_c(-|z(s) - mu_c|^2 / (2 tau^2)) m_c``, ``tau^2`` set so
+   that a typical frame's nearest region weighs 10 times its second nearest: a chunk's weights change
+   gradually from one region to the next, never in a jump.
 
 Everything here is a tensor function; the steering driver collects the features and fits the module
 after each iteration's selection (``steering/weights.py``). The fitted module lives in the policy's
@@ -38,220 +39,186 @@ state dict as buffers only (never trained by a fine-tune) and travels with the c
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-ACCEPTED, PREFERRED = 0, 1  # head indices; the null heads follow
-
 
 @dataclass
 class GuidanceWeightsConfig:
-    """The learned guidance weights' shape and the map from evidence to weight (saved in the policy's config).
+    """The learned guidance weights' shape (saved in the policy's config; the values are buffers).
 
     Attributes:
         feature_dim: size of the observation features m reads (the policy's denoiser conditioning, without
             the preference condition).
         action_dim: action dimensions (one weight each).
-        hidden_dim: the trunk's width (two layers).
-        null_draws: null heads (random subsets of the successful rollouts, D+'s size).
-        z_cap: a frame's evidence counts up to this (one frame cannot make a region).
-        ratio_low: m = 0 where D+'s regional evidence is at most this times the largest null draw's ...
-        ratio_high: ... and 1 from this times it on (linear in between).
+        regions: k-means centres over the observation features.
     """
 
     feature_dim: int
     action_dim: int
-    hidden_dim: int = 8
-    null_draws: int = 16
-    z_cap: float = 3.0
-    ratio_low: float = 1.5
-    ratio_high: float = 2.5
+    regions: int = 12
 
     def __post_init__(self) -> None:
-        for name in ("feature_dim", "action_dim", "hidden_dim", "null_draws"):
+        for name in ("feature_dim", "action_dim", "regions"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"`guidance_weights.{name}` must be an integer >= 1, got {value!r}.")
-        if self.null_draws < 3:
-            raise ValueError(f"`guidance_weights.null_draws` must be >= 3 (each null draw is judged against the "
-                             f"others' spread), got {self.null_draws}.")
-        for name in ("z_cap", "ratio_low", "ratio_high"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"`guidance_weights.{name}` must be a finite number > 0, got {value!r}.")
-        if self.ratio_high <= self.ratio_low:
-            raise ValueError(f"`guidance_weights.ratio_high` must be above ratio_low ({self.ratio_low}), got "
-                             f"{self.ratio_high}.")
-
-    @property
-    def heads(self) -> int:
-        return 2 + self.null_draws
 
 
 class GuidanceWeights(nn.Module):
     """m(s, d): features (B, F) -> weights (B, D) in [0, 1]. Buffers only (persistent, no parameters)."""
 
-    EPS = 1e-3  # normalised action units: a null spread below this counts as this
-
     def __init__(self, config: GuidanceWeightsConfig):
         super().__init__()
         self.config = config
-        f, h, d, n = config.feature_dim, config.hidden_dim, config.action_dim, config.heads
+        f, d, k = config.feature_dim, config.action_dim, config.regions
         self.register_buffer("feature_mean", torch.zeros(f))
         self.register_buffer("feature_scale", torch.ones(f))
-        self.register_buffer("w1", torch.zeros(h, f))
-        self.register_buffer("b1", torch.zeros(h))
-        self.register_buffer("w2", torch.zeros(h, h))
-        self.register_buffer("b2", torch.zeros(h))
-        self.register_buffer("head_w", torch.zeros(n, d, h))
-        self.register_buffer("head_b", torch.zeros(n, d))
-        self.register_buffer("region_w", torch.zeros(n - 1, d, h))  # regional evidence: D+, then each null draw
-        self.register_buffer("region_b", torch.zeros(n - 1, d))
-        self.register_buffer("gain", torch.zeros(d))  # the global evidence gate per dimension, in [0, 1]
+        self.register_buffer("centres", torch.zeros(k, f))  # in standardised units
+        self.register_buffer("tau2", torch.ones(()))  # the soft assignment's squared width
+        self.register_buffer("region_weights", torch.zeros(k, d))  # m of each region and action dimension
 
-    def hidden(self, features: Tensor) -> Tensor:
-        """The trunk's features, (B, hidden_dim), for observation features (B, F)."""
+    def standardise(self, features: Tensor) -> Tensor:
         if features.ndim != 2 or features.shape[1] != self.config.feature_dim:
             raise ValueError(f"guidance weights read (batch, {self.config.feature_dim}) observation features, got "
                              f"shape {tuple(features.shape)} (was the policy's observation layout changed after the "
                              f"weights were fit?).")
-        x = (features.to(self.w1.dtype) - self.feature_mean) / self.feature_scale
-        x = nn.functional.mish(x @ self.w1.T + self.b1)
-        return nn.functional.mish(x @ self.w2.T + self.b2)
+        return (features.to(self.centres.dtype) - self.feature_mean) / self.feature_scale
 
-    def predictions(self, features: Tensor) -> Tensor:
-        """Every head's predicted mean action chunk, (heads, B, D), for features (B, F)."""
-        return torch.einsum("bh,ndh->nbd", self.hidden(features), self.head_w) + self.head_b[:, None]
-
-    def evidence(self, features: Tensor) -> Tensor:
-        """``z = |f_+ - mean_r f_r| / (spread of the f_r + eps)``, (B, D): how far D+'s prediction lies from the null
-        draws' mean, in units of the null draws' own spread (as one more draw would)."""
-        pred = self.predictions(features)
-        null = pred[2:]  # (R, B, D)
-        r = null.shape[0]
-        centre = null.mean(0)
-        spread = (null - centre).pow(2).sum(0).div(r - 1).mul(1 + 1 / r).sqrt()
-        return (pred[PREFERRED] - centre).abs() / (spread + self.EPS)
-
-    def null_evidence(self, features: Tensor) -> Tensor:
-        """Each null draw's evidence against the other draws, as :meth:`evidence` judges D+, (null_draws, B, D):
-        the distribution the preferred draw's evidence is compared with."""
-        null = self.predictions(features)[2:]  # (R, B, D)
-        r = null.shape[0]
-        total, squares = null.sum(0), null.pow(2).sum(0)
-        centre = (total[None] - null) / (r - 1)  # the others' mean, per draw
-        # the others' sum of squared deviations from their own mean
-        ss = (squares[None] - null.pow(2)) - (r - 1) * centre.pow(2)
-        spread = ss.clamp_min(0).div(r - 2).mul(1 + 1 / (r - 1)).sqrt()
-        return (null - centre).abs() / (spread + self.EPS)
-
-    def regional_evidence(self, features: Tensor) -> Tensor:
-        """The local mean evidence of D+ (row 0) and of each null draw (rows 1..), (1 + null_draws, B, D)."""
-        return torch.einsum("bh,ndh->nbd", self.hidden(features), self.region_w) + self.region_b[:, None]
+    def assignment(self, features: Tensor) -> Tensor:
+        """Each sample's soft share of every region, (B, regions), rows summing to 1."""
+        z = self.standardise(features)
+        d2 = torch.cdist(z, self.centres).pow(2)  # (B, K)
+        return torch.softmax(-d2 / (2 * self.tau2), dim=-1)
 
     def forward(self, features: Tensor) -> Tensor:
         """m (B, D) in [0, 1]."""
-        cfg = self.config
-        e = self.regional_evidence(features)
-        ratio = e[0] / e[1:].max(0).values.clamp_min(self.EPS)
-        return self.gain * ((ratio - cfg.ratio_low) / (cfg.ratio_high - cfg.ratio_low)).clamp(0.0, 1.0)
+        return self.assignment(features) @ self.region_weights
 
 
-def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, targets: Tensor, members: Tensor, *,
-                         steps: int = 800, batch_size: int = 1024, lr: float = 3e-3, weight_decay: float = 1e-4,
-                         ridge: float = 1e-2, region_ridge: float = 0.1, gain_margin: float = 0.25,
-                         seed: int = 0) -> tuple[GuidanceWeights, dict]:
-    """Fit the trunk on every frame, then each head by ridge regression on the trunk's features; returns the
-    module and a report.
+@dataclass
+class FitReport:
+    """What a fit saw: per region, the episodes on each side, D+'s t and the weights; the null's threshold."""
 
-    The trunk is one regressor of the action chunk from the features over all frames (no head of its own
-    set: the preferred head and the null heads are then fit by the same procedure, so the null is a fair
-    one); each head is a ridge regression of its own frames' targets on the trunk's features, with
-    ``ridge`` times its frame count as the penalty (its smoothness).
+    t_low: float
+    t_high: float
+    episodes_per_region: list[list[int]]  # [preferred, others] per region
+    frames_per_region: list[int]
+    t: list[list[float]]  # D+ against the others, per region and dimension
+    weights: list[list[float]]  # m per region and dimension
+
+    def to_json(self) -> dict:
+        return {"t_low": round(self.t_low, 3), "t_high": round(self.t_high, 3),
+                "episodes_per_region": self.episodes_per_region, "frames_per_region": self.frames_per_region,
+                "t": [[round(v, 2) for v in row] for row in self.t],
+                "weights": [[round(v, 3) for v in row] for row in self.weights]}
+
+
+def kmeans(x: Tensor, k: int, generator: torch.Generator, iterations: int = 50) -> tuple[Tensor, Tensor]:
+    """k-means++ seeded Lloyd iterations on (N, F): (centres (k, F), labels (N,))."""
+    n = x.shape[0]
+    k = min(k, n)
+    centres = x[torch.randint(n, (1,), generator=generator)]
+    for _ in range(1, k):
+        d2 = torch.cdist(x, centres).pow(2).min(1).values
+        centres = torch.cat([centres, x[torch.multinomial(d2 + 1e-12, 1, generator=generator)]])
+    for _ in range(iterations):
+        labels = torch.cdist(x, centres).argmin(1)
+        moved = torch.stack([x[labels == c].mean(0) if bool((labels == c).any()) else centres[c] for c in range(k)])
+        if torch.allclose(moved, centres):
+            break
+        centres = moved
+    return centres, torch.cdist(x, centres).argmin(1)
+
+
+def region_t(means: Tensor, visits: Tensor, group: Tensor, min_episodes: int) -> tuple[Tensor, Tensor]:
+    """Welch's t of ``group`` against the other episodes per region and dimension.
 
     Args:
-        features: (N, F) observation features, one row per frame.
-        targets: (N, D) each frame's action chunk, normalised, averaged over the chunk's time.
-        members: (N, heads) bool: which heads' episode sets the frame belongs to (column 0 the accepted
-            episodes, 1 D+, 2.. the null subsets).
+        means: (E, K, D) each episode's mean target in each region (anything where it does not visit).
+        visits: (E, K) bool, the episode visits the region.
+        group: (E,) bool, the episodes of the group.
+    Returns:
+        t (K, D) (0 where either side has fewer than ``min_episodes`` episodes) and the counts (K, 2).
+    """
+    stats = []
+    for side in (group, ~group):
+        w = (visits & side[:, None]).float()  # (E, K)
+        n = w.sum(0)  # (K,)
+        mean = (w[..., None] * means).sum(0) / n.clamp_min(1)[:, None]
+        var = (w[..., None] * (means - mean).pow(2)).sum(0) / (n - 1).clamp_min(1)[:, None]
+        stats.append((n, mean, var))
+    (n1, m1, v1), (n0, m0, v0) = stats
+    se = (v1 / n1.clamp_min(1)[:, None] + v0 / n0.clamp_min(1)[:, None]).sqrt()
+    t = (m1 - m0) / se.clamp_min(1e-6)
+    ok = (n1 >= min_episodes) & (n0 >= min_episodes)
+    return t * ok[:, None], torch.stack([n1, n0], 1)
 
-    The report: every head's frame count and training error, and the mean m over the accepted and the
-    preferred frames per action dimension.
+
+def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, targets: Tensor, episode: Tensor,
+                         preferred: Tensor, accepted: Tensor, null_draws: Sequence[Tensor], *, t_floor: float = 3.0,
+                         t_span: float = 2.0, null_quantile: float = 0.99, min_episodes: int = 4,
+                         seed: int = 0) -> tuple[GuidanceWeights, FitReport]:
+    """Fit the regions and their weights.
+
+    Args:
+        features: (N, F) observation features of every successful frame.
+        targets: (N, D) each frame's action chunk, normalised, averaged over the chunk's time.
+        episode: (N,) long, the frame's episode (0 .. E-1).
+        preferred: (E,) bool, D+.
+        accepted: (E,) bool, the unconditional branch's episodes (the direction guidance extrapolates is D+
+            against these).
+        null_draws: stand-ins for D+, each (E,) bool.
     """
     n, f = features.shape
-    if targets.shape != (n, config.action_dim) or members.shape != (n, config.heads) or f != config.feature_dim:
+    if targets.shape != (n, config.action_dim) or episode.shape != (n,) or f != config.feature_dim:
         raise ValueError(f"fit_guidance_weights: features {tuple(features.shape)}, targets {tuple(targets.shape)} and "
-                         f"members {tuple(members.shape)} must be (N, {config.feature_dim}), (N, {config.action_dim}) and "
-                         f"(N, {config.heads}).")
-    counts = members.sum(0)
-    if bool((counts == 0).any()):
-        raise ValueError(f"fit_guidance_weights: every head needs frames; per head: {counts.tolist()}.")
+                         f"episode {tuple(episode.shape)} must be (N, {config.feature_dim}), (N, {config.action_dim}) "
+                         f"and (N,).")
+    e = int(episode.max()) + 1
+    if preferred.shape != (e,) or accepted.shape != (e,) or any(d.shape != (e,) for d in null_draws):
+        raise ValueError(f"fit_guidance_weights: preferred, accepted and every null draw must be ({e},) episode masks.")
+    if len(null_draws) < 2:
+        raise ValueError(f"fit_guidance_weights needs at least 2 null draws, got {len(null_draws)}.")
     gen = torch.Generator().manual_seed(seed)
     x = features.float()
+    mean, scale = x.mean(0), x.std(0).clamp_min(1e-3)
+    z = (x - mean) / scale
+    centres, labels = kmeans(z, config.regions, gen)
+    k = centres.shape[0]
+    if k < config.regions:  # fewer frames than regions: pad with unreachable centres
+        centres = torch.cat([centres, torch.full((config.regions - k, f), 1e6)])
+    # the soft assignment's width: a typical frame's nearest region weighs 10 times its second nearest
+    d2 = torch.cdist(z, centres).pow(2).topk(2, dim=1, largest=False).values if config.regions > 1 else None
+    tau2 = (d2[:, 1] - d2[:, 0]).median().clamp_min(1e-6) / (2 * math.log(10)) if d2 is not None else torch.ones(())
     y = targets.float()
-    mean = x.mean(0)
-    scale = x.std(0).clamp_min(1e-3)
-    xs = (x - mean) / scale
-    h = config.hidden_dim
-    layers = [nn.Linear(f, h), nn.Linear(h, h), nn.Linear(h, config.action_dim)]
-    for layer in layers:
-        nn.init.kaiming_uniform_(layer.weight, a=math.sqrt(5), generator=gen)
-        bound = 1 / math.sqrt(layer.in_features)
-        nn.init.uniform_(layer.bias, -bound, bound, generator=gen)
-    modules = nn.ModuleList(layers)
-    optimizer = torch.optim.AdamW(modules.parameters(), lr=lr, weight_decay=weight_decay)
-    for _ in range(steps):
-        rows = torch.randint(n, (min(n, batch_size),), generator=gen) if n > batch_size else slice(None)
-        hidden = nn.functional.mish(layers[1](nn.functional.mish(layers[0](xs[rows]))))
-        loss = (layers[2](hidden) - y[rows]).pow(2).mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    kk, d = config.regions, config.action_dim
+    sums = torch.zeros(e, kk, d).index_put_((episode, labels), y, accumulate=True)
+    counts = torch.zeros(e, kk).index_put_((episode, labels), torch.ones(n), accumulate=True)
+    means = sums / counts.clamp_min(1)[..., None]
+    visits = counts >= 2
+    t, sides = region_t(means, visits, preferred, min_episodes)
+    null_t = torch.stack([region_t(means, visits, draw, min_episodes)[0] for draw in null_draws])  # (R, K, D)
+    t_low = max(t_floor, float(torch.quantile(null_t.abs().flatten().double(), null_quantile)))
+    t_high = t_low + t_span
+    m = ((t.abs() - t_low) / (t_high - t_low)).clamp(0.0, 1.0)
+    # only where the branches' difference points the ranking's way
+    branches, _ = region_t(means, visits & (preferred | accepted)[:, None], preferred, 1)
+    m = m * (torch.sign(branches) == torch.sign(t)).float()
     module = GuidanceWeights(config)
     with torch.no_grad():
         module.feature_mean.copy_(mean)
         module.feature_scale.copy_(scale)
-        module.w1.copy_(layers[0].weight)
-        module.b1.copy_(layers[0].bias)
-        module.w2.copy_(layers[1].weight)
-        module.b2.copy_(layers[1].bias)
-        phi = module.hidden(x).double()  # (N, h)
-        phi1 = torch.cat([phi, torch.ones(n, 1, dtype=phi.dtype)], 1)
-        base = torch.cat([layers[2].weight.T, layers[2].bias[None]]).double()  # (h + 1, D): the trunk's own head
-        residual = y.double() - phi1 @ base
-        eye = torch.eye(h + 1, dtype=phi.dtype)
-        for k in range(config.heads):  # each head: the base plus a ridge fit of its frames' residuals (shrunk to 0)
-            rows = members[:, k]
-            a = phi1[rows]
-            coef = base + torch.linalg.solve(a.T @ a + ridge * int(rows.sum()) * eye, a.T @ residual[rows])
-            module.head_w[k].copy_(coef[:-1].T.float())
-            module.head_b[k].copy_(coef[-1].float())
-        # regional evidence: each draw's capped per-frame evidence, pooled over similar states (ridge on the trunk)
-        cap = config.z_cap
-        evidence = torch.cat([module.evidence(x)[None], module.null_evidence(x)]).clamp(max=cap).pow(2)  # (1+R, N, D)
-        solve = torch.linalg.solve(phi1.T @ phi1 + region_ridge * n * eye, phi1.T)  # (h + 1, N)
-        for k in range(config.heads - 1):
-            coef = solve @ evidence[k].double()  # (h + 1, D)
-            module.region_w[k].copy_(coef[:-1].T.float())
-            module.region_b[k].copy_(coef[-1].float())
-        # the global gate per dimension: D+'s overall evidence (the mean over all frames) against the null draws'
-        overall, null_overall = evidence[0].mean(0), evidence[1:].mean(1)  # (D,), (R, D)
-        top = null_overall.max(0).values.clamp_min(1e-12)
-        module.gain.copy_(((overall / top - 1.0) / gain_margin).clamp(0.0, 1.0))
-        pred = module.predictions(x)  # (heads, N, D)
-        err = (pred - y[None]).pow(2).mean(-1).T  # (N, heads)
-        per_head = (err * members.float()).sum(0) / counts.float()
-        m = module(x)
-    report = {
-        "frames_per_head": counts.tolist(),
-        "trunk_loss": round(float(loss.detach()), 6),
-        "train_mse_per_head": [round(float(v), 6) for v in per_head],
-        "gain": [round(float(v), 4) for v in module.gain],
-        "evidence_overall": [round(float(v), 4) for v in overall],
-        "null_evidence_overall_max": [round(float(v), 4) for v in top],
-        "mean_weight_accepted": [round(float(v), 4) for v in m[members[:, ACCEPTED]].mean(0)],
-        "mean_weight_preferred": [round(float(v), 4) for v in m[members[:, PREFERRED]].mean(0)],
-    }
+        module.centres.copy_(centres)
+        module.tau2.fill_(float(tau2))
+        module.region_weights.copy_(m)
+    report = FitReport(t_low=t_low, t_high=t_high, episodes_per_region=sides.int().tolist(),
+                       frames_per_region=torch.bincount(labels, minlength=kk).tolist(), t=t.tolist(),
+                       weights=m.tolist())
     return module, report
+
+
+__all__ = ["FitReport", "GuidanceWeights", "GuidanceWeightsConfig", "fit_guidance_weights", "kmeans", "region_t"]

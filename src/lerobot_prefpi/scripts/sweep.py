@@ -36,7 +36,9 @@ class SweepConfig:
     def __post_init__(self):
         path = parser.get_path_arg("policy")
         if path:
-            self.policy = PreTrainedConfig.from_pretrained(path)
+            from lerobot_prefpi.policy.configuration_prefpi import read_config
+
+            self.policy = read_config(path)
             self.policy.pretrained_path = Path(path)
         if self.policy is None or self.policy.pretrained_path is None:
             raise ValueError("give the checkpoint with --policy.path=<prefpi checkpoint dir>.")

@@ -29,11 +29,11 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance: Guidan
     ``--policy.path``, e.g. ``--policy.backbone.n_action_steps=5``); default: as saved.
     ``guidance`` (a copy of it) replaces the checkpoint's guidance.
     """
-    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
     path = Path(path)
-    cfg = config if config is not None else PreTrainedConfig.from_pretrained(path)
+    cfg = config if config is not None else read_config(path)
     if isinstance(cfg, PrefPIConfig):
         if device:
             cfg.device = device

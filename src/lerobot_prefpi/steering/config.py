@@ -21,6 +21,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig
 
+from lerobot_prefpi.policy.configuration_prefpi import read_config
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig, check_near_zone
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.settings import DPOSettings, TrainSettings, WeightsSettings
@@ -148,7 +149,7 @@ class SteerConfig:
         policy_path = parser.get_path_arg("policy")
         if policy_path:
             cli_overrides = parser.get_cli_overrides("policy") or []
-            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=cli_overrides)
+            self.policy = read_config(policy_path, cli_overrides=cli_overrides)
             self.policy.pretrained_path = Path(policy_path)
         if self.output_dir is None:
             self.output_dir = Path("outputs/steer") / dt.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_prefpi.io import atomic_write_json, read_json
-from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
+from lerobot_prefpi.policy.guidance import REMOVED_GUIDANCE_FIELDS, CFGConfig, GuidanceConfig
 from lerobot_prefpi.ranking import (
     PreferenceSource,
     Ranking,
@@ -56,6 +56,7 @@ from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, se
 from lerobot_prefpi.steering.config import SteerConfig
 from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
 from lerobot_prefpi.steering.rollout import EpisodeRecord, PolicyRunner, finished_episodes, rollout_episodes
+from lerobot_prefpi.steering.settings import REMOVED_TRAIN_SETTINGS, TrainSettings
 from lerobot_prefpi.steering.targets import RolloutTarget, max_episode_steps
 from lerobot_prefpi.steering.state_gate import gated
 from lerobot_prefpi.steering.methods import finetune_method
@@ -333,8 +334,8 @@ class SteeringRun:
         module, report = where.fit_iteration_weights(features, accepted, preferred, buffers.accumulated, cfg.weights,
                                                      seed=cfg.weights.seed + k,
                                                      action_dim=int(policy.config.output_features["action"].shape[0]))
-        logger.info("iteration %d: guidance weights: mean m over D+ frames %s, over the accepted frames %s", k,
-                    report["mean_weight_preferred"], report["mean_weight_accepted"])
+        logger.info("iteration %d: guidance weights: mean m over D+ frames %s, over the others' %s", k,
+                    report["mean_weight_preferred"], report["mean_weight_others"])
         where.save_weights(module, report, d)
         self._note(k, "weights")
         return module
@@ -367,10 +368,10 @@ class SteeringRun:
                                                               buffers.iterations()}, buffers, cfg,
                                      desc=f"iter {k} {cfg.method}", reference=self._reference(k), held_weights=held)
             set_guidance(policy, self._deployed_guidance(policy, pre))  # pi_{k+1}'s (baselines: the uncond branch)
-        if weights is not None:
-            policy.set_guidance_weights(weights)  # pi_{k+1} samples with iteration k's m(s, d)
             if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)
+        if weights is not None:
+            policy.set_guidance_weights(weights)  # pi_{k+1} samples with iteration k's m(s, d)
         if self.main:
             save_checkpoint(policy, pre, post, d / "pretrained_model")
             self._finish(k, "train", TrainResult.to_json(result))
@@ -444,7 +445,8 @@ class SteeringRun:
         changed = changed_settings(before, now, self.cfg)
         if changed:
             detail = "; ".join(f"{k}: was {'not recorded (its default)' if a is _UNRECORDED else json.dumps(a)}, "
-                               f"now {json.dumps(b)}" for k, (a, b) in changed.items())
+                               f"now {'removed (this version has no such setting)' if b is _GONE else json.dumps(b)}"
+                               for k, (a, b) in changed.items())
             raise ValueError(
                 f"--resume: {self.out} was started with other settings ({detail}). Resume with the same settings, "
                 "or start a new --output_dir."
@@ -458,22 +460,29 @@ _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ra
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
                  "guidance_gate_below", "guidance_gate_dim", "env", "gym", "robot", "dpo", "weights")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
-                   "seed", "anchor_dataset", "ema_decay", "reference_weight", "reference", "branch_difference_weight",
-                   "init", "reference_state_above", "reference_state_dim", "reference_hold_before_s",
-                   "reference_cond_weight", "reference_noise_above", "reference_learned")
+                   "seed", "ema_decay", "reference_weight", "reference", "init", "reference_state_above",
+                   "reference_state_dim", "reference_hold_before_s", "reference_cond_weight", "reference_learned")
+# settings (and guidance fields) an older version had and this one removed, with the default they had there: a
+# run's state that records one of them at that default resumes as without it
+_REMOVED = ((TrainSettings, REMOVED_TRAIN_SETTINGS), (CFGConfig, REMOVED_GUIDANCE_FIELDS))
 
 
 _UNRECORDED = object()  # a setting the run's state does not record (started by an older version)
+_GONE = object()  # a setting the run's state records and this version removed
 
 
 def changed_settings(before: dict[str, Any], now: dict[str, Any], cfg: SteerConfig) -> dict[str, tuple]:
     """The settings a resume may not change, ``{key: (was, now)}``. A setting (or a field of one, e.g. a
     guidance option) that a later version of the package added counts as unchanged at its default, so a
-    run started before an upgrade still resumes; set to anything else it is a change."""
+    run started before an upgrade still resumes; set to anything else it is a change. One that a later
+    version removed (``_REMOVED``) counts as unchanged where the state records it at its old default."""
     changed = {}
     for key in sorted(set(before) | set(now)):
         owner, name = (cfg.train, key[len("train."):]) if key.startswith("train.") else (cfg, key)
-        if key not in before:
+        if key not in now:  # recorded, and this version has no such setting
+            if before[key] is not None and not _removed_at_default(owner, name, before[key]):
+                changed[key] = (before[key], _GONE)
+        elif key not in before:
             if now[key] != _encoded_default(owner, name):
                 changed[key] = (_UNRECORDED, now[key])
         elif _differs(before[key], now.get(key), getattr(owner, name, None)):
@@ -488,12 +497,22 @@ def _differs(was: Any, cur: Any, obj: Any) -> bool:
         return True
     for key in set(was) | set(cur):
         if key not in cur:
+            if _removed_at_default(obj, key, was[key]):
+                continue  # a field this version removed, recorded at the default it had
             return True  # a field the run had and this version does not
         if key not in was:
             if cur[key] != _encoded_default(obj, key) or _beyond_a_base(obj, key, was):
                 return True
         elif _differs(was[key], cur[key], getattr(obj, key, None)):
             return True
+    return False
+
+
+def _removed_at_default(owner: Any, name: str, was: Any) -> bool:
+    """Whether ``name`` is a field of ``owner``'s type that this version removed, and ``was`` its old default."""
+    for cls, removed in _REMOVED:
+        if isinstance(owner, cls) and name in removed:
+            return was == json.loads(json.dumps(removed[name]))
     return False
 
 

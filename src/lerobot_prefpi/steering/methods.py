@@ -9,7 +9,6 @@ from typing import TYPE_CHECKING
 import torch
 
 from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
-from lerobot_prefpi.steering.settings import ANCHOR
 from lerobot_prefpi.steering.train import (
     BranchedEpisodes,
     TrainResult,
@@ -40,30 +39,27 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    roots = dict(dataset_roots)
-    if cfg.train.anchor_dataset is not None and method == "prefpi":
-        roots[ANCHOR] = Path(cfg.train.anchor_dataset)
-    metas = {it: LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root) for it, root in roots.items()}
+    metas = {it: LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root) for it, root in dataset_roots.items()}
     for it, meta in metas.items():
-        check_dataset_features(policy.config, meta.features, roots[it])
+        check_dataset_features(policy.config, meta.features, dataset_roots[it])
     delta = resolve_delta_timestamps(policy.config, metas[min(dataset_roots)])
-    datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta) for it, root in roots.items()}
-    anchor = [EpisodeRef(ANCHOR, e) for e in range(metas[ANCHOR].total_episodes)] if ANCHOR in roots else []
+    datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
+                for it, root in dataset_roots.items()}
     prefpi = method == "prefpi"
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb,
                                 held=reference_hold(cfg.train), held_weights=held_weights if prefpi else None)
     with training_view(policy, cfg.train, desc) as model:
-        return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, anchor, reference)
+        return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, reference)
 
 
-def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc, anchor=(), reference=None) -> TrainResult:
+def _finetune_method(method, policy, preprocessor, episodes, buffers, cfg, desc, reference=None) -> TrainResult:
     if method == "dpo" and buffers.preferred and buffers.negative:
         from lerobot_prefpi.steering.dpo import dpo_finetune
 
         return dpo_finetune(policy, preprocessor, episodes, list(buffers.preferred), list(buffers.negative),
                             cfg.train, cfg.dpo, progress=cfg.progress, desc=desc, reference=reference)
     if method == "prefpi":
-        uncond, cond = [*buffers.unconditional(cfg.uncond_window), *anchor], list(buffers.preferred)
+        uncond, cond = buffers.unconditional(cfg.uncond_window), list(buffers.preferred)
     else:
         uncond, cond = list(buffers.preferred) or buffers.accumulated, []
     return finetune(policy, preprocessor, episodes, uncond, cond, cfg.train, uncond_ratio=cfg.uncond_ratio,

@@ -8,16 +8,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 from lerobot_prefpi.policy.configuration_prefpi import PAPER_FINETUNE
-from lerobot_prefpi.policy.guidance_weights import GuidanceWeightsConfig
 
 PEFT_CHOICES = ("auto", "paper", "none")
 REFERENCE_CHOICES = ("start", "previous")
 INIT_CHOICES = ("previous", "start")
-ANCHOR = -1  # the iteration key of --train.anchor_dataset's episodes
-
+# --train.* settings an older version had, with their defaults there (measured without a gain, removed): a resumed
+# run whose state records one of them at that default resumes (steering/loop.py); the command line refuses them
+REMOVED_TRAIN_SETTINGS = {"anchor_dataset": None, "branch_difference_weight": 0.0, "reference_noise_above": 0.0}
 
 
 @dataclass
@@ -54,11 +53,6 @@ class TrainSettings:
     # with reference_state_above: also hold the frames up to this many seconds before that entry next rises above
     # it (for the gripper: the descent and the release), so that only the lift and the transport are free
     reference_hold_before_s: float = 0.0
-    # with reference_weight > 0: hold only the training samples whose diffusion timestep is at least this fraction
-    # of the noise schedule (the noisy ones, which set a chunk's coarse shape); below it both branches train free,
-    # so the fine structure the late sampling steps refine comes from each branch's own data (D_acc, D+) rather
-    # than one branch's from pi_0's; 0 = every timestep
-    reference_noise_above: float = 0.0
     # with reference_weight > 0 and --weights.learned: hold each training frame by 1 - max_d m(s, d), the learned
     # guidance weights of that iteration (the frames where the preference lives train free, the rest is held)
     reference_learned: bool = False
@@ -66,11 +60,6 @@ class TrainSettings:
     # iteration (pi_{k+1} is one fine-tune of the starting policy on D_acc and D+: the data compound, the weights'
     # drift does not)
     init: str = "previous"
-    # prefpi, diffusion backbone: weight of an L1 penalty on the two branches' difference on every training
-    # frame, mean |eps_cond - eps_uncond| (the term guidance multiplies; the unconditional side held fixed),
-    # meant to keep the branches apart only where the preferred data pull them apart; 0 = off. On the WidowX
-    # sim it shrank the difference everywhere rather than confining it (docs/benchmarks.md)
-    branch_difference_weight: float = 0.0
     num_workers: int = 0  # DataLoader worker processes
     # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
     cache_mb: int = 2048
@@ -80,9 +69,6 @@ class TrainSettings:
     peft: str = "auto"
     bf16: bool = True  # with the LoRA preset: PaliGemma + expert weights in bfloat16 (LeRobot's dtype=bfloat16)
     gradient_checkpointing: bool = False  # pi0 / pi05: recompute activations in the backward pass (less memory)
-    # a local LeRobot dataset dir (e.g. the base policy's demonstrations) whose episodes join D_acc in the
-    # unconditional branch of every prefpi fine-tune: an anchor to the data the base was trained on
-    anchor_dataset: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size"):
@@ -105,15 +91,6 @@ class TrainSettings:
                 raise ValueError(f"`train.reference_cond_weight` weighs the reference penalty on the [cfg] branch; it "
                                  f"needs `train.reference_weight` > 0 (the unconditional branch's), got "
                                  f"{self.reference_weight}.")
-        if not (isinstance(self.reference_noise_above, (int, float)) and 0.0 <= self.reference_noise_above < 1.0):
-            raise ValueError(f"`train.reference_noise_above` must be a fraction of the noise schedule in [0, 1) "
-                             f"(0 = every timestep held), got {self.reference_noise_above!r}.")
-        if self.reference_noise_above > 0 and self.reference_weight <= 0:
-            raise ValueError(f"`train.reference_noise_above` chooses the timesteps the reference penalty holds; it "
-                             f"needs `train.reference_weight` > 0, got {self.reference_weight}.")
-        if not (math.isfinite(self.branch_difference_weight) and self.branch_difference_weight >= 0):
-            raise ValueError(f"`train.branch_difference_weight` must be a finite number >= 0 (0 = off), "
-                             f"got {self.branch_difference_weight}.")
         if not isinstance(self.reference_learned, bool):
             raise ValueError(f"`train.reference_learned` must be true or false, got {self.reference_learned!r}.")
         if self.reference_learned and self.reference_weight <= 0:
@@ -141,9 +118,6 @@ class TrainSettings:
             raise ValueError(f"`train.reference` must be one of {REFERENCE_CHOICES}, got {self.reference!r}.")
         if self.peft not in PEFT_CHOICES:
             raise ValueError(f"`train.peft` must be one of {PEFT_CHOICES}, got {self.peft!r}.")
-        if self.anchor_dataset is not None and not (Path(self.anchor_dataset) / "meta" / "info.json").is_file():
-            raise ValueError(f"`train.anchor_dataset` must be a local LeRobot dataset dir (with meta/info.json), "
-                             f"got {self.anchor_dataset!r}, which has none.")
 
 
 @dataclass
@@ -171,50 +145,35 @@ class WeightsSettings:
 
     Attributes:
         learned: fit and deploy them each iteration (PrefPI, diffusion backbone); false = w everywhere.
-        hidden_dim: the regressor's trunk width.
-        null_draws: random subsets of the successful rollouts (D+'s size) D+'s difference is calibrated against.
-        z_cap: a frame's evidence counts up to this.
-        ratio_low / ratio_high: D+'s regional evidence over the largest null draw's at which m starts rising
-            from 0 / reaches 1.
-        steps / lr / weight_decay: the regressor's trunk fit (AdamW on batches of 1024 frames).
-        ridge: the heads' ridge penalty, per frame of their set.
-        region_ridge: the regional evidence's ridge penalty, per frame (how far it pools).
-        gain_margin: a dimension's global gate is 1 once D+'s overall evidence there lies this fraction above the
-            most extreme null draw's (0 at the null's).
-        seed: the null draws' and the fit's seed (iteration k uses seed + k).
+        regions: k-means centres over the policy's observation features.
+        null_draws: stand-ins for D+ (random successful rollouts, D+'s mix of iterations) the evidence is
+            calibrated against.
+        t_floor / t_span / null_quantile: m = 0 up to t_low = max(t_floor, the null draws' null_quantile of
+            |t|), 1 from t_low + t_span on.
+        min_episodes: a region counts only where at least this many episodes of D+ and of the others visit it.
+        seed: the null draws' and the regions' seed (iteration k uses seed + k).
     """
 
     learned: bool = False  # fit the where-to-guide weights m(s, d) each iteration and deploy w(s, d) = 1 + (w - 1) m
-    hidden_dim: int = 8  # regressor trunk width (small: the evidence compares like states, not one state)
-    null_draws: int = 16  # null subsets of D_acc with D+'s size
-    z_cap: float = 3.0  # a frame's evidence counts up to this
-    ratio_low: float = 1.5  # m = 0 up to this ratio of D+'s regional evidence to the largest null draw's ...
-    ratio_high: float = 2.5  # ... and 1 from this one
-    steps: int = 800  # the regressor's trunk: AdamW steps on batches of 1024 frames
-    lr: float = 3e-3  # ... learning rate
-    weight_decay: float = 1e-4  # ... weight decay
-    ridge: float = 0.01  # the heads' ridge penalty per frame (their smoothness over the trunk's features)
-    region_ridge: float = 0.1  # the regional evidence's ridge penalty per frame (how far it pools)
-    gain_margin: float = 0.25  # a dimension counts fully once its overall evidence is this far above the null's largest
-    seed: int = 0  # null draws and fit (iteration k: seed + k)
+    regions: int = 12  # k-means centres over the policy's observation features
+    null_draws: int = 16  # stand-ins for D+: random successful rollouts, as many per iteration as D+ holds
+    t_floor: float = 3.0  # m = 0 up to max(t_floor, the null's null_quantile of |t|) ...
+    t_span: float = 2.0  # ... and 1 from t_span above it
+    null_quantile: float = 0.99
+    min_episodes: int = 4  # a region counts where at least this many episodes of each side visit it
+    seed: int = 0  # null draws and regions (iteration k: seed + k)
 
     def __post_init__(self) -> None:
         if not isinstance(self.learned, bool):
             raise ValueError(f"`weights.learned` must be true or false, got {self.learned!r}.")
-        for name in ("hidden_dim", "null_draws", "steps"):
+        for name, low in (("regions", 1), ("null_draws", 2), ("min_episodes", 2)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"`weights.{name}` must be an integer >= 1, got {value!r}.")
-        for name in ("lr", "ridge", "region_ridge", "gain_margin"):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"`weights.{name}` must be an integer >= {low}, got {value!r}.")
+        for name in ("t_floor", "t_span"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"`weights.{name}` must be a finite number > 0, got {value!r}.")
-        if not (isinstance(self.weight_decay, (int, float)) and math.isfinite(self.weight_decay)
-                and self.weight_decay >= 0):
-            raise ValueError(f"`weights.weight_decay` must be a finite number >= 0, got {self.weight_decay!r}.")
-        # the shared fields' own checks, with the field names the driver takes
-        try:
-            GuidanceWeightsConfig(feature_dim=1, action_dim=1, null_draws=self.null_draws, z_cap=self.z_cap,
-                                  ratio_low=self.ratio_low, ratio_high=self.ratio_high)
-        except ValueError as e:
-            raise ValueError(str(e).replace("guidance_weights.", "weights.")) from None
+        q = self.null_quantile
+        if isinstance(q, bool) or not isinstance(q, (int, float)) or not 0.0 < q < 1.0:
+            raise ValueError(f"`weights.null_quantile` must be in (0, 1), got {q!r}.")

@@ -217,28 +217,17 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
                              f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
         if settings.reference_state_above is not None:
             check_state_dim(policy.config, settings.reference_state_dim)
-        penalty = ReferencePenalty(policy, reference, noise_above=settings.reference_noise_above)
-    difference = None
-    if settings.branch_difference_weight > 0 and cond:
-        if getattr(policy.config, "backbone_type", None) != "diffusion":
-            raise ValueError(f"`train.branch_difference_weight` applies to the diffusion backbone, the policy's is "
-                             f"{getattr(policy.config, 'backbone_type', None)!r}; set it to 0.")
-        if accelerator.num_processes > 1:
-            raise ValueError("`train.branch_difference_weight` runs in one process; it got "
-                             f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
-        difference = BranchDifferencePenalty(policy)
+        penalty = ReferencePenalty(policy, reference)
     try:
         return _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, accelerator, settings,
-                            ema, penalty, progress, desc, difference)
+                            ema, penalty, progress, desc)
     finally:
-        for hook in (penalty, difference):
-            if hook is not None:
-                hook.close()
+        if penalty is not None:
+            penalty.close()
 
 
 def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, accelerator, settings: TrainSettings,
-                 ema: WeightEMA | None, penalty: ReferencePenalty | None, progress: bool, desc: str,
-                 difference: BranchDifferencePenalty | None = None) -> TrainResult:
+                 ema: WeightEMA | None, penalty: ReferencePenalty | None, progress: bool, desc: str) -> TrainResult:
     set_seed(settings.seed)
     model.train()
     result = TrainResult(steps=settings.steps)
@@ -265,8 +254,6 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
                     weights = torch.where(is_cond, settings.reference_cond_weight, settings.reference_weight)
                     loss = loss + penalty(batch, weights if held is None else weights * held.to(weights.device))
                 held_seen += 1.0 if held is None else held.float().mean().item()
-            if difference is not None:  # after the reference penalty: its extra UNet pass is the policy's own
-                loss = loss + settings.branch_difference_weight * difference(batch)
         accelerator.backward(loss)
         if settings.grad_clip_norm > 0:
             accelerator.clip_grad_norm_(model.parameters(), settings.grad_clip_norm)
@@ -326,17 +313,15 @@ def reference_hold(settings: TrainSettings):
 
 class UNetForwardRecord:
     """Hooks a diffusion policy's UNet and keeps its last training forward: (noisy actions (B, T, A),
-    timesteps (B,), prediction (B, T, A)), for a penalty computed after ``policy(batch)``. Passes the
-    penalty itself runs inside :meth:`own_pass` are not recorded. :meth:`close` removes the hook."""
+    timesteps (B,), prediction (B, T, A)), for a penalty computed after ``policy(batch)``. :meth:`close`
+    removes the hook."""
 
     def __init__(self, policy):
         self._last = None
-        self._own_pass = False
         self._handle = policy._diffusion().unet.register_forward_hook(self._record, with_kwargs=True)
 
     def _record(self, module, args, kwargs, output) -> None:
-        if not self._own_pass:
-            self._last = (args[0], args[1], output)
+        self._last = (args[0], args[1], output)
 
     def take(self) -> tuple:
         """The last recorded forward, consumed (a second call before the next forward raises)."""
@@ -345,14 +330,6 @@ class UNetForwardRecord:
                                "(call policy(batch) first).")
         last, self._last = self._last, None
         return last
-
-    @contextlib.contextmanager
-    def own_pass(self):
-        self._own_pass = True
-        try:
-            yield
-        finally:
-            self._own_pass = False
 
     def close(self) -> None:
         self._handle.remove()
@@ -374,58 +351,20 @@ class ReferencePenalty(UNetForwardRecord):
     conditional branch then carried all of the fine-tune's drift, multiplied by w.
     """
 
-    def __init__(self, policy, reference, noise_above: float = 0.0):
+    def __init__(self, policy, reference):
         super().__init__(policy)
         self.reference = reference
-        # ``noise_above`` > 0: only the samples noised at timestep >= that fraction of the schedule count
-        self.min_timestep = 0
-        if noise_above > 0:
-            steps = policy._diffusion().noise_scheduler.config.num_train_timesteps
-            self.min_timestep = math.ceil(noise_above * steps)
 
     def __call__(self, batch: dict, held: torch.Tensor | None = None) -> torch.Tensor:
         """``held`` (B,) bool: the samples held (the others count 0 in the batch mean), or (B,) float: each
-        sample's weight; None = all, weight 1. With ``noise_above`` the samples noised below that part of the
-        schedule count 0 too."""
+        sample's weight; None = all, weight 1."""
         noisy, timesteps, pred = self.take()
         with torch.no_grad():
             target = self.reference.unet_prediction(batch, noisy, timesteps)
         per_sample = ((pred - target) ** 2).flatten(1).mean(1)
-        if self.min_timestep > 0:
-            per_sample = per_sample * (timesteps.to(per_sample.device) >= self.min_timestep).to(per_sample.dtype)
         if held is not None:
             per_sample = per_sample * held.to(per_sample.device, per_sample.dtype)
         return per_sample.mean()
-
-
-class BranchDifferencePenalty(UNetForwardRecord):
-    """L1 penalty on the guidance term at the training frames: ``mean |eps_cond - sg(eps_uncond)|``.
-
-    Hooks the policy's UNet like :class:`ReferencePenalty`: after a training forward
-    (``policy(batch)``), ``penalty(batch)`` runs the UNet once more on the same noised actions and
-    timesteps in the *other* branch of each sample (``[cfg]`` for D_acc's, unconditional for D+'s)
-    and returns the mean absolute difference of the two branches' noise predictions, (B, T, A) ->
-    scalar. Gradients reach the conditional predictions only (the unconditional side is detached), so
-    the penalty pulls the ``[cfg]`` branch onto the unconditional one wherever the preferred data do not
-    pull it away: an L1 (soft-threshold) fit of ``v_cond - v_uncond``, meant to replace a constant offset
-    shared by every phase of the task, which guidance multiplies into the approach and the place. (On the
-    WidowX sim the offset shrank with it but stayed shared: docs/benchmarks.md, issue 13.) Padded action
-    steps count like the others. :meth:`close` removes the hook.
-    """
-
-    def __init__(self, policy):
-        super().__init__(policy)
-        self.policy = policy
-
-    def __call__(self, batch: dict) -> torch.Tensor:
-        noisy, timesteps, pred = self.take()
-        condition = self.policy.batch_condition(batch).to(noisy.device)
-        with self.own_pass():
-            other = self.policy.unet_prediction(batch, noisy, timesteps, condition=1 - condition)
-        is_cond = condition.bool().view(-1, *(1,) * (pred.ndim - 1))
-        pred_cond = torch.where(is_cond, pred, other)
-        pred_uncond = torch.where(is_cond, other, pred).detach()
-        return (pred_cond - pred_uncond).abs().mean()
 
 
 class WeightEMA:

@@ -1,20 +1,21 @@
 """``--weights.learned=true``: each iteration, where to guide, estimated from the ranked rollouts.
 
 After the selection, the driver fits the policy's guidance weights m(s, d) (``policy/guidance_weights.py``)
-on the frames of the unconditional branch's episodes (head "accepted"), of D+ (head "preferred") and of
-``null_draws`` random subsets, with D+'s size, of the successful rollouts so far (D_acc, D+ among them:
-the null heads).
-Every frame contributes its observation features as the policy computes them (its normalised inputs with
-their history; camera embeddings included) and its action chunk (the policy's action indices, normalised,
-averaged over the chunk's time). The fitted weights
+on every successful rollout so far: D+ against the others, region by region, calibrated by ``null_draws``
+stand-ins for D+ (from each iteration as many of its successful rollouts, D+'s own among them, as D+ holds
+from it, so that they share D+'s mix of older and newer policies), the direction checked against the
+unconditional branch's episodes. Every frame contributes its observation features as the policy computes
+them (its normalised inputs with their history; camera embeddings included) and its action chunk (the
+policy's action indices, normalised, averaged over the chunk's time). The fitted weights
 
 - are deployed with pi_{k+1} (saved in its checkpoint): w(s, d) = 1 + (w - 1) m(s, d) per chunk;
 - with ``--train.reference_learned=true``, weigh the reference penalty per training frame by
   ``1 - max_d m(s, d)``: the frames where the preference lives train free, the others are held to pi_0.
 
 Artefacts, written atomically (the phase is done when ``weights.json`` exists): ``iter_KKK/guidance_weights.safetensors``
-(the module's buffers) and ``iter_KKK/weights.json`` (its config, the fit's report: frames per head, their
-errors, the mean m over the accepted and the preferred frames per action dimension).
+(the module's buffers) and ``iter_KKK/weights.json`` (its config and the fit's report: per region the
+episodes on each side, D+'s t and m per action dimension; the null's threshold; the mean m over D+'s frames
+and the others').
 """
 
 from __future__ import annotations
@@ -27,13 +28,7 @@ import numpy as np
 import torch
 
 from lerobot_prefpi.io import atomic_write_bytes, atomic_write_json
-from lerobot_prefpi.policy.guidance_weights import (
-    ACCEPTED,
-    PREFERRED,
-    GuidanceWeights,
-    GuidanceWeightsConfig,
-    fit_guidance_weights,
-)
+from lerobot_prefpi.policy.guidance_weights import GuidanceWeights, GuidanceWeightsConfig, fit_guidance_weights
 from lerobot_prefpi.steering.action_range import normalizer
 from lerobot_prefpi.steering.buffers import EpisodeRef
 from lerobot_prefpi.steering.rollout import load_episode
@@ -100,38 +95,61 @@ class EpisodeFeatures:
 def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeRef], preferred: Sequence[EpisodeRef],
                           pool: Sequence[EpisodeRef], settings: WeightsSettings, seed: int,
                           action_dim: int) -> tuple[GuidanceWeights, dict]:
-    """Fit m on the accepted episodes, D+ and ``null_draws`` random subsets, of D+'s size, of ``pool`` (the successful
-    rollouts; D+ included, so that with no preference D+ is one more such draw)."""
+    """Fit m on every successful rollout (``pool`` and D+), D+ against the others, calibrated by ``null_draws``
+    stand-ins for D+ (:func:`null_draws`), the direction checked against the accepted episodes."""
     if not accepted or not preferred:
         raise ValueError(f"guidance weights need accepted and preferred episodes, got {len(accepted)} and "
                          f"{len(preferred)}.")
     rng = np.random.default_rng(seed)
-    pool = sorted(set(pool) | set(preferred))  # every successful rollout: under no preference D+ is one more draw
-    size = min(len(preferred), len(pool))
-    nulls = [[pool[i] for i in rng.choice(len(pool), size=size, replace=False)] for _ in range(settings.null_draws)]
-    sets = [list(accepted), list(preferred), *nulls]
-    episodes = sorted({r for s in sets for r in s})
-    rows = {r: features(r) for r in episodes}
-    x = torch.cat([rows[r][0] for r in episodes])
-    y = torch.cat([rows[r][1] for r in episodes])
-    members = torch.zeros(len(x), len(sets), dtype=torch.bool)
-    start = 0
-    for r in episodes:
-        n = len(rows[r][0])
-        for h, s in enumerate(sets):
-            if r in s:
-                members[start:start + n, h] = True
-        start += n
-    config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, hidden_dim=settings.hidden_dim,
-                                   null_draws=settings.null_draws, z_cap=settings.z_cap, ratio_low=settings.ratio_low,
-                                   ratio_high=settings.ratio_high)
-    module, report = fit_guidance_weights(config, x, y, members, steps=settings.steps, lr=settings.lr,
-                                          weight_decay=settings.weight_decay, ridge=settings.ridge,
-                                          region_ridge=settings.region_ridge, gain_margin=settings.gain_margin,
-                                          seed=seed)
-    report.update(episodes_accepted=len(accepted), episodes_preferred=len(preferred), null_size=size,
-                  episodes_pool=len(pool))
+    episodes = sorted(set(pool) | set(preferred) | set(accepted))
+    index = {r: i for i, r in enumerate(episodes)}
+    rows = [features(r) for r in episodes]
+    x = torch.cat([f for f, _ in rows])
+    y = torch.cat([t for _, t in rows])
+    episode = torch.cat([torch.full((len(f),), i, dtype=torch.long) for i, (f, _) in enumerate(rows)])
+
+    def mask(refs) -> torch.Tensor:
+        out = torch.zeros(len(episodes), dtype=torch.bool)
+        out[[index[r] for r in refs]] = True
+        return out
+
+    draws = [mask(d) for d in null_draws(preferred, pool, settings.null_draws, rng)]
+    config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, regions=settings.regions)
+    module, fit = fit_guidance_weights(config, x, y, episode, mask(preferred), mask(accepted), draws,
+                                       t_floor=settings.t_floor, t_span=settings.t_span,
+                                       null_quantile=settings.null_quantile, min_episodes=settings.min_episodes,
+                                       seed=seed)
+    with torch.no_grad():
+        m = module(x)
+    is_pref = mask(preferred)[episode]
+    report = fit.to_json() | {
+        "episodes_accepted": len(accepted), "episodes_preferred": len(preferred), "episodes": len(episodes),
+        "mean_weight_preferred": [round(float(v), 4) for v in m[is_pref].mean(0)],
+        "mean_weight_others": [round(float(v), 4) for v in m[~is_pref].mean(0)] if bool((~is_pref).any()) else None,
+    }
     return module, report
+
+
+def null_draws(preferred: Sequence[EpisodeRef], pool: Sequence[EpisodeRef], n: int,
+               rng: np.random.Generator) -> list[list[EpisodeRef]]:
+    """``n`` random stand-ins for D+: from each iteration, as many of its successful rollouts (``pool``, D+'s
+    own included) as D+ holds from it. They share D+'s mix of policies (the FIFO buffer holds older
+    iterations' rollouts), so they differ from the accepted episodes by that drift as D+ does, and from D+ by
+    the ranking alone; with no preference in the ranking, D+ is one more such draw."""
+    by_iteration: dict[int, list[EpisodeRef]] = {}
+    for r in sorted(set(pool) | set(preferred)):
+        by_iteration.setdefault(r.iteration, []).append(r)
+    wanted: dict[int, int] = {}
+    for r in preferred:
+        wanted[r.iteration] = wanted.get(r.iteration, 0) + 1
+    draws = []
+    for _ in range(n):
+        draw = []
+        for it, k in sorted(wanted.items()):
+            options = by_iteration[it]
+            draw += [options[i] for i in rng.choice(len(options), size=min(k, len(options)), replace=False)]
+        draws.append(sorted(draw))
+    return draws
 
 
 def frame_weights(module: GuidanceWeights, features: EpisodeFeatures, episodes: Sequence[EpisodeRef]) -> dict[EpisodeRef, torch.Tensor]:
@@ -161,5 +179,4 @@ def load_weights(iter_dir: Path, data: dict) -> GuidanceWeights:
     return module
 
 
-__all__ = ["ACCEPTED", "PREFERRED", "EpisodeFeatures", "fit_iteration_weights", "frame_weights", "load_weights",
-           "save_weights"]
+__all__ = ["EpisodeFeatures", "fit_iteration_weights", "frame_weights", "load_weights", "null_draws", "save_weights"]

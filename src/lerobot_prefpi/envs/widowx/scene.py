@@ -28,11 +28,16 @@ RIGHT_FINGER_BODY = "wx250s/right_finger_link"
 EE_SITE_POS = (0.105, 0.0, 0.0)
 
 
+class MenagerieModelMissing(RuntimeError, FileNotFoundError):
+    """The WidowX model can be neither found under ``MENAGERIE_ROOT`` nor downloaded (the CLIs print its
+    message as one line: it says what to do)."""
+
+
 def load_robot_spec() -> mujoco.MjSpec:
     """The Menagerie ``trossen_wx250s`` robot MJCF as an editable spec.
 
     Raises:
-        RuntimeError: the model can be neither found under ``MENAGERIE_ROOT`` nor downloaded,
+        MenagerieModelMissing: the model can be neither found under ``MENAGERIE_ROOT`` nor downloaded,
             with what to do about it.
     """
     import mujoco_menagerie
@@ -42,7 +47,7 @@ def load_robot_spec() -> mujoco.MjSpec:
         return mujoco_menagerie.get(C.MENAGERIE_NAME).spec(C.MENAGERIE_ENTRY)
     except (mujoco_menagerie.MenagerieError, OSError, ValueError) as e:
         where = f"MENAGERIE_ROOT={root!r}" if root else "MENAGERIE_ROOT is not set"
-        raise RuntimeError(
+        raise MenagerieModelMissing(
             f"Could not load the MuJoCo Menagerie model {C.MENAGERIE_NAME!r} ({where}): {e}. "
             f"Either set MENAGERIE_ROOT to a folder that contains {C.MENAGERIE_NAME}/{C.MENAGERIE_ENTRY}.xml "
             "(e.g. a clone of github.com/google-deepmind/mujoco_menagerie), or have internet access once "

@@ -23,9 +23,6 @@ what the previous chunk planned for the same time steps (its entries ``n_action_
 predicted clean chunk at every scheduler step, with weights falling from 1 at entry 0 (the action just
 executed). The plan is kept on the policy and cleared by ``reset()``.
 
-Carried shift (``guidance.carry_after_stop``): past the guidance window, the shift guidance made to the
-predicted clean chunk at the window's last step is added to the conditional branch's prediction.
-
 Guided sampling: observation features are encoded once; at every scheduler step the UNet runs
 once on ``[uncond; cond]`` (2B) and the two noise predictions are combined by
 :class:`~lerobot_prefpi.policy.guidance.ClassifierFreeGuidance`. A step that needs only one
@@ -196,15 +193,6 @@ class PrefPIDiffusionModel(DiffusionModel):
 
         return self.edit_clean(model_output, sample, t, pull)
 
-    def clean_shift(self, term: Tensor | None, t: Tensor, sample: Tensor) -> Tensor | None:
-        """The shift of the predicted clean chunk that a shift ``term`` of the model output makes at step ``t``."""
-        if term is None:
-            return None
-        if self.config.prediction_type == "sample":
-            return term
-        a, s = self._signal_noise(t, sample)
-        return -(s / a) * term
-
     def _join_reference(self, sample: Tensor) -> Tensor | None:
         ref = self.join_reference
         if ref is None:
@@ -233,17 +221,10 @@ class PrefPIDiffusionModel(DiffusionModel):
             shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
             sample = torch.randn(size=shape, dtype=dtype, device=device, generator=generator)
         reference = self._join_reference(sample)
-        carry = getattr(self.guidance.config, "carry_after_stop", False)
-        shift = None  # (B, T, action_dim): the window's last shift of the clean chunk (carry_after_stop)
         self.noise_scheduler.set_timesteps(self.num_inference_steps)
         timesteps = self.noise_scheduler.timesteps
         for i, t in enumerate(timesteps):
             model_output = self.denoise(sample, t, global_cond, i, len(timesteps))
-            if carry and self.guidance.past_stop(i, len(timesteps)):
-                if shift is not None:
-                    model_output = self.edit_clean(model_output, sample, t, lambda x0: x0 + shift)
-            elif carry:
-                shift = self.clean_shift(self.guidance.last_term, t, sample)
             if reference is not None:
                 model_output = self.hold(model_output, sample, t, reference)
             if self.action_bounds is not None:
