@@ -7,7 +7,7 @@ the frames of each phase of the WidowX task (approach: before the cube is first 
 after: released), separately for D+'s and the accepted episodes' frames, and the fit's report.
 
     .venv/bin/python benchmarks/guidance_weights_profile.py outputs/widowx_height/steer --iteration 0
-    .venv/bin/python benchmarks/guidance_weights_profile.py RUN --iteration 2 --refit --ratio-low 1.25 --ratio-high 2
+    .venv/bin/python benchmarks/guidance_weights_profile.py RUN --iteration 2 --refit --regions 8 --t-floor 2.5
 
 The phases come from the rollouts' recorded ``grasped`` flags (the sim's privileged state, used here for the
 read-out only: the weights never see it).
@@ -44,12 +44,9 @@ def main() -> None:
     p.add_argument("run", type=Path)
     p.add_argument("--iteration", type=int, default=0)
     p.add_argument("--refit", action="store_true", help="fit again even when the iteration saved its weights")
-    p.add_argument("--ratio-low", type=float, default=None)
-    p.add_argument("--ratio-high", type=float, default=None)
-    p.add_argument("--region-ridge", type=float, default=None)
+    p.add_argument("--regions", type=int, default=None)
     p.add_argument("--null-draws", type=int, default=None)
-    p.add_argument("--ridge", type=float, default=None)
-    p.add_argument("--hidden-dim", type=int, default=None)
+    p.add_argument("--t-floor", type=float, default=None)
     p.add_argument("--uncond-window", type=int, default=None,
                    help="the accepted episodes: D_acc's newest N iterations (default: the run's --uncond_window)")
     args = p.parse_args()
@@ -78,14 +75,21 @@ def main() -> None:
     if saved and not saved.get("skipped") and not args.refit:
         module, report = load_weights(d, saved), saved["report"]
     else:
-        kw = {name: v for name, v in (("ratio_low", args.ratio_low), ("ratio_high", args.ratio_high),
-                                                  ("null_draws", args.null_draws), ("ridge", args.ridge),
-                                                  ("region_ridge", args.region_ridge), ("hidden_dim", args.hidden_dim))
+        kw = {name: v for name, v in (("regions", args.regions), ("null_draws", args.null_draws),
+                                                  ("t_floor", args.t_floor))
               if v is not None}
         ws = WeightsSettings(learned=True, **kw)
+        from lerobot_prefpi.steering.buffers import EpisodeRef
+
+        ranked = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
+                  for e in read_json(args.run / f"iter_{it:03d}" / "selection.json")["preferred"]]
         module, report = fit_iteration_weights(features, accepted, preferred, buffers.accumulated, ws, seed=ws.seed + k,
-                                               action_dim=int(policy.config.output_features["action"].shape[0]))
-    print(json.dumps({k2: v for k2, v in report.items() if "mse" not in k2}, indent=None))
+                                               action_dim=int(policy.config.output_features["action"].shape[0]),
+                                               ranked=ranked)
+    print(f"t_low {report['t_low']}; per region: episodes [preferred, others], D+'s t and m per action dimension")
+    for c, (sides, t, w) in enumerate(zip(report["episodes_per_region"], report["t"], report["weights"], strict=True)):
+        print(f"  region {c:2d} {str(sides):>9} t " + " ".join(f"{v:5.1f}" for v in t) + "  m "
+              + " ".join(f"{v:4.2f}" for v in w))
     for name, refs in (("D+", preferred), ("accepted", accepted)):
         m = frame_weights(module, features, refs)
         rows = {ph: [] for ph in range(len(PHASES))}

@@ -14,12 +14,15 @@ with ``m`` estimated from the successful rollouts and their ranking:
    and camera embeddings, its observation history included), standardised. On the WidowX sim the regions
    come out as the task's phases and places (the approach, the lift, the carry, the place).
 2. **Evidence per region, episodes as units.** In each region, every episode that visits it gives its mean
-   action chunk there (normalised, averaged over the chunk's time, per action dimension); Welch's t of
-   D+'s episodes against the other successful episodes, per dimension. One frame's difference is noise;
-   an episode's mean over a region is the unit the ranking chose.
-3. **Calibrated against a null.** The same t for ``null_draws`` stand-ins for D+ (random successful
-   rollouts, as many from each iteration as D+ holds from it: with no preference in the ranking, D+ is
-   one more such draw) gives the null's spread; ``m_region = clip((|t| - t_low) / (t_high - t_low), 0, 1)``
+   action chunk there (normalised, averaged over the chunk's time, per action dimension); within each
+   iteration, Welch's t of the episodes its ranking preferred against its other successful ones, per
+   dimension, and the iterations' t added up (Stouffer's rule, weighted by the episodes each compares):
+   every ranking is evidence of its own, compared among the rollouts of one policy, and the evidence
+   grows with the labels. One frame's difference is noise; an episode's mean over a region is the unit
+   the ranking chose.
+3. **Calibrated against a null.** The same t for ``null_draws`` stand-ins for the preferred episodes (from
+   each iteration as many random successful rollouts as its ranking preferred: with no preference in the
+   rankings, the preferred ones are one more such draw) gives the null's spread; ``m_region = clip((|t| - t_low) / (t_high - t_low), 0, 1)``
    with ``t_low`` the larger of ``t_floor`` and the null draws' ``null_quantile`` of |t| over every
    region and dimension, ``t_high = t_low + t_span``. Regions that fewer than ``min_episodes`` episodes of
    either side visit get 0.
@@ -158,8 +161,23 @@ def region_t(means: Tensor, visits: Tensor, group: Tensor, min_episodes: int) ->
     return t * ok[:, None], torch.stack([n1, n0], 1)
 
 
+def stratified_t(means: Tensor, visits: Tensor, group: Tensor, strata: Tensor, min_episodes: int) -> Tensor:
+    """Welch's t of ``group`` against the others within each stratum (an iteration: its own ranking), combined
+    over the strata by Stouffer's rule weighted by the episodes each compares, (K, D)."""
+    total = torch.zeros(means.shape[1:])
+    weight = torch.zeros(means.shape[1])
+    for s in torch.unique(strata):
+        inside = strata == s
+        t, sides = region_t(means, visits & inside[:, None], group & inside, min_episodes)
+        w = torch.where((sides >= min_episodes).all(1), sides.sum(1), torch.zeros(()))  # (K,)
+        total += w.sqrt()[:, None] * t
+        weight += w
+    return total / weight.sqrt().clamp_min(1e-9)[:, None]
+
+
 def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, targets: Tensor, episode: Tensor,
-                         preferred: Tensor, accepted: Tensor, null_draws: Sequence[Tensor], *, t_floor: float = 3.0,
+                         preferred: Tensor, accepted: Tensor, null_draws: Sequence[Tensor], *,
+                         strata: Tensor | None = None, ranked: Tensor | None = None, t_floor: float = 3.0,
                          t_span: float = 2.0, null_quantile: float = 0.99, min_episodes: int = 4,
                          seed: int = 0) -> tuple[GuidanceWeights, FitReport]:
     """Fit the regions and their weights.
@@ -168,10 +186,13 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
         features: (N, F) observation features of every successful frame.
         targets: (N, D) each frame's action chunk, normalised, averaged over the chunk's time.
         episode: (N,) long, the frame's episode (0 .. E-1).
-        preferred: (E,) bool, D+.
+        preferred: (E,) bool, D+ (the conditional branch's episodes).
         accepted: (E,) bool, the unconditional branch's episodes (the direction guidance extrapolates is D+
             against these).
-        null_draws: stand-ins for D+, each (E,) bool.
+        null_draws: stand-ins for ``ranked``, each (E,) bool.
+        strata: (E,) long, each episode's iteration: the evidence compares the preferred with the others within
+            an iteration (one ranking) and adds the iterations up; None = one stratum.
+        ranked: (E,) bool, the episodes their own iteration's ranking preferred (the evidence's group); None = D+.
     """
     n, f = features.shape
     if targets.shape != (n, config.action_dim) or episode.shape != (n,) or f != config.feature_dim:
@@ -179,8 +200,10 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
                          f"episode {tuple(episode.shape)} must be (N, {config.feature_dim}), (N, {config.action_dim}) "
                          f"and (N,).")
     e = int(episode.max()) + 1
-    if preferred.shape != (e,) or accepted.shape != (e,) or any(d.shape != (e,) for d in null_draws):
-        raise ValueError(f"fit_guidance_weights: preferred, accepted and every null draw must be ({e},) episode masks.")
+    masks = [preferred, accepted, *null_draws, *(m for m in (strata, ranked) if m is not None)]
+    if any(m.shape != (e,) for m in masks):
+        raise ValueError(f"fit_guidance_weights: preferred, accepted, strata, ranked and every null draw must be ({e},) "
+                         f"per-episode tensors.")
     if len(null_draws) < 2:
         raise ValueError(f"fit_guidance_weights needs at least 2 null draws, got {len(null_draws)}.")
     gen = torch.Generator().manual_seed(seed)
@@ -200,8 +223,11 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
     counts = torch.zeros(e, kk).index_put_((episode, labels), torch.ones(n), accumulate=True)
     means = sums / counts.clamp_min(1)[..., None]
     visits = counts >= 2
-    t, sides = region_t(means, visits, preferred, min_episodes)
-    null_t = torch.stack([region_t(means, visits, draw, min_episodes)[0] for draw in null_draws])  # (R, K, D)
+    strata = torch.zeros(e, dtype=torch.long) if strata is None else strata
+    ranked = preferred if ranked is None else ranked
+    t = stratified_t(means, visits, ranked, strata, min_episodes)
+    _, sides = region_t(means, visits, ranked, 1)
+    null_t = torch.stack([stratified_t(means, visits, draw, strata, min_episodes) for draw in null_draws])  # (R, K, D)
     t_low = max(t_floor, float(torch.quantile(null_t.abs().flatten().double(), null_quantile)))
     t_high = t_low + t_span
     m = ((t.abs() - t_low) / (t_high - t_low)).clamp(0.0, 1.0)

@@ -331,8 +331,10 @@ class SteeringRun:
             self._finish(k, "weights", {"skipped": True})
             return None
         features = self._episode_features(policy, pre, buffers)
+        ranked = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
+                  for e in read_json(self.iter_dir(it) / "selection.json")["preferred"]]  # every ranking's D+_k
         module, report = where.fit_iteration_weights(features, accepted, preferred, buffers.accumulated, cfg.weights,
-                                                     seed=cfg.weights.seed + k,
+                                                     seed=cfg.weights.seed + k, ranked=ranked,
                                                      action_dim=int(policy.config.output_features["action"].shape[0]))
         logger.info("iteration %d: guidance weights: mean m over D+ frames %s, over the others' %s", k,
                     report["mean_weight_preferred"], report["mean_weight_others"])
