@@ -67,7 +67,6 @@ def bench_mj_step(n: int) -> float:
 def bench_vector(n_envs: int, size: int, steps: int) -> float:
     """Total obs/s of an AsyncVectorEnv (forkserver workers, as LeRobot uses)."""
     def make():
-        import lerobot_prefpi.envs  # noqa: F401
 
         return gym.make(WIDOWX_GYM_ID, obs_type="pixels_agent_pos", observation_height=size,
                         observation_width=size, render_mode=None, max_episode_steps=10_000,

@@ -28,13 +28,12 @@ from pathlib import Path
 from unittest import mock
 
 import torch
-
-import lerobot_prefpi  # noqa: F401
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.common import flow_matching
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
+import lerobot_prefpi  # noqa: F401
 from lerobot_prefpi.policy.backbones import flow
 from lerobot_prefpi.policy.backbones.tiny_vla import build_tiny_tokenizer, tiny_prefpi_config
 from lerobot_prefpi.policy.condition_prompt import branch_keys

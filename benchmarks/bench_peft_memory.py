@@ -102,7 +102,6 @@ def one_setting(size: str, lora: bool, bf16: bool, batch: int, steps: int) -> di
     import tempfile
 
     from bench_flow_guidance import build
-
     from lerobot_prefpi.policy.backbones.tiny_vla import build_tiny_tokenizer
     from lerobot_prefpi.policy.lora import apply_paper_lora, count_parameters
 

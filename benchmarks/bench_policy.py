@@ -20,11 +20,11 @@ import statistics
 import time
 
 import torch
-
-import lerobot_prefpi  # noqa: F401
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+import lerobot_prefpi  # noqa: F401
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 from lerobot_prefpi.policy.guidance import CFGConfig
 from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy

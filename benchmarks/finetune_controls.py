@@ -90,11 +90,11 @@ def main() -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_prefpi.envs.widowx.env_config import WidowXEnvConfig
-    from lerobot_prefpi.steering.targets import make_target
     from lerobot_prefpi.steering.buffers import EpisodeRef
     from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint
     from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
     from lerobot_prefpi.steering.settings import TrainSettings
+    from lerobot_prefpi.steering.targets import make_target
     from lerobot_prefpi.steering.train import BranchedEpisodes, finetune
 
     name = args.name or (f"eval_{args.checkpoint.parent.name}" if args.checkpoint else

@@ -103,9 +103,10 @@ def run_cli(args: list[str], *, cwd: Path | None = None, timeout: int = 600, env
 def widowx_base_policy(root: Path, *, n_demo_episodes: int = 2, seed: int = 0) -> Path:
     """A tiny random-weight LeRobot diffusion checkpoint (with processors) for the WidowX sim,
     state observations; normalisation stats from a few scripted demos. Returns the checkpoint dir."""
-    import lerobot_prefpi  # noqa: F401
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from lerobot.policies.factory import make_pre_post_processors
+
+    import lerobot_prefpi  # noqa: F401
     from lerobot_prefpi.envs.widowx.demos import DemosConfig, record_demos
 
     demos = record_demos(DemosConfig(repo_id="local/widowx_tiny", root=str(root / "demos"), cameras=[],

@@ -269,7 +269,7 @@ class LoopbackHub:
         return None
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "LoopbackHub":
+    def start(self) -> LoopbackHub:
         if self._httpd is not None:
             return self
         hub = self
@@ -301,7 +301,7 @@ class LoopbackHub:
             shutil.rmtree(self._site_dir, ignore_errors=True)
             self._site_dir = None
 
-    def __enter__(self) -> "LoopbackHub":
+    def __enter__(self) -> LoopbackHub:
         return self.start()
 
     def __exit__(self, *exc) -> None:

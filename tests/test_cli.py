@@ -9,9 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from helpers import widowx_base_policy
-
 import lerobot_prefpi  # noqa: F401
+from helpers import widowx_base_policy
 
 BIN = Path(sys.executable).parent
 

@@ -9,10 +9,9 @@ import json
 import pytest
 
 from hub_server import hub_server  # noqa: F401  (fixture)
-from test_steering_e2e import CountingSource, base, make_cfg, rankings_dir, run  # noqa: F401
-
 from lerobot_prefpi.steering import datasets as datasets_mod
 from lerobot_prefpi.steering import rollout as rollout_mod
+from test_steering_e2e import CountingSource, base, make_cfg, rankings_dir, run  # noqa: F401
 
 
 @pytest.fixture(autouse=True)
@@ -199,7 +198,6 @@ def test_a_hub_that_keeps_failing_stops_the_run_with_how_to_push_again(base, tmp
 
 def test_a_dataset_whose_features_differ_from_the_policys_is_named(tmp_path):
     from helpers import features_of, tiny_dataset, tiny_diffusion_backbone
-
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.steering.train import check_dataset_features
 

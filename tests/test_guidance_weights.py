@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import features_of, tiny_dataset, tiny_diffusion_backbone
-
 import lerobot_prefpi  # noqa: F401  (registers the configs)
+from helpers import features_of, tiny_dataset, tiny_diffusion_backbone
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeights, GuidanceWeightsConfig, fit_guidance_weights

@@ -8,9 +8,8 @@ import json
 
 import numpy as np
 
-from helpers import features_of, tiny_diffusion_backbone
-
 import lerobot_prefpi  # noqa: F401
+from helpers import features_of, tiny_diffusion_backbone
 from lerobot_prefpi.envs.gym_robotics import import_gymnasium_robotics, joint_type_check_broken
 from lerobot_prefpi.steering.config import GymTargetConfig, SteerConfig
 from lerobot_prefpi.steering.loop import SteeringRun

@@ -172,8 +172,12 @@ def test_upload_folder_with_xet_enabled_still_travels_inline(hub_server, tmp_pat
 
 def test_hub_semantics_errors_and_listing(tmp_path):
     from huggingface_hub import CommitOperationAdd, CommitOperationDelete, HfApi
-    from huggingface_hub.errors import (EntryNotFoundError, HfHubHTTPError, RepositoryNotFoundError,
-                                        RevisionNotFoundError)
+    from huggingface_hub.errors import (
+        EntryNotFoundError,
+        HfHubHTTPError,
+        RepositoryNotFoundError,
+        RevisionNotFoundError,
+    )
 
     with LoopbackHub(tree_page_size=3) as hub, hub.patch_client(cache_dir=tmp_path):
         api = HfApi()

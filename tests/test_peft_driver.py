@@ -12,10 +12,9 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from test_policy_flow import assets, make_policy, noise_for, observations, plain_twin, predict_plain, with_prompt  # noqa: F401
-
 from lerobot_prefpi.steering.settings import TrainSettings
 from lerobot_prefpi.steering.train import training_view
+from test_policy_flow import assets, make_policy, noise_for, observations, plain_twin, predict_plain, with_prompt  # noqa: F401
 
 TASK = "push the block"
 
@@ -87,7 +86,6 @@ def test_an_untrained_preset_samples_as_lerobot_does_at_w0_and_w1(assets):  # no
 
 def test_peft_choices_and_backbones(assets):  # noqa: F811
     from helpers import tiny_diffusion_backbone
-
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
     from lerobot_prefpi.steering.train import uses_lora

@@ -8,14 +8,13 @@ from dataclasses import dataclass
 
 import pytest
 import torch
-
-from helpers import TASK, features_of, tiny_dataset, tiny_diffusion_backbone
+from lerobot.configs.policies import PreTrainedConfig
 
 import lerobot_prefpi  # noqa: F401  (registers the configs)
+from helpers import TASK, features_of, tiny_dataset, tiny_diffusion_backbone
 from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
-from lerobot.configs.policies import PreTrainedConfig
 
 
 @dataclass
@@ -263,6 +262,7 @@ def test_training_uses_each_samples_condition(dataset):
 
 def test_save_load_round_trip_exact(dataset, tmp_path):
     from lerobot.policies.factory import make_pre_post_processors
+
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
     from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
 
@@ -295,6 +295,7 @@ def test_save_load_round_trip_exact(dataset, tmp_path):
 
 def test_init_from_plain_diffusion_checkpoint(dataset, tmp_path):
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
     inp, out = features_of(dataset)

@@ -13,13 +13,12 @@ from unittest import mock
 
 import pytest
 import torch
-
-from helpers import TASK, features_of, run_cli, tiny_dataset
-
-import lerobot_prefpi  # noqa: F401  (registers the configs and the processor step)
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.common import flow_matching
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
+import lerobot_prefpi  # noqa: F401  (registers the configs and the processor step)
+from helpers import TASK, features_of, run_cli, tiny_dataset
 from lerobot_prefpi.policy.condition_prompt import branch_keys
 from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
@@ -61,6 +60,7 @@ def plain_twin(policy):
     from lerobot.policies.pi0.modeling_pi0 import PI0Policy
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
     from lerobot_prefpi.policy.backbones import flow
 
     cfg = policy.config
@@ -129,8 +129,9 @@ def num_steps(config):
 
 
 def test_cli_parse_flow_backbone_and_tiny_size():
-    import draccus
     from dataclasses import dataclass
+
+    import draccus
 
     @dataclass
     class Wrapper:
@@ -179,6 +180,7 @@ def test_preprocessor_tokenizes_both_prompts_with_the_backbone_steps(assets, kin
 
 def test_preprocessor_round_trips_through_json(assets, tmp_path):
     from lerobot.processor import PolicyProcessorPipeline
+
     from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
 
     policy = make_policy(assets, "pi05")
@@ -328,6 +330,7 @@ def test_guidance_needs_both_prompts(assets):
 @pytest.mark.parametrize("kind", ["pi05", "smolvla"])
 def test_training_step_is_lerobots_forward_on_the_task_prompt(assets, kind):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
 
     policy = make_policy(assets, kind).train()
@@ -369,6 +372,7 @@ def test_save_load_round_trip_is_exact(assets, tmp_path):
 
 def test_init_from_plain_lerobot_pi05_checkpoint(assets, tmp_path):
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
     from lerobot_prefpi.policy.backbones import flow
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
@@ -425,6 +429,7 @@ def test_lerobots_peft_flag_gets_the_paper_preset(assets):
     import dataclasses
 
     from lerobot.configs.default import PeftConfig
+
     from lerobot_prefpi.policy.lora import apply_paper_lora
 
     policy = make_policy(assets, "pi05")

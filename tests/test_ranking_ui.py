@@ -27,12 +27,12 @@ import numpy as np
 import pytest
 
 import lerobot_prefpi  # noqa: F401
+from lerobot_prefpi.io import atomic_write_json, atomic_write_npz
+from lerobot_prefpi.ranking import Ranking, RolloutSummary, select_top_successful
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.episodes import read_rollouts
 from lerobot_prefpi.ranking_ui.server import RankingServer, RankingSession
 from lerobot_prefpi.ranking_ui.video import encode_mp4, video_path, views_in
-from lerobot_prefpi.io import atomic_write_json, atomic_write_npz
-from lerobot_prefpi.ranking import Ranking, RolloutSummary, select_top_successful
 from lerobot_prefpi.steering.preferences import FileSource, HeightPreference, PreferenceConfig
 
 CHROMIUM = os.environ.get("PREFPI_CHROMIUM", "/usr/bin/chromium")

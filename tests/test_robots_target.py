@@ -8,7 +8,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
-from widowx_helpers import GYM_ID
 
 from lerobot_prefpi.envs.widowx import constants as C
 from lerobot_prefpi.envs.widowx.expert import ExpertConfig, ScriptedExpert
@@ -21,6 +20,7 @@ from lerobot_prefpi.steering.targets import (
     WidowXSimTarget,
     make_target,
 )
+from widowx_helpers import GYM_ID
 
 
 class GoalReach(gym.Env):

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from lerobot_prefpi.steering.buffers import BranchMixSampler, Buffers, EpisodeRef
 from lerobot_prefpi.ranking import Ranking, RolloutSummary, select_top_successful, top_m, validate_ranking
+from lerobot_prefpi.steering.buffers import BranchMixSampler, Buffers, EpisodeRef
 from lerobot_prefpi.steering.preferences import FileSource, HeightPreference, TimePreference
 
 

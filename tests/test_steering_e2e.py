@@ -8,9 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from helpers import run_cli, widowx_base_policy
-
 import lerobot_prefpi  # noqa: F401
+from helpers import run_cli, widowx_base_policy
 from lerobot_prefpi.steering import loop as loop_mod
 from lerobot_prefpi.steering.config import SteerConfig
 from lerobot_prefpi.steering.loop import SteeringRun
@@ -301,8 +300,9 @@ def test_ifbc_baseline_trains_on_preferred_only(base, tmp_path):
 
 def test_guidance_sweep(base, tmp_path):
     from lerobot.envs.configs import EnvConfig
-    from lerobot_prefpi.steering.targets import make_target
+
     from lerobot_prefpi.steering.sweep import guidance_sweep
+    from lerobot_prefpi.steering.targets import make_target
 
     env = EnvConfig.get_choice_class("prefpi_widowx")(obs_type="state", episode_length=8)
     targets = [make_target(env) for _ in range(2)]
@@ -432,8 +432,8 @@ def test_init_start_fine_tunes_pi_0_every_iteration(base, tmp_path, monkeypatch)
     import torch
 
     from lerobot_prefpi.steering import methods as methods_mod
-    from lerobot_prefpi.steering import train as train_mod
     from lerobot_prefpi.steering import settings as settings_mod
+    from lerobot_prefpi.steering import train as train_mod
     from lerobot_prefpi.steering.checkpoints import load_policy
 
     real, seen = train_mod.finetune, []

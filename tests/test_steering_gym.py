@@ -9,9 +9,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from helpers import tiny_diffusion_backbone
-
 import lerobot_prefpi  # noqa: F401
+from helpers import tiny_diffusion_backbone
 from lerobot_prefpi.steering.config import GymTargetConfig, SteerConfig
 from lerobot_prefpi.steering.loop import SteeringRun
 from lerobot_prefpi.steering.preferences import MetricPreference

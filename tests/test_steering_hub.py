@@ -9,9 +9,8 @@ from pathlib import Path
 import pytest
 
 from hub_server import hub_server  # noqa: F401  (fixture)
-from test_steering_e2e import base, make_cfg, rankings_dir, run  # noqa: F401  (fixtures/helpers)
-
 from lerobot_prefpi.steering.preferences import FileSource
+from test_steering_e2e import base, make_cfg, rankings_dir, run  # noqa: F401  (fixtures/helpers)
 
 
 def test_push_each_iteration_and_load_back(base, tmp_path, hub_server):  # noqa: F811

@@ -13,11 +13,10 @@ import torch
 from gymnasium import spaces
 
 from helpers import tiny_dataset
-
-from lerobot_prefpi.steering.targets import GymTarget
 from lerobot_prefpi.steering.action_range import normalized_actions, widened_bounds
 from lerobot_prefpi.steering.buffers import BranchMixSampler, Draw, EpisodeRef
 from lerobot_prefpi.steering.rollout import load_episode, rollout_episodes
+from lerobot_prefpi.steering.targets import GymTarget
 from lerobot_prefpi.steering.train import BranchedEpisodes
 
 
@@ -219,7 +218,6 @@ def test_prefpi_trains_the_unconditional_branch_on_d_acc_and_ifbc_on_d_plus(tmp_
     """prefpi: D_acc in the uncond branch, D+ in the [cfg] one; --uncond_window narrows D_acc (not D+);
     ifbc trains on D+ alone, without the condition."""
     from helpers import features_of, tiny_diffusion_backbone
-
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
     from lerobot_prefpi.steering import methods as methods_mod
@@ -333,10 +331,10 @@ def test_ema_decay_deploys_the_average_of_the_trained_weights(tmp_path):
 def _tiny_branched_policy(tmp_path):
     """A tiny prefpi diffusion policy, its preprocessor, a 3-episode dataset (episode 1 in D+, 0 and 2 in
     D_acc) and one preprocessed mixed batch of 4 from it: (policy, pre, episodes, uncond, cond, batch)."""
-    from helpers import features_of, tiny_diffusion_backbone
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from helpers import features_of, tiny_diffusion_backbone
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
     from lerobot_prefpi.policy.processor_prefpi import make_prefpi_pre_post_processors
@@ -585,13 +583,12 @@ def test_guidance_gate_below_gates_every_deployed_policy(tmp_path, monkeypatch):
     (and the near zone with the map from them to the robot's)."""
     import json
 
-    from test_steering_e2e import make_cfg, rankings_dir, run
-
     from helpers import widowx_base_policy
     from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
     from lerobot_prefpi.steering.checkpoints import load_policy
     from lerobot_prefpi.steering.preferences import FileSource
     from lerobot_prefpi.steering.state_gate import normalised_state_value
+    from test_steering_e2e import make_cfg, rankings_dir, run
 
     base = widowx_base_policy(tmp_path / "widowx")
     _, pre, _ = load_policy(base, device="cpu")

@@ -8,12 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from test_ranking_ui import fake_iteration
-
 import lerobot_prefpi  # noqa: F401
+from lerobot_prefpi.ranking import RolloutSummary, select_top_successful
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.terminal import TerminalSource
-from lerobot_prefpi.ranking import RolloutSummary, select_top_successful
+from test_ranking_ui import fake_iteration
 
 
 def summaries(d: Path) -> list[RolloutSummary]:
@@ -77,9 +76,8 @@ def test_end_of_input_is_an_error_that_says_what_to_do(tmp_path):
 
 def test_in_the_driver(tmp_path):
     """--preference.type=terminal in the steering loop: the typed selection is what the driver selects."""
-    from test_steering_e2e import make_cfg, run
-
     from helpers import widowx_base_policy
+    from test_steering_e2e import make_cfg, run
 
     base = widowx_base_policy(tmp_path / "widowx")
     out = tmp_path / "run"

@@ -7,9 +7,9 @@ import sys
 
 import numpy as np
 import pytest
-from widowx_helpers import REPO_ROOT, make_env, run_expert, sub_env_python
 
 from lerobot_prefpi.envs.widowx import constants as C
+from widowx_helpers import REPO_ROOT, make_env, run_expert, sub_env_python
 
 
 @pytest.fixture

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from widowx_helpers import make_env, run_expert
 
 from lerobot_prefpi.envs.widowx import constants as C
 from lerobot_prefpi.envs.widowx.expert import ExpertConfig
 from lerobot_prefpi.envs.widowx.metrics import METRIC_KEYS, episode_metrics
+from widowx_helpers import make_env, run_expert
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@ import subprocess
 
 import numpy as np
 import pytest
-from widowx_helpers import REPO_ROOT, VENV_BIN, sub_env_python
 
 from lerobot_prefpi.envs.widowx import constants as C
 from lerobot_prefpi.envs.widowx.demos import DemosConfig, Spread, record_demos
+from widowx_helpers import REPO_ROOT, VENV_BIN, sub_env_python
 
 
 def test_env_config_builds_env_through_lerobot_factory():

@@ -9,9 +9,8 @@ Importing this package registers, cheaply (no torch-heavy modeling code):
 LeRobot's CLIs import it by themselves through the ``lerobot_policy_prefpi`` discovery module.
 """
 
-from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig  # noqa: F401
-
 from lerobot_prefpi import envs as _envs  # noqa: F401  (`prefpi_widowx` + the gym id; no MuJoCo import)
 from lerobot_prefpi import robots as _robots  # noqa: F401  (robot configs `prefpi_widowx250`, `prefpi_widowx_sim`)
+from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig  # noqa: F401
 
 __version__ = "0.1.0"

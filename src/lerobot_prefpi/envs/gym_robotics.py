@@ -43,9 +43,8 @@ def joint_type_check_broken(mujoco: types.ModuleType) -> bool:
 def import_gymnasium_robotics() -> types.ModuleType:
     """``import gymnasium_robotics``, its ids registered, patched for the MuJoCo installed (above)."""
     import gymnasium as gym
-    import mujoco
-
     import gymnasium_robotics
+    import mujoco
     from gymnasium_robotics.utils import mujoco_utils
 
     gym.register_envs(gymnasium_robotics)

@@ -29,7 +29,6 @@ from typing import Any
 
 import draccus
 from huggingface_hub.constants import CONFIG_NAME
-
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.optim import AdamWConfig, LRSchedulerConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig

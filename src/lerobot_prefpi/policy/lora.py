@@ -159,7 +159,6 @@ def full_size_report(backbone_type: str = "pi05") -> tuple[ParamCount, ParamCoun
     ``PI05Pytorch`` at its default sizes (PaliGemma gemma_2b + gemma_300m expert + SigLIP so400m).
     """
     import torch
-
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.pi0.configuration_pi0 import PI0Config
     from lerobot.policies.pi05.configuration_pi05 import PI05Config

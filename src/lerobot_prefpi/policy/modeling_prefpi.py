@@ -24,12 +24,11 @@ from typing import Any
 import torch
 from huggingface_hub import hf_hub_download
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
-from safetensors.torch import load_file
-from torch import Tensor
-
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import get_device_from_parameters
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from safetensors.torch import load_file
+from torch import Tensor
 
 from lerobot_prefpi.policy.condition import CONDITION_KEY, condition_from_tasks
 from lerobot_prefpi.policy.condition_prompt import TASK_AS_GIVEN_KEY

@@ -6,8 +6,8 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
-from lerobot_prefpi.ranking_ui.episodes import RolloutInfo, read_rollouts
 from lerobot_prefpi.ranking import RolloutSummary
+from lerobot_prefpi.ranking_ui.episodes import RolloutInfo, read_rollouts
 
 logger = logging.getLogger(__name__)
 

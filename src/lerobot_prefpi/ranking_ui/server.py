@@ -41,10 +41,10 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
-from lerobot_prefpi.ranking_ui import core
-from lerobot_prefpi.ranking_ui.episodes import RolloutInfo
 from lerobot_prefpi.io import atomic_write_json, read_json
 from lerobot_prefpi.ranking import Ranking, select_top_successful, top_m
+from lerobot_prefpi.ranking_ui import core
+from lerobot_prefpi.ranking_ui.episodes import RolloutInfo
 
 logger = logging.getLogger(__name__)
 

@@ -20,10 +20,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TextIO
 
+from lerobot_prefpi.ranking import Ranking, RolloutSummary, effective_success, select_top_successful
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.common import resolve_top_fraction, rollout_infos
 from lerobot_prefpi.ranking_ui.episodes import RolloutInfo
-from lerobot_prefpi.ranking import Ranking, RolloutSummary, effective_success, select_top_successful
 
 HELP = """commands (several on one line: separate with ';'):
   pick 3 1       the preferred rollouts, most preferred first (exactly {need} now)

@@ -15,11 +15,11 @@ import webbrowser
 from collections.abc import Sequence
 from pathlib import Path
 
+from lerobot_prefpi.ranking import Ranking, RolloutSummary
 from lerobot_prefpi.ranking_ui import core
 from lerobot_prefpi.ranking_ui.common import resolve_top_fraction, rollout_infos
 from lerobot_prefpi.ranking_ui.episodes import RolloutInfo
 from lerobot_prefpi.ranking_ui.server import RankingServer, RankingSession
-from lerobot_prefpi.ranking import Ranking, RolloutSummary
 
 logger = logging.getLogger(__name__)
 

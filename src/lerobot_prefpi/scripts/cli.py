@@ -30,9 +30,8 @@ class _DropExpected(logging.Filter):
 
 def init_quiet_logging() -> None:
     """LeRobot's ``init_logging``, without the CPU-machine notices (on every handler, LeRobot's too)."""
-    from lerobot.utils.utils import init_logging
-
     import datasets
+    from lerobot.utils.utils import init_logging
 
     init_logging()
     datasets.disable_progress_bars()  # LeRobot's dataset writes: one "Map" bar per episode otherwise

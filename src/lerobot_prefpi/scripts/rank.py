@@ -62,9 +62,9 @@ def main(argv: list[str] | None = None) -> int:
 
     cli.init_quiet_logging()
     args = parse_args(argv)
+    from lerobot_prefpi.io import atomic_write_json
     from lerobot_prefpi.ranking_ui.episodes import read_rollouts
     from lerobot_prefpi.ranking_ui.web import WebSource
-    from lerobot_prefpi.io import atomic_write_json
 
     try:
         iteration_dir, iteration = resolve_iteration_dir(args.dir)

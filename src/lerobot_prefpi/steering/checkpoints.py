@@ -12,8 +12,8 @@ from pathlib import Path
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 
-from lerobot_prefpi.policy.guidance import GuidanceConfig
 from lerobot_prefpi.io import atomic_replace_dir
+from lerobot_prefpi.policy.guidance import GuidanceConfig
 
 logger = logging.getLogger(__name__)
 

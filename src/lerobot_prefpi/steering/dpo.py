@@ -23,9 +23,8 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-from tqdm import tqdm
-
 from lerobot.utils.random_utils import set_seed
+from tqdm import tqdm
 
 from lerobot_prefpi.steering.buffers import BranchMixSampler, EpisodeRef
 from lerobot_prefpi.steering.settings import DPOSettings, TrainSettings

@@ -55,11 +55,11 @@ from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
 from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, set_guidance
 from lerobot_prefpi.steering.config import SteerConfig
 from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
+from lerobot_prefpi.steering.methods import finetune_method
 from lerobot_prefpi.steering.rollout import EpisodeRecord, PolicyRunner, finished_episodes, rollout_episodes
 from lerobot_prefpi.steering.settings import REMOVED_TRAIN_SETTINGS, TrainSettings
-from lerobot_prefpi.steering.targets import RolloutTarget, max_episode_steps
 from lerobot_prefpi.steering.state_gate import gated
-from lerobot_prefpi.steering.methods import finetune_method
+from lerobot_prefpi.steering.targets import RolloutTarget, max_episode_steps
 from lerobot_prefpi.steering.train import TrainResult
 
 logger = logging.getLogger(__name__)

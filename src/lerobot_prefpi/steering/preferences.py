@@ -24,7 +24,6 @@ import draccus
 
 from lerobot_prefpi.ranking import PreferenceSource, Ranking, RolloutSummary, validate_ranking
 
-
 # ---- configs (draccus choices: --preference.type=...) ----------------------------------------
 
 

@@ -25,9 +25,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
-
 from lerobot.envs.utils import preprocess_observation
+from tqdm import tqdm
 
 from lerobot_prefpi.io import atomic_write_json, atomic_write_npz, episode_json, episode_npz, render_npz
 

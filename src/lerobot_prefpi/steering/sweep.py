@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_prefpi.steering.checkpoints import load_policy
 from lerobot_prefpi.io import atomic_write_json
 from lerobot_prefpi.steering import report
+from lerobot_prefpi.steering.checkpoints import load_policy
 from lerobot_prefpi.steering.rollout import PolicyRunner, rollout_episodes
 from lerobot_prefpi.steering.targets import max_episode_steps
 

@@ -20,12 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
-
-from lerobot.utils.random_utils import set_seed
-
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
+from lerobot.utils.random_utils import set_seed
+from tqdm import tqdm
 
 from lerobot_prefpi.policy.condition import add_condition, strip_condition
 from lerobot_prefpi.steering.buffers import BranchMixSampler, Draw, EpisodeRef

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_prefpi.envs.widowx import constants as C
-from lerobot_prefpi.io import write_episode_columns
 from lerobot_prefpi.envs.widowx.expert import CARRY_PATHS
+from lerobot_prefpi.io import write_episode_columns
 
 logger = logging.getLogger(__name__)
 

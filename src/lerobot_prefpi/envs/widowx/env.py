@@ -42,15 +42,14 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium import spaces
 
 from lerobot_prefpi.envs.widowx import constants as C
-from lerobot_prefpi.envs.widowx.metrics import episode_metrics
-import mujoco
-
 from lerobot_prefpi.envs.widowx import scene as S
 from lerobot_prefpi.envs.widowx.ik import DLSIK, top_down_rotation
+from lerobot_prefpi.envs.widowx.metrics import episode_metrics
 from lerobot_prefpi.envs.widowx.rendering import CameraRenderer
 
 # ee_delta target bounds [m]: keep the grasp site over the table and inside the arm's reach.

@@ -39,8 +39,6 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
-from torch import Tensor, nn
-
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import (
     DiffusionConditionalResidualBlock1d,
@@ -51,11 +49,11 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import get_device_from_parameters, get_dtype_from_parameters
 from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot.utils.import_utils import require_package
+from torch import Tensor, nn
 
 from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeights
-
 
 CONDITION_PATHS = ("embedding", "mlp")
 

@@ -36,8 +36,6 @@ from types import ModuleType
 from typing import Any
 
 import torch
-from torch import Tensor
-
 from lerobot.policies.pi0 import modeling_pi0, processor_pi0
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi05 import modeling_pi05, processor_pi05
@@ -53,6 +51,7 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from lerobot.utils.import_utils import require_package
+from torch import Tensor
 
 from lerobot_prefpi.policy.condition_prompt import BRANCHES, PrefPIConditionPromptStep, branch_keys
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig

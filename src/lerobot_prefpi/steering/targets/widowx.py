@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 import gymnasium as gym
+import numpy as np
 
 from lerobot_prefpi.envs.widowx.metrics import METRIC_LABELS
 from lerobot_prefpi.steering.targets.gym import GymTarget, any_is_success
