@@ -83,9 +83,18 @@ def main() -> None:
 
         ranked = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
                   for e in read_json(args.run / f"iter_{it:03d}" / "selection.json")["preferred"]]
+        from lerobot_prefpi.steering.rollout import finished_episodes
+
+        failed = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
+                  for e in finished_episodes(args.run / f"iter_{it:03d}" / "rollouts")
+                  if e not in set(read_json(args.run / f"iter_{it:03d}" / "selection.json")["successful"])]
+        first = next((j for j in range(k) if (read_json(args.run / f"iter_{j:03d}" / "weights.json") or {}).get("config")),
+                     None)  # the regions the run fit first, kept as the driver keeps them
+        regions = None if first is None or args.regions else load_weights(
+            args.run / f"iter_{first:03d}", read_json(args.run / f"iter_{first:03d}" / "weights.json"))
         module, report = fit_iteration_weights(features, accepted, preferred, buffers.accumulated, ws, seed=ws.seed + k,
                                                action_dim=int(policy.config.output_features["action"].shape[0]),
-                                               ranked=ranked)
+                                               ranked=ranked, failed=failed, regions_from=regions)
     print(f"t_low {report['t_low']}; per region: episodes [preferred, others], D+'s t and m per action dimension")
     for c, (sides, t, w) in enumerate(zip(report["episodes_per_region"], report["t"], report["weights"], strict=True)):
         print(f"  region {c:2d} {str(sides):>9} t " + " ".join(f"{v:5.1f}" for v in t) + "  m "

@@ -3,11 +3,15 @@ shows the stages, progress bars and tables, with no traceback and no third-party
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,6 +38,23 @@ def test_shortest_main_job_prints_stages_and_tables_only(tmp_path):
     assert (job / "base" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     assert "'batch_size': 64" in (job / "base_train.log").read_text()  # the config dump is kept, in the log
     assert (job / "steer" / "learning_curve.png").is_file() and (job / "steer" / "trajectories.png").is_file()
+    # the run recorded its configuration: the recipe file's, but for the sizes this test shrank
+    ran = json.loads((job / "steer" / "config.json").read_text())
+    recipe = yaml.safe_load((ROOT / "examples" / "configs" / "widowx_steer.yaml").read_text())
+    shrunk = {"iterations": 1, "rollouts": 2, "eval_rollouts": 2, "train.steps": 5}
+    for key, value in _flat(recipe).items():
+        got = _flat(ran)[key]
+        assert got == shrunk.get(key, value) or (isinstance(value, float) and got == pytest.approx(value)), key
+
+
+def _flat(tree, prefix=""):
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
 
 
 def test_lerobot_train_stage_silences_only_the_resource_tracker_warning(tmp_path):

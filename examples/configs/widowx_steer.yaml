@@ -23,15 +23,16 @@ guidance:
   join_hold: 4
 weights:
   learned: true
-# the unconditional branch on the last policy's successful rollouts, the preferred one on D+
+# the unconditional branch on the last policy's successful rollouts, the preferred one on the last ranking's
+# D+ (a buffer of one iteration's selection): the two differ by that ranking alone, not by older policies
 uncond_window: 1
+buffer_size: 12
 # the fine-tune per iteration; both branches held to pi_0 (DPOK's penalty) on the frames the learned weights
-# leave unguided (each frame by 1 - max_d m), the unconditional one ten times harder; EMA weights deployed
+# leave unguided (each frame by 1 - max_d m); EMA weights deployed
 train:
   steps: 300
   batch_size: 64
   lr: 3.0e-5
   ema_decay: 0.995
   reference_weight: 10
-  reference_cond_weight: 1
   reference_learned: true

@@ -10,9 +10,11 @@ and the place, which broke the grasp and the place at large w). The guidance wei
 with ``m`` estimated from the successful rollouts and their ranking:
 
 1. **Regions of like states.** k-means (``regions`` centres) over the policy's own observation features
-   of every successful frame (what its denoiser is conditioned on: normalised state, environment state
+   of every frame of the rollouts (what its denoiser is conditioned on: normalised state, environment state
    and camera embeddings, its observation history included), standardised. On the WidowX sim the regions
-   come out as the task's phases and places (the approach, the lift, the carry, the place).
+   come out as the task's phases and places (the approach, the lift, the carry, the place). The steering
+   driver fits them once, on the first iteration's rollouts (the base's behaviour), and keeps them: as the
+   policy moves, its new states fall in the regions they grew out of, whose evidence keeps adding up.
 2. **Evidence per region, episodes as units.** In each region, every episode that visits it gives its mean
    action chunk there (normalised, averaged over the chunk's time, per action dimension); within each
    iteration, Welch's t of the episodes its ranking preferred against its other successful ones, per
@@ -26,9 +28,10 @@ with ``m`` estimated from the successful rollouts and their ranking:
    with ``t_low`` the larger of ``t_floor`` and the null draws' ``null_quantile`` of |t| over every
    region and dimension, ``t_high = t_low + t_span``. Regions that fewer than ``min_episodes`` episodes of
    either side visit get 0.
-4. **Only the way the branches point.** 0 where the difference guidance extrapolates (D+ against the
-   unconditional branch's episodes, whose newer policy may have moved past D+'s older rollouts) points
-   against the ranking's (D+ against the other successful rollouts).
+4. **Not past where rollouts failed.** The failed rollouts' mean actions against their iterations' successful
+   ones, the same t: in a region and dimension where they went the preferred way further than the successful
+   ones (a carry held so high that it never came down to the plate, say), m is scaled down by the same ramp
+   (to 0 at ``t_high``): guidance stops where going further already failed.
 5. **Smooth across regions.** ``m(s) = sum_c softmax_c(-|z(s) - mu_c|^2 / (2 tau^2)) m_c``, ``tau^2`` set so
    that a typical frame's nearest region weighs 10 times its second nearest: a chunk's weights change
    gradually from one region to the next, never in a jump.
@@ -177,13 +180,14 @@ def stratified_t(means: Tensor, visits: Tensor, group: Tensor, strata: Tensor, m
 
 def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, targets: Tensor, episode: Tensor,
                          preferred: Tensor, accepted: Tensor, null_draws: Sequence[Tensor], *,
-                         strata: Tensor | None = None, ranked: Tensor | None = None, t_floor: float = 3.0,
+                         strata: Tensor | None = None, ranked: Tensor | None = None, failed: Tensor | None = None,
+                         regions_from: GuidanceWeights | None = None, t_floor: float = 3.0,
                          t_span: float = 2.0, null_quantile: float = 0.99, min_episodes: int = 4,
                          seed: int = 0) -> tuple[GuidanceWeights, FitReport]:
     """Fit the regions and their weights.
 
     Args:
-        features: (N, F) observation features of every successful frame.
+        features: (N, F) observation features of every frame (of the successful rollouts, and of ``failed``).
         targets: (N, D) each frame's action chunk, normalised, averaged over the chunk's time.
         episode: (N,) long, the frame's episode (0 .. E-1).
         preferred: (E,) bool, D+ (the conditional branch's episodes).
@@ -193,6 +197,10 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
         strata: (E,) long, each episode's iteration: the evidence compares the preferred with the others within
             an iteration (one ranking) and adds the iterations up; None = one stratum.
         ranked: (E,) bool, the episodes their own iteration's ranking preferred (the evidence's group); None = D+.
+        failed: (E,) bool, failed rollouts among the episodes (their frames join the regions' means, not the
+            preferred / other comparison); None = none.
+        regions_from: weights fit before (an earlier iteration's): their regions are kept (standardisation,
+            centres, width), so a region's evidence keeps adding up as the policy moves; None = new regions.
     """
     n, f = features.shape
     if targets.shape != (n, config.action_dim) or episode.shape != (n,) or f != config.feature_dim:
@@ -200,7 +208,7 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
                          f"episode {tuple(episode.shape)} must be (N, {config.feature_dim}), (N, {config.action_dim}) "
                          f"and (N,).")
     e = int(episode.max()) + 1
-    masks = [preferred, accepted, *null_draws, *(m for m in (strata, ranked) if m is not None)]
+    masks = [preferred, accepted, *null_draws, *(m for m in (strata, ranked, failed) if m is not None)]
     if any(m.shape != (e,) for m in masks):
         raise ValueError(f"fit_guidance_weights: preferred, accepted, strata, ranked and every null draw must be ({e},) "
                          f"per-episode tensors.")
@@ -208,15 +216,24 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
         raise ValueError(f"fit_guidance_weights needs at least 2 null draws, got {len(null_draws)}.")
     gen = torch.Generator().manual_seed(seed)
     x = features.float()
-    mean, scale = x.mean(0), x.std(0).clamp_min(1e-3)
-    z = (x - mean) / scale
-    centres, labels = kmeans(z, config.regions, gen)
-    k = centres.shape[0]
-    if k < config.regions:  # fewer frames than regions: pad with unreachable centres
-        centres = torch.cat([centres, torch.full((config.regions - k, f), 1e6)])
-    # the soft assignment's width: a typical frame's nearest region weighs 10 times its second nearest
-    d2 = torch.cdist(z, centres).pow(2).topk(2, dim=1, largest=False).values if config.regions > 1 else None
-    tau2 = (d2[:, 1] - d2[:, 0]).median().clamp_min(1e-6) / (2 * math.log(10)) if d2 is not None else torch.ones(())
+    if regions_from is not None:
+        if regions_from.config.feature_dim != f or regions_from.config.regions != config.regions:
+            raise ValueError(f"fit_guidance_weights: the regions to keep have {regions_from.config.regions} centres over "
+                             f"{regions_from.config.feature_dim} features; this fit asks for {config.regions} over {f}.")
+        mean, scale = regions_from.feature_mean.clone(), regions_from.feature_scale.clone()
+        centres, tau2 = regions_from.centres.clone(), regions_from.tau2.clone()
+        z = (x - mean) / scale
+        labels = torch.cdist(z, centres).argmin(1)
+    else:
+        mean, scale = x.mean(0), x.std(0).clamp_min(1e-3)
+        z = (x - mean) / scale
+        centres, labels = kmeans(z, config.regions, gen)
+        k = centres.shape[0]
+        if k < config.regions:  # fewer frames than regions: pad with unreachable centres
+            centres = torch.cat([centres, torch.full((config.regions - k, f), 1e6)])
+        # the soft assignment's width: a typical frame's nearest region weighs 10 times its second nearest
+        d2 = torch.cdist(z, centres).pow(2).topk(2, dim=1, largest=False).values if config.regions > 1 else None
+        tau2 = (d2[:, 1] - d2[:, 0]).median().clamp_min(1e-6) / (2 * math.log(10)) if d2 is not None else torch.ones(())
     y = targets.float()
     kk, d = config.regions, config.action_dim
     sums = torch.zeros(e, kk, d).index_put_((episode, labels), y, accumulate=True)
@@ -225,15 +242,18 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
     visits = counts >= 2
     strata = torch.zeros(e, dtype=torch.long) if strata is None else strata
     ranked = preferred if ranked is None else ranked
-    t = stratified_t(means, visits, ranked, strata, min_episodes)
-    _, sides = region_t(means, visits, ranked, 1)
-    null_t = torch.stack([stratified_t(means, visits, draw, strata, min_episodes) for draw in null_draws])  # (R, K, D)
+    ok = visits if failed is None else visits & ~failed[:, None]  # the successful episodes' visits
+    t = stratified_t(means, ok, ranked, strata, min_episodes)
+    _, sides = region_t(means, ok, ranked, 1)
+    null_t = torch.stack([stratified_t(means, ok, draw, strata, min_episodes) for draw in null_draws])  # (R, K, D)
     t_low = max(t_floor, float(torch.quantile(null_t.abs().flatten().double(), null_quantile)))
     t_high = t_low + t_span
     m = ((t.abs() - t_low) / (t_high - t_low)).clamp(0.0, 1.0)
-    # only where the branches' difference points the ranking's way
-    branches, _ = region_t(means, visits & (preferred | accepted)[:, None], preferred, 1)
-    m = m * (torch.sign(branches) == torch.sign(t)).float()
+    if failed is not None and bool(failed.any()):
+        # not where the failed rollouts went further the preferred way than the successful ones of their iterations
+        t_fail = stratified_t(means, visits, failed, strata, min_episodes)  # failed against successful, (K, D)
+        overshoot = (t_fail * torch.sign(t)).clamp_min(0.0)  # how far past the successful ones, the preferred way
+        m = m * (1.0 - ((overshoot - t_low) / (t_high - t_low)).clamp(0.0, 1.0))
     module = GuidanceWeights(config)
     with torch.no_grad():
         module.feature_mean.copy_(mean)

@@ -20,7 +20,8 @@ when every episode file does), and every artefact is written atomically, the pha
 So ``--resume=true`` redoes exactly the phases whose artefact is missing, a kill at any point
 loses at most the episode batch in flight, and a ranking once written is never asked for again.
 ``state.json`` records the run's starting policy and its progress (for people and for
-``--resume`` checks); it does not decide what is skipped.
+``--resume`` checks); it does not decide what is skipped. ``config.json`` records the run's whole
+configuration (the recipe file with the command line's changes).
 
 Across processes (``accelerate launch --num_processes N lerobot-prefpi-steer ...``): the main
 process rolls out, ranks, selects and writes everything; every process fine-tunes its share of each
@@ -113,6 +114,7 @@ class SteeringRun:
         cfg = self.cfg
         if self.main:
             self._check_output_dir()
+            self._record_config()
         self.procs.wait_for_everyone()
         history = []
         for k in range(cfg.iterations):
@@ -333,8 +335,16 @@ class SteeringRun:
         features = self._episode_features(policy, pre, buffers)
         ranked = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
                   for e in read_json(self.iter_dir(it) / "selection.json")["preferred"]]  # every ranking's D+_k
+        failed = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
+                  for e in finished_episodes(self.iter_dir(it) / "rollouts")
+                  if e not in set(read_json(self.iter_dir(it) / "selection.json")["successful"])]
+        first = next((j for j in range(k) if self.finished(j, "weights")
+                      and not read_json(self.iter_dir(j) / ARTEFACTS["weights"]).get("skipped")), None)
+        regions = None if first is None else where.load_weights(self.iter_dir(first),
+                                                                 read_json(self.iter_dir(first) / ARTEFACTS["weights"]))
         module, report = where.fit_iteration_weights(features, accepted, preferred, buffers.accumulated, cfg.weights,
-                                                     seed=cfg.weights.seed + k, ranked=ranked,
+                                                     seed=cfg.weights.seed + k, ranked=ranked, failed=failed,
+                                                     regions_from=regions,
                                                      action_dim=int(policy.config.output_features["action"].shape[0]))
         logger.info("iteration %d: guidance weights: mean m over D+ frames %s, over the others' %s", k,
                     report["mean_weight_preferred"], report["mean_weight_others"])
@@ -428,6 +438,15 @@ class SteeringRun:
         cfg = self.cfg
         return gated(cfg.guidance, policy.config, pre, cfg.guidance_gate_below, cfg.guidance_gate_dim,
                      cfg.guidance_near_within, cfg.guidance_near_dims, cfg.guidance_near_feature)
+
+    def _record_config(self) -> None:
+        """``output_dir/config.json``: the run's whole configuration, as draccus encodes it (the recipe file and the
+        command line's changes together). A resumed run adds the configuration it resumed with as
+        ``config_resumed.json``."""
+        import draccus
+
+        name = "config_resumed.json" if (self.out / "config.json").is_file() else "config.json"
+        atomic_write_json(self.out / name, json.loads(json.dumps(draccus.encode(self.cfg), default=str)))
 
     def _check_output_dir(self) -> None:
         st = read_json(self.state_path)

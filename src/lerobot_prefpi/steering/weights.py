@@ -3,8 +3,8 @@
 After the selection, the driver fits the policy's guidance weights m(s, d) (``policy/guidance_weights.py``)
 on every successful rollout so far: region by region, within each iteration the rollouts its ranking
 preferred against its other successful ones, the iterations added up, calibrated by ``null_draws`` stand-ins
-(from each iteration as many of its successful rollouts as its ranking preferred), the direction checked as
-D+ against the unconditional branch's episodes. Every frame contributes its observation features as the policy computes
+(from each iteration as many of its successful rollouts as its ranking preferred), and held back where the
+failed rollouts of those iterations went further the preferred way than the successful ones. Every frame contributes its observation features as the policy computes
 them (its normalised inputs with their history; camera embeddings included) and its action chunk (the
 policy's action indices, normalised, averaged over the chunk's time). The fitted weights
 
@@ -94,16 +94,17 @@ class EpisodeFeatures:
 
 def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeRef], preferred: Sequence[EpisodeRef],
                           pool: Sequence[EpisodeRef], settings: WeightsSettings, seed: int, action_dim: int,
-                          ranked: Sequence[EpisodeRef] | None = None) -> tuple[GuidanceWeights, dict]:
+                          ranked: Sequence[EpisodeRef] | None = None, failed: Sequence[EpisodeRef] = (),
+                          regions_from: GuidanceWeights | None = None) -> tuple[GuidanceWeights, dict]:
     """Fit m on every successful rollout (``pool``, D+ and the accepted ones): per iteration, the episodes its ranking
     preferred (``ranked``; default D+) against its others, calibrated by ``null_draws`` stand-ins for them
-    (:func:`null_draws`), the direction checked as D+ against the accepted episodes."""
+    (:func:`null_draws`); not where the ``failed`` rollouts went further the preferred way."""
     if not accepted or not preferred:
         raise ValueError(f"guidance weights need accepted and preferred episodes, got {len(accepted)} and "
                          f"{len(preferred)}.")
     ranked = list(preferred) if ranked is None else list(ranked)
     rng = np.random.default_rng(seed)
-    episodes = sorted(set(pool) | set(preferred) | set(accepted) | set(ranked))
+    episodes = sorted(set(pool) | set(preferred) | set(accepted) | set(ranked) | set(failed))
     index = {r: i for i, r in enumerate(episodes)}
     rows = [features(r) for r in episodes]
     x = torch.cat([f for f, _ in rows])
@@ -115,11 +116,14 @@ def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeR
         out[[index[r] for r in refs]] = True
         return out
 
-    draws = [mask(d) for d in null_draws(ranked, episodes, settings.null_draws, rng)]
+    successful = [r for r in episodes if r not in set(failed)]
+    draws = [mask(d) for d in null_draws(ranked, successful, settings.null_draws, rng)]
     strata = torch.tensor([r.iteration for r in episodes])
     config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, regions=settings.regions)
     module, fit = fit_guidance_weights(config, x, y, episode, mask(preferred), mask(accepted), draws, strata=strata,
-                                       ranked=mask(ranked), t_floor=settings.t_floor, t_span=settings.t_span,
+                                       ranked=mask(ranked), failed=mask(failed) if failed else None,
+                                       regions_from=regions_from,
+                                       t_floor=settings.t_floor, t_span=settings.t_span,
                                        null_quantile=settings.null_quantile, min_episodes=settings.min_episodes,
                                        seed=seed)
     with torch.no_grad():
@@ -127,7 +131,7 @@ def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeR
     is_pref = mask(preferred)[episode]
     report = fit.to_json() | {
         "episodes_accepted": len(accepted), "episodes_preferred": len(preferred), "episodes_ranked": len(ranked),
-        "episodes": len(episodes),
+        "episodes": len(episodes), "episodes_failed": len(failed),
         "mean_weight_preferred": [round(float(v), 4) for v in m[is_pref].mean(0)],
         "mean_weight_others": [round(float(v), 4) for v in m[~is_pref].mean(0)] if bool((~is_pref).any()) else None,
     }
