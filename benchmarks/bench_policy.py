@@ -5,10 +5,16 @@ Side by side in one run, same weights, same inputs, same thread count:
      w=1 (one branch, B) vs plain LeRobot `DiffusionPolicy` -> ratios.
   2. one training step (forward+backward+AdamW) of PrefPI vs plain LeRobot diffusion on the
      same batch -> ratio.
+  3. with ``--policy CKPT --rollouts DIR``: a steered checkpoint's chunk latency at its deployed (learned)
+     guidance weights, on the observations of real rollouts (a chunk wherever one starts), against the same
+     checkpoint unguided (w = 1) and guided everywhere (its weights removed), and the share of chunks whose
+     weights are 0 for every dimension (they run one branch).
 
     .venv/bin/python benchmarks/bench_policy.py                       # CPU, 2 cameras at 96 px
     .venv/bin/python benchmarks/bench_policy.py --image-size 0        # state-only
     .venv/bin/python benchmarks/bench_policy.py --device cuda --repeats 50
+    .venv/bin/python benchmarks/bench_policy.py --policy outputs/widowx_height/steer/iter_003/pretrained_model \
+        --rollouts outputs/widowx_height/steer/iter_004/rollouts
 
 Prints a table; record the numbers you see in docs/benchmarks.md.
 """
@@ -66,6 +72,63 @@ def timed(fns: dict, repeats: int, warmup: int = 2) -> dict[str, float]:
     return {name: statistics.median(v) for name, v in samples.items()}
 
 
+def steered(args) -> None:
+    """Part 3: a steered checkpoint at its deployed guidance weights, on real rollouts' observations."""
+    import glob
+
+    import numpy as np
+
+    from lerobot_prefpi.steering.action_range import normalizer
+    from lerobot_prefpi.steering.checkpoints import load_policy
+
+    policy, pre, _ = load_policy(args.policy, device=args.device)
+    weights = policy.backbone.diffusion.guidance_weights
+    if weights is None:
+        raise SystemExit(f"{args.policy} has no learned guidance weights (steer with --weights.learned=true)")
+    from lerobot.processor import TransitionKey, create_transition
+
+    keys = [k for k in policy.config.input_features if not k.startswith("observation.image")]
+    obs_offsets = np.asarray(policy.config.observation_delta_indices)
+    every = policy.config.n_action_steps
+    batches = []
+    for path in sorted(glob.glob(f"{args.rollouts}/ep_*.npz"))[: args.episodes]:
+        with np.load(path) as data:
+            raw = {k: torch.from_numpy(data[k]).float() for k in keys}
+        obs = normalizer(pre)(create_transition(observation=raw))[TransitionKey.OBSERVATION]
+        n = len(next(iter(obs.values())))
+        for t in range(0, n, every):  # where select_action samples a chunk
+            rows = torch.from_numpy(np.clip(t + obs_offsets, 0, n - 1))
+            batches.append({k: obs[k][rows][None].to(args.device) for k in keys})
+    sizes = []
+    hook = policy.backbone.diffusion.unet.register_forward_hook(lambda m, i, o: sizes.append(i[0].shape[0]))
+    guidance = policy.config.guidance
+
+    def run(variant):
+        def go():
+            guidance.enabled = variant != "unguided"
+            policy.backbone.diffusion.guidance_weights = None if variant == "everywhere" else weights
+            for b in batches:
+                policy.predict_action_chunk(dict(b))
+        return go
+
+    try:
+        sizes.clear()
+        run("deployed")()
+        one_branch = sum(s == 1 for s in sizes[:: policy.backbone.diffusion.num_inference_steps]) / len(batches)
+        t = timed({v: run(v) for v in ("deployed", "unguided", "everywhere")}, args.repeats, warmup=1)
+    finally:
+        hook.remove()
+        policy.backbone.diffusion.guidance_weights = weights
+        guidance.enabled = True
+    per = {v: t[v] / len(batches) for v in t}
+    print(f"\n== {args.policy}: chunk latency on {len(batches)} chunks of {args.rollouts} (median over repeats) ==")
+    print(f"unguided (w = 1, one branch)            {per['unguided'] * 1e3:8.2f} ms")
+    print(f"deployed weights (w(s, d) per chunk)    {per['deployed'] * 1e3:8.2f} ms   x{per['deployed'] / per['unguided']:.2f}"
+          f" vs unguided; {100 * one_branch:.0f}% of the chunks had m = 0 everywhere and ran one branch")
+    print(f"guided everywhere (weights removed)     {per['everywhere'] * 1e3:8.2f} ms   "
+          f"x{per['everywhere'] / per['unguided']:.2f} vs unguided")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu")
@@ -75,7 +138,15 @@ def main() -> None:
     p.add_argument("--inference-steps", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--policy", default=None, help="part 3: a steered prefpi checkpoint with learned guidance weights")
+    p.add_argument("--rollouts", default=None, help="part 3: a rollouts dir (iter_KKK/rollouts) whose observations it reads")
+    p.add_argument("--episodes", type=int, default=6, help="part 3: episodes of --rollouts to read")
     args = p.parse_args()
+    if args.policy:
+        if not args.rollouts:
+            raise SystemExit("--policy needs --rollouts DIR (a steering run's iter_KKK/rollouts)")
+        steered(args)
+        return
     torch.manual_seed(0)
     inp, out = features(args.image_size, args.cameras)
 

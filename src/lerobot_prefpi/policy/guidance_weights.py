@@ -100,9 +100,12 @@ class GuidanceWeights(nn.Module):
         d2 = torch.cdist(z, self.centres).pow(2)  # (B, K)
         return torch.softmax(-d2 / (2 * self.tau2), dim=-1)
 
+    FLOOR = 0.01  # a weight below this is 0 (it changes w by under 1% of w - 1): such chunks run one branch
+
     def forward(self, features: Tensor) -> Tensor:
-        """m (B, D) in [0, 1]."""
-        return self.assignment(features) @ self.region_weights
+        """m (B, D) in [0, 1]; exactly 0 below ``FLOOR`` (the soft assignment is never exactly 0 by itself)."""
+        m = self.assignment(features) @ self.region_weights
+        return m * (m >= self.FLOOR)
 
 
 @dataclass
