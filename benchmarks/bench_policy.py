@@ -123,7 +123,8 @@ def steered(args) -> None:
     per = {v: t[v] / len(batches) for v in t}
     print(f"\n== {args.policy}: chunk latency on {len(batches)} chunks of {args.rollouts} (median over repeats) ==")
     print(f"unguided (w = 1, one branch)            {per['unguided'] * 1e3:8.2f} ms")
-    print(f"deployed weights (w(s, d) per chunk)    {per['deployed'] * 1e3:8.2f} ms   x{per['deployed'] / per['unguided']:.2f}"
+    ratio = per["deployed"] / per["unguided"]
+    print(f"deployed weights (w(s, d) per chunk)    {per['deployed'] * 1e3:8.2f} ms   x{ratio:.2f}"
           f" vs unguided; {100 * one_branch:.0f}% of the chunks had m = 0 everywhere and ran one branch")
     print(f"guided everywhere (weights removed)     {per['everywhere'] * 1e3:8.2f} ms   "
           f"x{per['everywhere'] / per['unguided']:.2f} vs unguided")
@@ -139,7 +140,8 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--policy", default=None, help="part 3: a steered prefpi checkpoint with learned guidance weights")
-    p.add_argument("--rollouts", default=None, help="part 3: a rollouts dir (iter_KKK/rollouts) whose observations it reads")
+    p.add_argument("--rollouts", default=None,
+                   help="part 3: a rollouts dir (iter_KKK/rollouts) whose observations it reads")
     p.add_argument("--episodes", type=int, default=6, help="part 3: episodes of --rollouts to read")
     args = p.parse_args()
     if args.policy:

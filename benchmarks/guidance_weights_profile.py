@@ -70,7 +70,8 @@ def main() -> None:
     buffers = Buffers.from_json(read_json(d / "buffers.json"))
     window = args.uncond_window if args.uncond_window is not None else settings.get("uncond_window")
     accepted, preferred = buffers.unconditional(window), list(buffers.preferred)
-    features = EpisodeFeatures(policy, pre, {it: args.run / f"iter_{it:03d}" / "rollouts" for it in buffers.iterations()})
+    dirs = {it: args.run / f"iter_{it:03d}" / "rollouts" for it in buffers.iterations()}
+    features = EpisodeFeatures(policy, pre, dirs)
     saved = read_json(d / "weights.json")
     if saved and not saved.get("skipped") and not args.refit:
         module, report = load_weights(d, saved), saved["report"]
@@ -88,8 +89,8 @@ def main() -> None:
         failed = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
                   for e in finished_episodes(args.run / f"iter_{it:03d}" / "rollouts")
                   if e not in set(read_json(args.run / f"iter_{it:03d}" / "selection.json")["successful"])]
-        first = next((j for j in range(k) if (read_json(args.run / f"iter_{j:03d}" / "weights.json") or {}).get("config")),
-                     None)  # the regions the run fit first, kept as the driver keeps them
+        fitted = [j for j in range(k) if (read_json(args.run / f"iter_{j:03d}" / "weights.json") or {}).get("config")]
+        first = fitted[0] if fitted else None  # the regions the run fit first, kept as the driver keeps them
         regions = None if first is None or args.regions else load_weights(
             args.run / f"iter_{first:03d}", read_json(args.run / f"iter_{first:03d}" / "weights.json"))
         module, report = fit_iteration_weights(features, accepted, preferred, buffers.accumulated, ws, seed=ws.seed + k,
@@ -111,7 +112,8 @@ def main() -> None:
         for i, ph in enumerate(PHASES):
             if rows[i]:
                 v = torch.cat(rows[i]).mean(0)
-                print(f"  {ph:9s} " + " ".join(f"{float(x):5.2f}" for x in v) + f"   ({sum(len(t) for t in rows[i])} frames)")
+                frames = sum(len(t) for t in rows[i])
+                print(f"  {ph:9s} " + " ".join(f"{float(x):5.2f}" for x in v) + f"   ({frames} frames)")
     sys.stdout.flush()
 
 

@@ -46,7 +46,8 @@ def env_seed(seed_set: str, seed: int) -> int:
 
 def episode_seeds(seed_set: str, seeds, iterations: int, rollouts: int) -> set[int]:
     """Every env seed the runs of ``seeds`` in ``seed_set`` use (the final evaluation's included)."""
-    return {env_seed(seed_set, s) + 100_000 * k + i for s in seeds for k in range(iterations + 1) for i in range(rollouts)}
+    return {env_seed(seed_set, s) + 100_000 * k + i
+            for s in seeds for k in range(iterations + 1) for i in range(rollouts)}
 
 
 # what a baseline run changes in the PrefPI recipe: its method, and no guidance weights (it deploys w = 0)
@@ -106,9 +107,11 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--w", type=float, default=None, help="--guidance.scale (default: the recipe's)")
     p.add_argument("--extra", action="append", default=[], metavar="OPTION",
-                   help="one more lerobot-prefpi-steer option for every run (repeatable), e.g. --extra=--guidance.type=apg")
+                   help="one more lerobot-prefpi-steer option for every run (repeatable), "
+                        "e.g. --extra=--guidance.type=apg")
     p.add_argument("--prefpi-extra", action="append", default=[], metavar="OPTION",
-                   help="one more lerobot-prefpi-steer option for the PrefPI runs only (repeatable): options the driver "
+                   help="one more lerobot-prefpi-steer option for the PrefPI runs only (repeatable): options the "
+                        "driver "
                         "refuses for the baselines, e.g. --prefpi-extra=--guidance_gate_below=0.9")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
     p.add_argument("--demos", type=Path, default=ROOT / "outputs/widowx_height/demos",

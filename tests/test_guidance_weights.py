@@ -168,7 +168,8 @@ def test_fitted_weights_travel_with_the_checkpoint(dataset, tmp_path):
     x = torch.randn(200, 14, generator=g)
     episode = torch.arange(20).repeat_interleave(10)
     preferred = torch.arange(20) < 8
-    y = torch.randn(200, 2, generator=g) + 3.0 * preferred[episode, None] * torch.tensor([1.0, 0.0])  # D+ differs in dim 0
+    shift = 3.0 * preferred[episode, None] * torch.tensor([1.0, 0.0])  # D+ differs in dim 0
+    y = torch.randn(200, 2, generator=g) + shift
     draws = [torch.randperm(20, generator=g) < 8 for _ in range(8)]
     cfg = GuidanceWeightsConfig(feature_dim=14, action_dim=2, regions=2)
     module, report = fit_guidance_weights(cfg, x, y, episode, preferred, torch.ones(20, dtype=torch.bool), draws)

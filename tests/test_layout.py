@@ -62,7 +62,8 @@ def test_lower_rooms_do_not_import_higher_ones(path):
     rel = str(path.relative_to(PACKAGE))
     banned = FORBIDDEN.get(room, set()) | FORBIDDEN_MODULES.get(rel, set())
     bad = {r: line for r, line in _imported_rooms(path).items() if r in banned}
-    assert not bad, f"{rel} (room {room!r}) imports {sorted(bad)} at lines {sorted(bad.values())}: see docs/architecture.md"
+    assert not bad, (f"{rel} (room {room!r}) imports {sorted(bad)} at lines {sorted(bad.values())}: "
+                     "see docs/architecture.md")
 
 
 def test_the_rule_catches_a_violation(tmp_path):

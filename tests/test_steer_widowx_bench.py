@@ -64,8 +64,10 @@ def test_lower_is_better_prefers_lower_in_every_run(tmp_path, monkeypatch):
                   ft_steps=10, batch_size=8, lr=3e-5, w=8.0, eval_rollouts=0, env={}, extra=[], prefpi_extra=[],
                   recipe="recipe.yaml")
     for method in ("prefpi", "ifbc"):
-        steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=True, seed_set="tuning"), method, 0, tmp_path / f"lower_{method}")
-    steer_widowx.run_method(SimpleNamespace(**common, lower_is_better=False, seed_set="tuning"), "prefpi", 0, tmp_path / "higher")
+        lower = SimpleNamespace(**common, lower_is_better=True, seed_set="tuning")
+        steer_widowx.run_method(lower, method, 0, tmp_path / f"lower_{method}")
+    higher = SimpleNamespace(**common, lower_is_better=False, seed_set="tuning")
+    steer_widowx.run_method(higher, "prefpi", 0, tmp_path / "higher")
     assert "--preference.lower=true" in seen["lower_prefpi"] and "--preference.lower=true" in seen["lower_ifbc"]
     assert not any("preference.lower" in c for c in seen["higher"])
 
@@ -80,7 +82,8 @@ def test_control_says_whether_the_final_policy_went_down(capsys):
 
 
 def test_the_tuning_and_evaluation_seed_sets_share_no_env_seed():
-    """Every env seed the headline's runs use (three seeds, up to 10 iterations x 1000 rollouts) lies in one set only."""
+    """Every env seed the headline's runs use (three seeds, up to 10 iterations x 1000 rollouts) lies in one set
+    only."""
     tuning = steer_widowx.episode_seeds("tuning", [0, 1, 2], 10, 1000)
     evaluation = steer_widowx.episode_seeds("evaluation", [0, 1, 2], 10, 1000)
     assert len(tuning) == len(evaluation) == 3 * 11 * 1000

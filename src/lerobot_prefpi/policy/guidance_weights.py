@@ -24,7 +24,8 @@ with ``m`` estimated from the successful rollouts and their ranking:
    the ranking chose.
 3. **Calibrated against a null.** The same t for ``null_draws`` stand-ins for the preferred episodes (from
    each iteration as many random successful rollouts as its ranking preferred: with no preference in the
-   rankings, the preferred ones are one more such draw) gives the null's spread; ``m_region = clip((|t| - t_low) / (t_high - t_low), 0, 1)``
+   rankings, the preferred ones are one more such draw) gives the null's spread;
+   ``m_region = clip((|t| - t_low) / (t_high - t_low), 0, 1)``
    with ``t_low`` the larger of ``t_floor`` and the null draws' ``null_quantile`` of |t| over every
    region and dimension, ``t_high = t_low + t_span``. Regions that fewer than ``min_episodes`` episodes of
    either side visit get 0.
@@ -213,7 +214,8 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
     e = int(episode.max()) + 1
     masks = [preferred, accepted, *null_draws, *(m for m in (strata, ranked, failed) if m is not None)]
     if any(m.shape != (e,) for m in masks):
-        raise ValueError(f"fit_guidance_weights: preferred, accepted, strata, ranked and every null draw must be ({e},) "
+        raise ValueError(f"fit_guidance_weights: preferred, accepted, strata, ranked and every null draw must be "
+                         f"({e},) "
                          f"per-episode tensors.")
     if len(null_draws) < 2:
         raise ValueError(f"fit_guidance_weights needs at least 2 null draws, got {len(null_draws)}.")
@@ -221,8 +223,9 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
     x = features.float()
     if regions_from is not None:
         if regions_from.config.feature_dim != f or regions_from.config.regions != config.regions:
-            raise ValueError(f"fit_guidance_weights: the regions to keep have {regions_from.config.regions} centres over "
-                             f"{regions_from.config.feature_dim} features; this fit asks for {config.regions} over {f}.")
+            kept = regions_from.config
+            raise ValueError(f"fit_guidance_weights: the regions to keep have {kept.regions} centres over "
+                             f"{kept.feature_dim} features; this fit asks for {config.regions} over {f}.")
         mean, scale = regions_from.feature_mean.clone(), regions_from.feature_scale.clone()
         centres, tau2 = regions_from.centres.clone(), regions_from.tau2.clone()
         z = (x - mean) / scale

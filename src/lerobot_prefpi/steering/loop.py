@@ -553,7 +553,8 @@ def _encoded_default(owner: Any, name: str) -> Any:
     """The JSON-encoded default of dataclass ``owner``'s field ``name``; a sentinel if it has none."""
     import draccus
 
-    field = next((f for f in dataclasses.fields(owner) if f.name == name), None) if dataclasses.is_dataclass(owner) else None
+    fields = dataclasses.fields(owner) if dataclasses.is_dataclass(owner) else ()
+    field = next((f for f in fields if f.name == name), None)
     if field is None or (field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING):
         return object()
     value = field.default if field.default is not dataclasses.MISSING else field.default_factory()

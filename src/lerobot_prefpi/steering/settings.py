@@ -130,7 +130,8 @@ class DPOSettings:
 
     def __post_init__(self) -> None:
         if self.beta <= 0 or self.kappa < 0 or self.penalty < 0:
-            raise ValueError(f"dpo: beta must be > 0 and kappa, penalty >= 0; got {self.beta}, {self.kappa}, {self.penalty}.")
+            raise ValueError(f"dpo: beta must be > 0 and kappa, penalty >= 0; got {self.beta}, {self.kappa}, "
+                             f"{self.penalty}.")
         if not (0.0 <= self.ema_decay < 1.0):
             raise ValueError(f"`dpo.ema_decay` must be in [0, 1), got {self.ema_decay}.")
         if self.negative_buffer_size < 1:

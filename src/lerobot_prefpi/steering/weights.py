@@ -4,15 +4,17 @@ After the selection, the driver fits the policy's guidance weights m(s, d) (``po
 on every successful rollout so far: region by region, within each iteration the rollouts its ranking
 preferred against its other successful ones, the iterations added up, calibrated by ``null_draws`` stand-ins
 (from each iteration as many of its successful rollouts as its ranking preferred), and held back where the
-failed rollouts of those iterations went further the preferred way than the successful ones. Every frame contributes its observation features as the policy computes
-them (its normalised inputs with their history; camera embeddings included) and its action chunk (the
-policy's action indices, normalised, averaged over the chunk's time). The fitted weights
+failed rollouts of those iterations went further the preferred way than the successful ones. Every frame
+contributes its observation features as the policy computes them (its normalised inputs with their history;
+camera embeddings included) and its action chunk (the policy's action indices, normalised, averaged over the
+chunk's time). The regions are the first fit's, kept for the whole run. The fitted weights
 
 - are deployed with pi_{k+1} (saved in its checkpoint): w(s, d) = 1 + (w - 1) m(s, d) per chunk;
 - with ``--train.reference_learned=true``, weigh the reference penalty per training frame by
   ``1 - max_d m(s, d)``: the frames where the preference lives train free, the others are held to pi_0.
 
-Artefacts, written atomically (the phase is done when ``weights.json`` exists): ``iter_KKK/guidance_weights.safetensors``
+Artefacts, written atomically (the phase is done when ``weights.json`` exists):
+``iter_KKK/guidance_weights.safetensors``
 (the module's buffers) and ``iter_KKK/weights.json`` (its config and the fit's report: per region the
 episodes on each side, D+'s t and m per action dimension; the null's threshold; the mean m over D+'s frames
 and the others').
@@ -160,7 +162,8 @@ def null_draws(preferred: Sequence[EpisodeRef], pool: Sequence[EpisodeRef], n: i
     return draws
 
 
-def frame_weights(module: GuidanceWeights, features: EpisodeFeatures, episodes: Sequence[EpisodeRef]) -> dict[EpisodeRef, torch.Tensor]:
+def frame_weights(module: GuidanceWeights, features: EpisodeFeatures,
+                  episodes: Sequence[EpisodeRef]) -> dict[EpisodeRef, torch.Tensor]:
     """Per training episode, each frame's m, (L, D)."""
     with torch.no_grad():
         return {r: module(features(r)[0]) for r in episodes}
