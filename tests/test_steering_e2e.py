@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 import lerobot_prefpi  # noqa: F401
 from helpers import run_cli, widowx_base_policy
@@ -270,6 +271,52 @@ def test_bad_configs(base, tmp_path):
     cfg.env = EnvConfig.get_choice_class("prefpi_widowx")(obs_type="pixels", episode_length=5)
     with pytest.raises(ValueError, match="observation.state"):
         run(cfg, FileSource("unused"))
+
+
+def test_learned_guidance_weights_through_the_driver_and_resume(base, tmp_path, monkeypatch):
+    """--weights.learned: every iteration fits and saves its weights before the fine-tune, the next policy's
+    checkpoint carries them (LeRobot loads them back), the reference penalty reads them, and a crash while fitting
+    resumes without asking for a ranking again."""
+    from lerobot_prefpi.steering import weights as weights_mod
+    from lerobot_prefpi.steering.checkpoints import load_policy
+
+    src = CountingSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+
+    def cfg(resume=False):
+        c = make_cfg(base, out, resume=resume)
+        c.weights.learned, c.weights.regions, c.weights.min_episodes = True, 3, 2
+        c.train.reference_weight, c.train.reference_learned = 1.0, True
+        return c
+
+    with monkeypatch.context() as m:
+        _crash_once(m, weights_mod, "fit_iteration_weights", after_calls=1)  # iteration 1's fit dies
+        with pytest.raises(Crash):
+            run(cfg(), src)
+    assert (out / "iter_000" / "weights.json").is_file() and not (out / "iter_001" / "weights.json").exists()
+    run(cfg(resume=True), src)
+    check_artefacts(out)
+    assert src.calls == K
+    for k in range(K):
+        saved = json.loads((out / f"iter_{k:03d}" / "weights.json").read_text())
+        assert saved["config"]["regions"] == 3 and len(saved["report"]["t"]) == 3
+        ckpt = json.loads((out / f"iter_{k:03d}" / "pretrained_model" / "config.json").read_text())
+        assert ckpt["guidance_weights"] == saved["config"]
+    # the later fit kept the first fit's regions
+    first = weights_mod.load_weights(out / "iter_000", json.loads((out / "iter_000" / "weights.json").read_text()))
+    later = weights_mod.load_weights(out / "iter_001", json.loads((out / "iter_001" / "weights.json").read_text()))
+    torch.testing.assert_close(first.centres, later.centres, rtol=0, atol=0)
+    policy, _, _ = load_policy(out / "iter_001" / "pretrained_model")
+    torch.testing.assert_close(policy.backbone.diffusion.guidance_weights.centres, later.centres, rtol=0, atol=0)
+    for bad, match in ((dict(method="ifbc"), "`weights.learned` weighs PrefPI's guidance"),):
+        c = make_cfg(base, tmp_path / "bad", **bad)
+        c.weights.learned = True
+        with pytest.raises(ValueError, match=match):
+            c.validate()
+    c = make_cfg(base, tmp_path / "bad")
+    c.train.reference_weight, c.train.reference_learned = 1.0, True
+    with pytest.raises(ValueError, match="`train.reference_learned` holds frames by the learned guidance weights"):
+        c.validate()
 
 
 def test_cli_smoke(base, tmp_path):

@@ -217,6 +217,10 @@ class SteerConfig:
         if self.weights.learned and self.method != "prefpi":
             raise ValueError(f"`weights.learned` weighs PrefPI's guidance; --method={self.method} deploys its policy "
                              "unguided. Unset it.")
+        kind = getattr(self.policy, "backbone_type", getattr(self.policy, "type", None))
+        if self.weights.learned and kind in ("pi0", "pi05", "smolvla"):
+            raise ValueError(f"`weights.learned` (learned guidance weights) applies to diffusion policies; --policy.path "
+                             f"holds a {kind} policy. Unset it.")
         if self.train.reference_learned and not self.weights.learned:
             raise ValueError("`train.reference_learned` holds frames by the learned guidance weights; set "
                              "`weights.learned=true` too, or leave it false.")
