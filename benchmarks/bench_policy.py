@@ -16,7 +16,7 @@ Side by side in one run, same weights, same inputs, same thread count:
     .venv/bin/python benchmarks/bench_policy.py --policy outputs/widowx_height/steer/iter_003/pretrained_model \
         --rollouts outputs/widowx_height/steer/iter_004/rollouts
 
-Prints a table; record the numbers you see in docs/benchmarks.md.
+Prints a table; docs/results.md records the numbers with the command that gave them.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ fine-tune — and prints the per-phase times the driver records in `metrics.json
     .venv/bin/python benchmarks/bench_steer_iteration.py --policy outputs/widowx_height/base/checkpoints/last/pretrained_model \
         --rollouts 50 --steps 3000 --batch-size 12
 
-Goal (issue 5): <= 6 minutes for 50 rollouts plus the fine-tune on a 2-core CPU.
+Goal: <= 6 minutes for 50 rollouts plus the fine-tune on a 2-core CPU (measured: docs/results.md, "Components").
 """
 
 from __future__ import annotations

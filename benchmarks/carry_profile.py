@@ -18,7 +18,7 @@ rollouts of every iteration and for the ones preferred into D+_k, over the frame
 
 The inverted control reads off it: a preference the policy follows moves ``max`` and ``mean``
 its way; a shift that comes with a growing ``jerk`` whatever the ranking is the guidance's
-amplification, not the preference (docs/benchmarks.md, issue 13, tenth session).
+amplification, not the preference (docs/experiments.md, 2026-12-20).
 ``--json PATH`` writes the same numbers.
 """
 

@@ -285,7 +285,7 @@ def final_values(run_dir: Path, metric: str) -> list[float]:
 
 
 def goals(summary: dict, args) -> None:
-    """Issue 13's goal, each part met or missed and by how much (higher preferred)."""
+    """The headline's goal, each part met or missed and by how much (higher preferred)."""
     pre = summary["prefpi"]
     print("\n== goal: prefpi >= 2.0x the base with >= 90% success at the final policy; shift >= 1.5x ifbc's "
           "and larger than dpo's ==")

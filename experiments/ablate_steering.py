@@ -1,4 +1,4 @@
-"""Issue 13's ablation: each change to the steering recipe alone, and combined, on fixed seeds.
+"""The steering ablation of 2026-12-15 to 2026-12-18: each change to the recipe alone, and combined, on fixed seeds.
 
 Every arm is one `lerobot-prefpi-steer` run of the README main job's steering stage (the main
 job's base policy, 3 iterations x 30 rollouts ranked by the height scorer, then 30 rollouts of the
@@ -9,9 +9,9 @@ embedding condition path, 300 fine-tune steps at batch 64 and lr 3e-5, the per-b
 from every rollout), so every other arm adds its one change to "post_success", and "combined"
 takes the changes that helped (`--arm combined=...`).
 
-    .venv/bin/python benchmarks/ablate_steering.py                      # every arm
-    .venv/bin/python benchmarks/ablate_steering.py --arms before post_success
-    .venv/bin/python benchmarks/ablate_steering.py --list
+    .venv/bin/python experiments/ablate_steering.py                      # every arm
+    .venv/bin/python experiments/ablate_steering.py --arms before post_success
+    .venv/bin/python experiments/ablate_steering.py --list
 
 Each arm runs in `--out/<arm>/` and resumes where it stopped (the driver's own --resume); finished
 arms are read back, so a rerun only runs what is missing. `ablation.json` and the printed table
@@ -61,13 +61,13 @@ ARMS: dict[str, list[str]] = {
     "ref03_w8": [*POST, "--train.reference_weight=0.3", "--guidance.scale=8"],
     # each fine-tune held to its start pi_k instead of pi_0 (a trust region per iteration)
     "ref1prev_w8": [*POST, "--train.reference_weight=1.0", "--train.reference=previous", "--guidance.scale=8"],
-    "ema995_ref1prev_w8": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--train.reference=previous",
-                           "--guidance.scale=8"],
+    "ema995_ref1prev_w8": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0",
+                           "--train.reference=previous", "--guidance.scale=8"],
     # the hold with the observation-dependent condition path
     "ref1_w8_mlp": [*POST, "--train.reference_weight=1.0", "--guidance.scale=8", "--condition_path=mlp"],
     "ema995_ref1_w8_mlp": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
                            "--condition_path=mlp"],
-    # the main job's settings with more room or a stronger selection (2026-12-18, third session)
+    # the main job's settings with more room or a stronger selection (2026-12-18)
     "ema995_ref1_w8_margin01": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=8",
                                 "--action_margin=0.1"],
     # D+ holds only the latest iteration's preferred rollouts (12 = 0.4 x 30), not the last ~3.5 iterations'
@@ -84,7 +84,7 @@ ARMS: dict[str, list[str]] = {
     # guidance on the first half of the denoising steps only, with a larger w for it
     "ema995_ref1_w12_stop05": [*POST, "--train.ema_decay=0.995", "--train.reference_weight=1.0", "--guidance.scale=12",
                                "--guidance.stop=0.5"],
-    # 2026-12-18, fourth session: a longer fine-tune without the hold
+    # 2026-12-18: a longer fine-tune without the hold
     "ft1000_w8": [*POST, "--train.steps=1000", "--guidance.scale=8"],
     "ft1000_w12": [*POST, "--train.steps=1000", "--guidance.scale=12"],
     # the hold with a larger w, warm-started or each fine-tune from pi_0 (--train.init=start)
@@ -172,7 +172,8 @@ def main() -> None:
         name, _, options = spec.partition("=")
         arms[name] = options.split()
     if args.train_seed is not None:
-        arms = {f"{name}_ts{args.train_seed}": [*extra, f"--train.seed={args.train_seed}"] for name, extra in arms.items()}
+        arms = {f"{name}_ts{args.train_seed}": [*extra, f"--train.seed={args.train_seed}"]
+                for name, extra in arms.items()}
     if args.list:
         for name, extra in arms.items():
             print(f"{name:22s} {' '.join(BEFORE)} {' '.join(extra)}")

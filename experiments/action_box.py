@@ -6,7 +6,7 @@ running) steering run's rollouts and prints, per iteration and action dimension,
 frames within ``--tol`` of either edge (in the box's units: ``tol = 0.01`` is 1% of the range from
 the edge), over every rollout and over the ones whose carry is above the median of their iteration.
 
-    .venv/bin/python benchmarks/action_box.py --run outputs/widowx_height/steer \
+    .venv/bin/python experiments/action_box.py --run outputs/widowx_height/steer \
         --stats outputs/widowx_height/demos/meta/stats.json
 
 ``--stats``: the LeRobot ``meta/stats.json`` of the dataset the base policy was trained on (its
@@ -76,7 +76,8 @@ def main() -> None:
         if not acts:
             continue
         med = float(np.nanmedian(vals))
-        for label, chosen in (("all", acts), (f"carry > {med * 100:.1f} cm", [a for a, v in zip(acts, vals) if v > med])):
+        above = [a for a, v in zip(acts, vals) if v > med]
+        for label, chosen in (("all", acts), (f"carry > {med * 100:.1f} cm", above)):
             if not chosen:
                 continue
             lo, hi = box_share(np.concatenate(chosen), low, high, args.tol)

@@ -2,13 +2,13 @@
 random actions and save the observations; run it under two MuJoCo versions and compare.
 
     # MuJoCo of the default install (4.x: the fix applies)
-    MUJOCO_GL=egl .venv/bin/python benchmarks/fetch_mujoco_check.py --out /tmp/fetch_new.npz
+    MUJOCO_GL=egl .venv/bin/python experiments/fetch_mujoco_check.py --out /tmp/fetch_new.npz
     # MuJoCo 3.11 (no fix needed): an overlay venv that sees the project's packages, with only mujoco swapped
     python3.12 -m venv /tmp/v311 && echo "$(.venv/bin/python -c 'import site; print(site.getsitepackages()[0])')" \\
         > "$(/tmp/v311/bin/python -c 'import site; print(site.getsitepackages()[0])')/zz_project.pth"
     /tmp/v311/bin/python -m pip install --no-deps mujoco==3.11.0
-    MUJOCO_GL=egl /tmp/v311/bin/python benchmarks/fetch_mujoco_check.py --out /tmp/fetch_old.npz
-    .venv/bin/python benchmarks/fetch_mujoco_check.py --compare /tmp/fetch_new.npz /tmp/fetch_old.npz
+    MUJOCO_GL=egl /tmp/v311/bin/python experiments/fetch_mujoco_check.py --out /tmp/fetch_old.npz
+    .venv/bin/python experiments/fetch_mujoco_check.py --compare /tmp/fetch_new.npz /tmp/fetch_old.npz
 """
 
 from __future__ import annotations

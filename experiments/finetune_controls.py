@@ -1,24 +1,24 @@
 """Controls for one PrefPI fine-tune: which rollouts train which branch, at which lr, and how the
-result behaves at several guidance scales (the checks behind docs/benchmarks.md, "Why the guided
-direction ignored the preference").
+result behaves at several guidance scales (the checks behind docs/experiments.md, 2026-12-15: why the guided
+direction ignored the preference).
 
 Takes one finished iteration of a steering run (its rollouts dataset, ``selection.json``), fine-tunes
 the base policy on it with the driver's own ``finetune`` (same sampler, optimizer, scheduler) and
 rolls the result out at each w on fixed env seeds:
 
     # D+ = the run's preferred rollouts, lr 1e-5, evaluated with the linear and the binary gripper
-    .venv/bin/python benchmarks/finetune_controls.py --run outputs/control_lower --lr 1e-5 --gripper linear
+    .venv/bin/python experiments/finetune_controls.py --run outputs/control_lower --lr 1e-5 --gripper linear
     # the same data with D+ = the highest successful rollouts instead (the mirror image)
-    .venv/bin/python benchmarks/finetune_controls.py --run outputs/control_lower --lr 1e-5 --cond high
+    .venv/bin/python experiments/finetune_controls.py --run outputs/control_lower --lr 1e-5 --cond high
     # uncond branch only, on D_acc (or on the base's own demos: --data demos)
-    .venv/bin/python benchmarks/finetune_controls.py --run outputs/control_lower --ratio inf --scales 0
+    .venv/bin/python experiments/finetune_controls.py --run outputs/control_lower --ratio inf --scales 0
     # evaluate a saved checkpoint without training
-    .venv/bin/python benchmarks/finetune_controls.py --checkpoint outputs/controls/x/ckpt --gripper binary
+    .venv/bin/python experiments/finetune_controls.py --checkpoint outputs/controls/x/ckpt --gripper binary
 
-The table in docs/benchmarks.md used iteration 0 of the control run made before the fixes (lower
+The table behind that entry used iteration 0 of the control run made before the fixes (lower
 preferred, linear gripper, lr 1e-4): ``lerobot-prefpi-steer ... --preference.type=height
 --preference.lower=true --env.binary_gripper=false --train.lr=1e-4 --output_dir=outputs/control_lower``
-(the command in docs/benchmarks.md, "Control: the height preference inverted", with those two flags).
+(the inverted height control of that date, with those two flags).
 
 Prints success and the mean carry height over successful rollouts per w; writes
 ``<out>/<name>/results.json`` and the checkpoint.
@@ -98,7 +98,8 @@ def main() -> None:
     from lerobot_prefpi.steering.train import BranchedEpisodes, finetune
 
     name = args.name or (f"eval_{args.checkpoint.parent.name}" if args.checkpoint else
-                         f"{args.data}_{args.cond}_lr{args.lr:g}_r{args.ratio:g}" + ("_demos" if args.with_demos else ""))
+                         f"{args.data}_{args.cond}_lr{args.lr:g}_r{args.ratio:g}"
+                         + ("_demos" if args.with_demos else ""))
     out = args.out / name
     policy, pre, post = load_policy(args.checkpoint or args.base, device="cpu")
     if args.checkpoint is None:
@@ -123,7 +124,8 @@ def main() -> None:
         res = finetune(policy, pre, episodes, uncond, cond,
                        TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, betas=tuple(args.betas)),
                        uncond_ratio=0.0 if math.isinf(args.ratio) else args.ratio, progress=False)
-        print(f"fine-tune {time.perf_counter() - t0:.0f} s, loss {res.final_loss:.4f}, cond share {res.cond_fraction:.3f}")
+        print(f"fine-tune {time.perf_counter() - t0:.0f} s, loss {res.final_loss:.4f}, "
+              f"cond share {res.cond_fraction:.3f}")
         save_checkpoint(policy, pre, post, out / "ckpt")
     env = WidowXEnvConfig(obs_type="state", scene_randomization=0.2, mirror_scene=False,
                           binary_gripper=args.gripper == "binary")

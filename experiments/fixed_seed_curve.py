@@ -7,7 +7,7 @@ policy and every iteration's checkpoint on one seed set (default: the final eval
 with the guidance it was deployed with (pi_0: its one branch), and prints success and the metric
 over successful and over all rollouts, with the ratio to pi_0 on those same scenes.
 
-    .venv/bin/python benchmarks/fixed_seed_curve.py --run outputs/widowx_height/steer
+    .venv/bin/python experiments/fixed_seed_curve.py --run outputs/widowx_height/steer
 
 Rollouts are kept under ``--out`` (default ``<run>/fixed_seed_curve``) and reused by a rerun
 (resumable); ``curve.json`` holds the table. Rollout noise is seeded per block of ``--n-envs``

@@ -1,6 +1,6 @@
 """Where the two branches disagree: the guidance term ``pred_cond - pred_uncond`` by phase of the episode.
 
-    .venv/bin/python benchmarks/guidance_term.py --policy outputs/widowx_height/steer/iter_002/pretrained_model \
+    .venv/bin/python experiments/guidance_term.py --policy outputs/widowx_height/steer/iter_002/pretrained_model \
         --variant cfg:scale=8 --rollouts 12
 
 Rolls a prefpi checkpoint out on the WidowX sim with the given guidance and records, at every
@@ -30,7 +30,7 @@ What the data would have: ``--data RUN`` (no rollouts) prints, for each iteratio
 steering run, the mean action of D+ minus that of D_acc per phase and dimension, in the policy's
 normalised units (the checkpoint trained on that selection gives the units).
 
-    .venv/bin/python benchmarks/guidance_term.py --data outputs/widowx_height/steer
+    .venv/bin/python experiments/guidance_term.py --data outputs/widowx_height/steer
 """
 
 from __future__ import annotations
@@ -71,7 +71,8 @@ def summarize(samples: list[dict], last_steps: int) -> dict:
             late = np.stack([s["g"] for s in sel if s["step"] >= n_steps - last_steps])  # (N, H, A)
             out[f"{phase}/{'success' if ok else 'failure'}"] = {
                 "chunks": len(sel) // n_steps, "abs_by_step": [float(np.mean(by_step[k])) for k in sorted(by_step)],
-                "signed_per_dim": late.mean(axis=(0, 1)).tolist(), "abs_per_dim": np.abs(late).mean(axis=(0, 1)).tolist(),
+                "signed_per_dim": late.mean(axis=(0, 1)).tolist(),
+                "abs_per_dim": np.abs(late).mean(axis=(0, 1)).tolist(),
                 "mean_late": late.mean(axis=0)}
     a = [v["mean_late"] for k, v in out.items() if k.startswith("approach/")]
     c = [v["mean_late"] for k, v in out.items() if k.startswith("carry/")]
@@ -109,7 +110,8 @@ def data_difference(run: Path) -> None:
 
     for sel in sorted(run.glob("iter_*/buffers.json")):
         it_dir = sel.parent
-        stats = next((it_dir / "pretrained_model").glob("policy_preprocessor_step_*_normalizer_processor.safetensors"), None)
+        stats = next((it_dir / "pretrained_model").glob("policy_preprocessor_step_*_normalizer_processor.safetensors"),
+                     None)
         if stats is None:
             continue
         st = load_file(str(stats))
@@ -145,7 +147,8 @@ def main() -> None:
     p.add_argument("--n-envs", type=int, default=6)
     p.add_argument("--seed", type=int, default=5000)
     p.add_argument("--scene", type=float, default=0.2)
-    p.add_argument("--last-steps", type=int, default=3, help="sampling steps (the last ones) for the per-dimension means")
+    p.add_argument("--last-steps", type=int, default=3,
+                   help="sampling steps (the last ones) for the per-dimension means")
     p.add_argument("--out", type=Path, default=None, help="default: <policy>/../guidance_term/<variant>")
     p.add_argument("--by-height", action="store_true", help="also the carry's guidance term by the cube's height")
     args = p.parse_args()
@@ -229,8 +232,8 @@ def main() -> None:
         print(f"approach vs carry, mean g over the last {args.last_steps} steps: cosine {r['cosine']:.2f}, "
               f"norm ratio {r['norm_ratio']:.2f}")
     for b in profile or []:
-        print(f"carry, cube at {100 * b['from']:4.0f}-{100 * b['to']:2.0f} cm: chunks {b['chunks']:4d}  |g| {b['abs']:.3f}"
-              f"  along the carry's mean g {b['along']:+.3f}")
+        print(f"carry, cube at {100 * b['from']:4.0f}-{100 * b['to']:2.0f} cm: chunks {b['chunks']:4d}  "
+              f"|g| {b['abs']:.3f}  along the carry's mean g {b['along']:+.3f}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 Each variant is ``TYPE[:key=value,...]`` with the fields of ``--policy.guidance.*`` (policy/guidance.py):
 
-    .venv/bin/python benchmarks/guidance_variants.py --policy outputs/widowx_height/steer/iter_002/pretrained_model \
+    .venv/bin/python experiments/guidance_variants.py --policy outputs/widowx_height/steer/iter_002/pretrained_model \
         --variants cfg:scale=0 cfg:scale=1 cfg:scale=5 cfg:scale=5,stop=0.5 cfg:scale=8,schedule=linear_decay \
         apg:scale=5,norm_threshold=1,eta=0 cfg_zero_star:scale=5 --rollouts 30
 
@@ -183,8 +183,8 @@ def add_gate_arguments(p: argparse.ArgumentParser) -> None:
                    help="diagnostic, with --gate-gripper-below: guide only while the cube is farther than this from "
                         "the plate horizontally [m]")
     p.add_argument("--place-branch", choices=("cond", "uncond"), default=None,
-                   help="diagnostic, with --gate-gripper-below and --gate-plate-beyond: only the samples with the fingers "
-                        "closed and the cube within that distance of the plate change, to this branch alone")
+                   help="diagnostic, with --gate-gripper-below and --gate-plate-beyond: only the samples with the "
+                        "fingers closed and the cube within that distance of the plate change, to this branch alone")
 
 
 def main() -> None:

@@ -3,13 +3,13 @@
 A diagnostic, not a product option: the gate reads the WidowX sim's own state (the observed gripper
 opening, the cube's pose, the plate's), which a real robot does not observe. It asks whether the
 carry height compounds over iterations when each iteration's rollouts are guided hard only where the
-preference lives, so that they keep the grasp and the place (docs/benchmarks.md, issue 13, fifth
-session: one fine-tune's policy, guided, tops out 1-1.5 cm above its D+'s highest carry).
+preference lives, so that they keep the grasp and the place (docs/experiments.md, 2026-12-19: one
+fine-tune's policy, guided, tops out 1-1.5 cm above its D+'s highest carry).
 The gripper part alone (``--gate-gripper-below`` without the others) is the robot's own signal and is
 now a driver option, ``lerobot-prefpi-steer --guidance_gate_below=0.9`` (the policy's state gate,
 policy/guidance.py), which needs no patch.
 
-    .venv/bin/python benchmarks/oracle_gate_steer.py --gate-gripper-below 0.9 --gate-cube-above 0.06 \\
+    .venv/bin/python experiments/oracle_gate_steer.py --gate-gripper-below 0.9 --gate-cube-above 0.06 \\
         --gate-plate-beyond 0.10 --guided-dims 1,2,3,4,5 -- \\
         --policy.path=outputs/widowx_height/base/checkpoints/last/pretrained_model --env.type=prefpi_widowx ...
 
@@ -18,7 +18,7 @@ its own guidance everywhere (its own state gate, e.g. ``--guidance_gate_below``,
 while the fingers are closed and the cube is within ``--gate-plate-beyond`` of the plate, that branch alone.
 With ``uncond`` and ``--guidance.gate_off_scale=0`` this is the driver's near zone,
 ``--guidance_near_within=0.10 '--guidance_near_dims=[0,1,7,8]'`` (policy/guidance.py), which needs no patch
-(the same rollouts at evaluation: docs/benchmarks.md, issue 13, ninth session).
+(the same rollouts at evaluation: docs/experiments.md, 2026-12-20, the near zone).
 
 Everything after ``--`` goes to ``lerobot-prefpi-steer`` unchanged (resumable with its
 ``--resume=true``); the patch applies to every rollout of the run (the final evaluation and
@@ -38,6 +38,8 @@ from guidance_variants import add_gate_arguments, patch_sampling, widowx_process
 
 def main() -> None:
     argv = sys.argv[1:]
+    if "--" not in argv and {"-h", "--help"} & set(argv):
+        argv = [*argv, "--"]  # the gate options' help
     if "--" not in argv:
         sys.exit("usage: oracle_gate_steer.py [gate options] -- [lerobot-prefpi-steer options]")
     split = argv.index("--")
@@ -48,7 +50,8 @@ def main() -> None:
         sys.exit("oracle_gate_steer.py: --place-branch goes with --gate-plate-beyond "
                  "(the place: the cube within that distance of the plate)")
     if args.gate_gripper_below is None:
-        sys.exit("oracle_gate_steer.py: --gate-gripper-below is required (the gate is: fingers closed, then the other --gate-* flags)")
+        sys.exit("oracle_gate_steer.py: --gate-gripper-below is required "
+                 "(the gate is: fingers closed, then the other --gate-* flags)")
     widowx_process_env()
     print("oracle gate:", patch_sampling(None, args.guided_dims, args.gate_gripper_below, None, args.gate_cube_above,
                                          args.gate_plate_beyond, args.place_branch), flush=True)

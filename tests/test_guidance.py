@@ -217,7 +217,7 @@ def test_state_gate_guides_only_the_samples_below_the_threshold():
 
 
 def test_gate_off_scale_is_the_w_of_the_samples_the_gate_leaves_out():
-    """guidance.gate_off_scale: 0 = the unconditional branch where the gate is off, 1 = today's conditional."""
+    """guidance.gate_off_scale: 0 = the unconditional branch where the gate is off, 1 = the conditional one."""
     u, c = preds()  # (3, 8, 7)
     state = torch.tensor([[-1.0], [0.5], [-0.2]])  # guided 0 and 2, row 1 left out
     g = ClassifierFreeGuidance(CFGConfig(scale=5.0, gate_dim=0, gate_below=0.0, gate_off_scale=0.0))

@@ -1,4 +1,4 @@
-"""benchmarks/guidance_term.py's bookkeeping: the phase of an env step, and the approach-vs-carry summary."""
+"""experiments/guidance_term.py's bookkeeping: the phase of an env step, and the approach-vs-carry summary."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from guidance_term import phase_of, summarize  # noqa: E402
 
 

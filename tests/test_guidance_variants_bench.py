@@ -1,4 +1,4 @@
-"""benchmarks/guidance_variants.py's pure parts: the variant specs and the WidowX guidance gate."""
+"""experiments/guidance_variants.py's pure parts: the variant specs and the WidowX guidance gate."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from guidance_variants import guidance_gate, parse_variant  # noqa: E402
 
 

@@ -1,6 +1,6 @@
 """Why PrefPI moves the behaviour: the selection probability of top-m selection and the tilt.
 
-Numbers for the argument in DESIGN.md §1 ("Why it works") and docs/theory.md, numpy only (no
+Numbers for the argument in docs/theory.md ("Why it works"), numpy only (no
 torch, no scipy), so it can be imported anywhere.
 
 Provenance: the PrefPI paper's argument (preference-guided policy iteration with classifier-free

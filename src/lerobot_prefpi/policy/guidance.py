@@ -26,7 +26,7 @@ the conditional prediction alone; 0: the unconditional one). The threshold is in
 normalised input units (what the model sees; the steering driver's ``--guidance_gate_below`` takes
 the robot's units and converts it with the policy's own preprocessor). On the WidowX sim with the
 gripper opening as the entry: guidance only while the fingers are closed, i.e. while carrying
-(docs/benchmarks.md, issue 13). And one over the action's dimensions: ``unguided_dims`` leaves
+(docs/experiments.md). And one over the action's dimensions: ``unguided_dims`` leaves
 those entries of the action out of guidance at every step, with ``gate_off_scale``'s w (e.g. a
 gripper command taken from one branch while the arm's joints are guided). And one over two observed
 points: the **near zone** (``near_dims``, ``near_within``) leaves out of guidance, with ``gate_off_scale``'s

@@ -345,7 +345,7 @@ class ReferencePenalty(UNetForwardRecord):
     DPOK (Fan et al. 2023) bounds the KL between two diffusion models' denoising processes by this
     squared difference summed over the steps. Both branches are held to pi_0 alike, so their
     difference (what guidance multiplies) stays what D+ and D_acc differ in; holding the
-    unconditional branch alone collapsed the WidowX job (pi_1 3% success, docs/benchmarks.md): the
+    unconditional branch alone collapsed the WidowX job (pi_1 3% success, docs/experiments.md): the
     conditional branch then carried all of the fine-tune's drift, multiplied by w.
     """
 
