@@ -111,8 +111,7 @@ def main() -> None:
                         "e.g. --extra=--guidance.type=apg")
     p.add_argument("--prefpi-extra", action="append", default=[], metavar="OPTION",
                    help="one more lerobot-prefpi-steer option for the PrefPI runs only (repeatable): options the "
-                        "driver "
-                        "refuses for the baselines, e.g. --prefpi-extra=--guidance_gate_below=0.9")
+                        "driver refuses for the baselines, e.g. --prefpi-extra=--weights.regions=8")
     p.add_argument("--out", type=Path, default=ROOT / "outputs/headline")
     p.add_argument("--demos", type=Path, default=ROOT / "outputs/widowx_height/demos",
                    help="the base policy's demonstrations (a LeRobot dataset dir): their highest --metric, read from "

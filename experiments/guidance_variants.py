@@ -46,7 +46,7 @@ def parse_variant(spec: str):
 
     kind, _, rest = spec.partition(":")
     fields: dict = {"type": kind}
-    items, depth, start = [], 0, 0  # split at the commas outside brackets: near_dims=[0,1,7,8] is one item
+    items, depth, start = [], 0, 0  # split at the commas outside brackets: a list value is one item
     for i, ch in enumerate(rest):
         depth += {"[": 1, "]": -1}.get(ch, 0)
         if ch == "," and depth == 0:
@@ -60,8 +60,8 @@ def parse_variant(spec: str):
 
 
 def variant_dir(spec: str) -> str:
-    """A folder name for a variant's rollouts: the spec with its separators replaced, long ones (near_units'
-    lists) cut and made unique by a hash."""
+    """A folder name for a variant's rollouts: the spec with its separators replaced, long ones (lists) cut and
+    made unique by a hash."""
     import hashlib
 
     name = spec.replace(":", "_").replace(",", "_").replace("|", "_").replace("[", "").replace("]", "")
@@ -114,7 +114,7 @@ def patch_sampling(policy, guided_dims: str | None, gate_below: float | None, bo
     ``place_branch`` ("cond" / "uncond", with ``gate_below`` and ``plate_beyond``): instead of the gate
     above, only the samples whose fingers are closed and whose cube is within ``plate_beyond`` of the
     plate change: they take that branch alone; every other sample keeps the policy's own guidance
-    (its own state gate included)."""
+    (its guidance weights included)."""
     import torch
 
     from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance

@@ -5,19 +5,18 @@ opening, the cube's pose, the plate's), which a real robot does not observe. It 
 carry height compounds over iterations when each iteration's rollouts are guided hard only where the
 preference lives, so that they keep the grasp and the place (docs/experiments.md, 2026-12-19: one
 fine-tune's policy, guided, tops out 1-1.5 cm above its D+'s highest carry).
-The gripper part alone (``--gate-gripper-below`` without the others) is the robot's own signal and is
-now a driver option, ``lerobot-prefpi-steer --guidance_gate_below=0.9`` (the policy's state gate,
-policy/guidance.py), which needs no patch.
+The gripper part alone (``--gate-gripper-below`` without the others) became a driver option,
+``lerobot-prefpi-steer --guidance_gate_below=0.9`` (the policy's state gate), removed since with the other
+hand-set regions for the learned guidance weights (``--weights.learned``); it is at commit bcb55e7.
 
     .venv/bin/python experiments/oracle_gate_steer.py --gate-gripper-below 0.9 --gate-cube-above 0.06 \\
         --gate-plate-beyond 0.10 --guided-dims 1,2,3,4,5 -- \\
         --policy.path=outputs/widowx_height/base/checkpoints/last/pretrained_model --env.type=prefpi_widowx ...
 
 With ``--place-branch cond|uncond`` (and ``--gate-gripper-below``, ``--gate-plate-beyond``) the policy keeps
-its own guidance everywhere (its own state gate, e.g. ``--guidance_gate_below``, included) except for the place:
-while the fingers are closed and the cube is within ``--gate-plate-beyond`` of the plate, that branch alone.
-With ``uncond`` and ``--guidance.gate_off_scale=0`` this is the driver's near zone,
-``--guidance_near_within=0.10 '--guidance_near_dims=[0,1,7,8]'`` (policy/guidance.py), which needs no patch
+its own guidance everywhere except for the place: while the fingers are closed and the cube is within
+``--gate-plate-beyond`` of the plate, that branch alone. With ``uncond`` this was the driver's near zone at
+commit bcb55e7, ``--guidance_near_within=0.10 '--guidance_near_dims=[0,1,7,8]' --guidance.gate_off_scale=0``
 (the same rollouts at evaluation: docs/experiments.md, 2026-12-20, the near zone).
 
 Everything after ``--`` goes to ``lerobot-prefpi-steer`` unchanged (resumable with its

@@ -49,26 +49,6 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
     (["--env.type=prefpi_widowx", "--guidance.type=apq"], r"--guidance\.type='apq' is not one of: apg, cfg, cfg_zero_star"),
     (["--env.type=prefpi_widowx", "--top_fraction=1.5"], r"`top_fraction` must be in \(0, 1\], got 1\.5"),
     (["--env.type=prefpi_widowx", "--guidance.join_hold=-1"], r"`guidance\.join_hold` must be a number of chunk entries"),
-    (["--env.type=prefpi_widowx", "--guidance_gate_below=nan"], r"`guidance_gate_below` must be a finite number"),
-    (["--env.type=prefpi_widowx", "--guidance_gate_below=0.9", "--guidance.gate_dim=6", "--guidance.gate_below=0"],
-     r"give the state gate once"),
-    (["--env.type=prefpi_widowx", "--guidance_gate_below=0.9", "--method=ifbc"],
-     r"`guidance_gate_below` gates PrefPI's guidance; --method=ifbc"),
-    (["--env.type=prefpi_widowx", "--guidance.gate_off_scale=0"],
-     r"`guidance.gate_off_scale` is the w of the samples the state gate leaves out \(and of guidance.unguided_dims and "
-     r"the near zone\); set `guidance_gate_below`"),
-    (["--env.type=prefpi_widowx", "--guidance_near_within=0.1"],
-     r"`guidance_near_dims` must be an even-length list of indices into observation.environment_state .*got None"),
-    (["--env.type=prefpi_widowx", "--guidance_near_within=0.1", "--guidance_near_dims=[0,1,7]"],
-     r"`guidance_near_dims` must be an even-length list .*got \[0, 1, 7\]"),
-    (["--env.type=prefpi_widowx", "--guidance_near_within=-1", "--guidance_near_dims=[0,1,7,8]"],
-     r"`guidance_near_within` must be a finite distance > 0 \(the robot's units\) or null, got -1"),
-    (["--env.type=prefpi_widowx", "--guidance_near_dims=[0,1,7,8]"],
-     r"`guidance_near_dims` names the near zone's two points; set `guidance_near_within`"),
-    (["--env.type=prefpi_widowx", "--guidance_near_within=0.1", "--guidance_near_dims=[0,1,7,8]",
-      "--guidance.near_dims=[0,1]", "--guidance.near_within=0.2"], r"give the near zone once"),
-    (["--env.type=prefpi_widowx", "--guidance_near_within=0.1", "--guidance_near_dims=[0,1,7,8]", "--method=dpo"],
-     r"`guidance_near_within` shapes PrefPI's guidance; --method=dpo"),
     (["--env.type=prefpi_widowx", "--train.reference_cond_weight=0.3"],
      r"`train.reference_cond_weight` .* needs `train.reference_weight` > 0"),
 ])
@@ -85,9 +65,13 @@ def test_steer_bad_arguments_end_in_one_line(base, monkeypatch, capsys, tmp_path
 
 @pytest.mark.parametrize("flag", ["--train.branch_difference_weight=0.1", "--guidance.smooth_degree=1",
                                   "--guidance.smooth_from=0.5", "--guidance.carry_after_stop=true",
-                                  "--train.reference_noise_above=0.5", "--train.anchor_dataset=x"])
+                                  "--train.reference_noise_above=0.5", "--train.anchor_dataset=x",
+                                  "--guidance_gate_below=0.9", "--guidance_near_within=0.15",
+                                  "--guidance.unguided_dims=[6]", "--guidance.gate_off_scale=0",
+                                  "--train.reference_state_above=0.9", "--train.reference_hold_before_s=1.0"])
 def test_removed_options_are_unknown_arguments(base, monkeypatch, capsys, tmp_path, flag):
-    """Options measured without a gain and removed: the driver's parser (draccus) refuses them as unknown."""
+    """Options measured without a gain, or hand-set regions replaced by the learned guidance weights, and
+    removed: the driver's parser (draccus) refuses them as unknown."""
     code, err = run_main(monkeypatch, capsys, "steer", [f"--policy.path={base}", "--env.type=prefpi_widowx", flag,
                                                         f"--output_dir={tmp_path / 'out'}"])
     assert code == 2 and "Traceback" not in err, err

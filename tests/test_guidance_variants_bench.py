@@ -40,7 +40,5 @@ def test_variant_specs_decode_to_the_policy_guidance_configs():
     assert type(cfg) is CFGConfig and (cfg.scale, cfg.stop) == (8, 0.5)
     apg = parse_variant("apg:scale=5,norm_threshold=1,eta=0")
     assert type(apg) is APGConfig and (apg.scale, apg.norm_threshold, apg.eta) == (5, 1, 0)
-    near = parse_variant("cfg:scale=8,near_dims=[0,1,7,8],near_within=0.1,near_units=[[1,0],[1,0],[2,0.5],[1,0]]")
-    assert (near.near_dims, near.near_within, near.near_units[2]) == ([0, 1, 7, 8], 0.1, [2, 0.5])
     with pytest.raises(Exception, match="nope"):
         parse_variant("nope:scale=5")

@@ -81,11 +81,6 @@ def test_the_weighted_combination_is_w_per_entry():
     assert g.combine(None, c, 0, 10) is c
     g.weigh(torch.ones(2, 3))
     torch.testing.assert_close(g.combine(u, c, 0, 10), u + 5 * (c - u), rtol=0, atol=0)
-    g.config.unguided_dims = [2]  # folded into the weights: dim 2 takes the conditional branch
-    g.weigh(torch.ones(2, 3))
-    out = g.combine(u, c, 0, 10)
-    torch.testing.assert_close(out[..., 2], c[..., 2])
-    torch.testing.assert_close(out[..., :2], (u + 5 * (c - u))[..., :2])
 
 
 @pytest.fixture(scope="module")

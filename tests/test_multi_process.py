@@ -61,4 +61,4 @@ def test_two_processes_fine_tune_together_and_write_once(base, tmp_path):
         assert train["steps"] == 6
     # resumed with two processes after the end: nothing redone, the summary rewritten once
     steer(base, double, rankings, 2, resume=True)
-    assert files(double) == files(single)
+    assert files(double) == sorted([*files(single), "config_resumed.json"])  # the resumed run's configuration beside

@@ -172,60 +172,6 @@ def test_single_branch_runs_one_unet_pass(dataset):
         hook.remove()
 
 
-def test_state_gate_samples_each_row_guided_or_conditional(dataset):
-    """A gated policy's chunk: the rows whose state passes the gate are the guided chunk's rows, the
-    others the w = 1 chunk's, from the same noise; a gate nobody passes runs one UNet pass per step."""
-    policy = make_policy(dataset, scale=5.0)
-    batch = obs_batch()  # observation.state (3, 2, 4); the gate reads state[:, -1, 2]
-    values = batch["observation.state"][:, -1, 2]
-    below = float(values.sort().values[1]) + 1e-4  # exactly two rows below it
-    gated_rows = values < below
-    assert gated_rows.sum() == 2
-
-    def chunk(**guidance):
-        policy.config.guidance = policy.guidance.config = CFGConfig(**guidance)
-        policy.reset()
-        torch.manual_seed(7)  # same initial noise and DDPM draws in every call
-        return policy.predict_action_chunk({k: v.clone() for k, v in batch.items()})
-
-    guided, cond = chunk(scale=5.0), chunk(scale=1.0)
-    assert not torch.allclose(guided, cond, atol=1e-3)
-    gated = chunk(scale=5.0, gate_dim=2, gate_below=below)
-    torch.testing.assert_close(gated[gated_rows], guided[gated_rows], rtol=0, atol=1e-5)
-    torch.testing.assert_close(gated[~gated_rows], cond[~gated_rows], rtol=0, atol=1e-5)
-    sizes = []
-    hook = policy.backbone.diffusion.unet.register_forward_hook(lambda m, i, o: sizes.append(i[0].shape[0]))
-    try:
-        torch.testing.assert_close(chunk(scale=5.0, gate_dim=2, gate_below=-1e9), cond, rtol=0, atol=1e-5)
-    finally:
-        hook.remove()
-    assert sizes == [3] * policy.backbone.diffusion.num_inference_steps
-    # gate_off_scale = 0: the rows left out are the unconditional (w = 0) chunk's
-    uncond = chunk(scale=0.0)
-    off0 = chunk(scale=5.0, gate_dim=2, gate_below=below, gate_off_scale=0.0)
-    torch.testing.assert_close(off0[gated_rows], guided[gated_rows], rtol=0, atol=1e-5)
-    torch.testing.assert_close(off0[~gated_rows], uncond[~gated_rows], rtol=0, atol=1e-5)
-    # select_action gates too (the current observation, (B, D))
-    policy.config.guidance = policy.guidance.config = CFGConfig(scale=5.0, gate_dim=2, gate_below=below)
-    policy.reset()
-    policy.select_action({k: v[:, -1] for k, v in batch.items()})
-    assert policy.guidance._gate.tolist() == gated_rows.tolist()
-    # the near zone (observation.environment_state's entries 0 and 1, as two 1-d points): the rows within it
-    # are the gate_off_scale chunk's, the others guided; with the gate, guided only where both allow it
-    env = batch["observation.environment_state"][:, -1]
-    distance = (env[:, 0] - env[:, 1]).abs()
-    within = float(distance.sort().values[1]) + 1e-4  # exactly two rows near
-    near_rows = distance < within
-    assert near_rows.sum() == 2
-    zoned = chunk(scale=5.0, near_dims=[0, 1], near_within=within, gate_off_scale=0.0)
-    torch.testing.assert_close(zoned[~near_rows], guided[~near_rows], rtol=0, atol=1e-5)
-    torch.testing.assert_close(zoned[near_rows], uncond[near_rows], rtol=0, atol=1e-5)
-    both = chunk(scale=5.0, gate_dim=2, gate_below=below, gate_off_scale=0.0, near_dims=[0, 1], near_within=within)
-    rows = gated_rows & ~near_rows
-    torch.testing.assert_close(both[rows], guided[rows], rtol=0, atol=1e-5)
-    torch.testing.assert_close(both[~rows], uncond[~rows], rtol=0, atol=1e-5)
-
-
 def test_guidance_window():
     cfg = CFGConfig(scale=4.0, start=0.2, stop=0.6)
     g = ClassifierFreeGuidance(cfg)

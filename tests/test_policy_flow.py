@@ -233,24 +233,6 @@ def test_w0_and_w1_are_lerobots_single_branch_sampling(assets, kind):
                        predict_plain(plain, with_prompt(batch, "cond"), noise))
 
 
-def test_state_gate_on_a_flow_backbone(assets):
-    """guidance.gate_dim / gate_below on pi0.5: rows that pass are the guided chunk's, the others w = 1's."""
-    policy = make_policy(assets, "pi05", scale=5.0)
-    batch, noise = observations(assets, policy), noise_for(policy)
-    values = batch["observation.state"][:, 0]
-    below = float(values.sort().values[1]) + 1e-4  # exactly two of the three rows guided
-    rows = values < below
-    assert rows.sum() == 2
-    guided = policy.predict_action_chunk(batch, noise=noise)
-    policy.config.guidance.scale = 1.0
-    cond = policy.predict_action_chunk(batch, noise=noise)
-    assert not torch.allclose(guided, cond, atol=1e-3)
-    policy.config.guidance = policy.guidance.config = type(policy.config.guidance)(scale=5.0, gate_dim=0, gate_below=below)
-    gated = policy.predict_action_chunk(batch, noise=noise)
-    torch.testing.assert_close(gated[rows], guided[rows], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(gated[~rows], cond[~rows], rtol=1e-4, atol=1e-5)
-
-
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("window", [(0.0, 1.0), (0.34, 1.0)], ids=["all-steps", "window"])
 def test_batched_guidance_equals_two_lerobot_passes(assets, kind, window):

@@ -448,43 +448,25 @@ def test_reference_cond_weight_holds_the_preferred_branch_by_its_own_weight(tmp_
         TrainSettings(reference_cond_weight=0.3)
 
 
-def test_reference_hold_labels_the_frames_by_the_state_and_the_time_before_it_rises():
-    """--train.reference_state_above / reference_hold_before_s as a labelling of one episode: held where
-    the state entry is above the threshold, and in the given seconds before each rise above it."""
-    from lerobot_prefpi.steering.settings import TrainSettings
-    from lerobot_prefpi.steering.train import reference_hold
-
-    assert reference_hold(TrainSettings()) is None
-    gripper = np.array([1, 1, 1, .6, .6, .6, .6, .6, .6, 1, 1, .6, .6, 1], dtype=np.float32)
-    states = np.stack([np.arange(14, dtype=np.float32), gripper], axis=1)  # (L, 2)
-    open_only = reference_hold(TrainSettings(reference_weight=1.0, reference_state_above=0.9))
-    assert open_only(states, 10).tolist() == (gripper > 0.9).tolist()
-    place = reference_hold(TrainSettings(reference_weight=1.0, reference_state_above=0.9, reference_hold_before_s=0.2))
-    assert np.flatnonzero(~place(states, 10)).tolist() == [3, 4, 5, 6]  # frames 7-8 and 11-12 precede a rise
-    assert np.flatnonzero(~place(states, 5)).tolist() == [3, 4, 5, 6, 7, 11]  # 0.2 s at 5 fps: one frame
-    first = reference_hold(TrainSettings(reference_weight=1.0, reference_state_above=5.5, reference_state_dim=0))
-    assert np.flatnonzero(first(states, 10)).tolist() == list(range(6, 14))
-
-
-def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
-    """--train.reference_state_above: the reference penalty counts only the samples whose frame is
-    labelled held (their observation.state entry above the threshold, in the dataset's units), each as
-    much as without the option; a threshold no frame passes is a free fine-tune, one every frame passes
-    the full hold; the share held is recorded; bad settings are refused naming the field."""
+def test_held_weights_weigh_each_frames_reference_penalty(tmp_path):
+    """BranchedEpisodes(held_weights=...) (--train.reference_learned's per-frame weights): each item carries its
+    frame's weight (episodes without one: 1), the reference penalty counts each sample by it, a fine-tune whose
+    weights are all 0 is a free one, all 1 the full hold; the share held is recorded."""
     import copy
 
     from lerobot_prefpi.steering.settings import TrainSettings
-    from lerobot_prefpi.steering.train import ReferencePenalty, finetune, reference_hold
+    from lerobot_prefpi.steering.train import ReferencePenalty, finetune
 
     policy, pre, episodes, uncond, cond, _ = _tiny_branched_policy(tmp_path)
-    settings = TrainSettings(reference_weight=1.0, reference_state_above=0.0)
-    labelled = BranchedEpisodes(episodes.datasets, "[cfg]", held=reference_hold(settings))
-    raw = next(iter(torch.utils.data.DataLoader(labelled, batch_size=4, sampler=BranchMixSampler(
+    ramp = {EpisodeRef(0, e): torch.linspace(0.0, 1.0, 12) for e in (0, 1)}  # episode 2 has none: 1
+    weighted = BranchedEpisodes(episodes.datasets, "[cfg]", held_weights=ramp)
+    for ref in (EpisodeRef(0, 0), EpisodeRef(0, 2)):
+        for frame in (0, 5, 11):
+            held = weighted[Draw(ref, frame, False)]["reference_held"]
+            expected = ramp[ref][frame] if ref in ramp else torch.tensor(1.0)
+            assert held.dtype == torch.float32 and torch.equal(held, expected)
+    raw = next(iter(torch.utils.data.DataLoader(weighted, batch_size=4, sampler=BranchMixSampler(
         uncond, cond, {EpisodeRef(0, e): 12 for e in range(3)}, seed=3))))
-    assert raw["observation.state"].ndim == 3  # (B, n_obs_steps, D): the label is the latest step's
-    assert torch.equal(raw["reference_held"], raw["observation.state"][:, -1, -1] > 0.0)
-    ref0 = EpisodeRef(0, 0)
-    assert torch.equal(labelled.held_frames(ref0), labelled.episode_states(ref0)[:, -1] > 0.0)
     raw.pop("reference_held")
     batch = pre(raw)
 
@@ -505,167 +487,45 @@ def test_reference_state_above_holds_only_the_chosen_frames(tmp_path):
 
     full = penalty_of(None)
     assert full > 0
-    assert penalty_of(torch.ones(4, dtype=torch.bool)) == pytest.approx(full, rel=1e-6)
-    assert penalty_of(torch.zeros(4, dtype=torch.bool)) == 0.0
-    singles = [penalty_of(torch.arange(4) == i) for i in range(4)]
+    assert penalty_of(torch.ones(4)) == pytest.approx(full, rel=1e-6)
+    assert penalty_of(torch.zeros(4)) == 0.0
+    assert penalty_of(torch.full((4,), 0.5)) == pytest.approx(full / 2, rel=1e-5)
+    singles = [penalty_of((torch.arange(4) == i).float()) for i in range(4)]
     assert all(v > 0 for v in singles) and sum(singles) == pytest.approx(full, rel=1e-5)
 
-    def fine_tune(**options):
+    def fine_tune(weights, **options):
         torch.manual_seed(1)
         p = copy.deepcopy(reference).train().requires_grad_(True)
         settings = TrainSettings(steps=6, batch_size=4, lr=1e-2, warmup_steps=0, **options)
-        data = BranchedEpisodes(episodes.datasets, "[cfg]", held=reference_hold(settings))
+        data = BranchedEpisodes(episodes.datasets, "[cfg]", held_weights=weights)
         result = finetune(p, pre, data, uncond, cond, settings, uncond_ratio=0.4, progress=False, reference=reference)
         return torch.cat([q.detach().flatten() for q in p.parameters()]), result
 
-    free, free_result = fine_tune()
-    held, held_result = fine_tune(reference_weight=100.0)
-    none_held, none_result = fine_tune(reference_weight=100.0, reference_state_above=1e6)
-    all_held, all_result = fine_tune(reference_weight=100.0, reference_state_above=-1e6)
-    some_held, some_result = fine_tune(reference_weight=100.0, reference_state_above=0.0)
+    every = {EpisodeRef(0, e): torch.ones(12) for e in range(3)}
+    free, free_result = fine_tune(None)
+    held, held_result = fine_tune(None, reference_weight=100.0)
+    none_held, none_result = fine_tune({ref: 0 * w for ref, w in every.items()}, reference_weight=100.0)
+    all_held, all_result = fine_tune(every, reference_weight=100.0)
+    some_held, some_result = fine_tune(ramp, reference_weight=100.0)
     assert torch.allclose(none_held, free) and torch.allclose(all_held, held)
     assert not torch.allclose(held, free)  # the hold acts, and the partial one differs from both
     assert not torch.allclose(some_held, free) and not torch.allclose(some_held, held)
     assert math.isnan(free_result.held_fraction) and held_result.held_fraction == 1.0
     assert none_result.held_fraction == 0.0 and all_result.held_fraction == 1.0
     assert 0.0 < some_result.held_fraction < 1.0
-
-    with pytest.raises(ValueError, match=r"train.reference_state_above.*needs `train.reference_weight` > 0.*got 0.0"):
-        TrainSettings(reference_state_above=0.9)
-    with pytest.raises(ValueError, match=r"train.reference_state_above.*finite.*got nan"):
-        TrainSettings(reference_weight=1.0, reference_state_above=float("nan"))
-    with pytest.raises(ValueError, match=r"train.reference_hold_before_s.*>= 0.*got -1"):
-        TrainSettings(reference_weight=1.0, reference_state_above=0.9, reference_hold_before_s=-1.0)
-    with pytest.raises(ValueError, match=r"train.reference_hold_before_s.*set that too.*got 1.0"):
-        TrainSettings(reference_weight=1.0, reference_hold_before_s=1.0)
-    bad_dim = TrainSettings(steps=1, batch_size=4, warmup_steps=0, reference_weight=1.0, reference_state_above=0.0,
-                            reference_state_dim=99)
-    with pytest.raises(ValueError, match=r"train.reference_state_dim.*observation.state of size \d+.*got 99"):
-        finetune(copy.deepcopy(reference).train().requires_grad_(True), pre, episodes, uncond, cond, bad_dim,
+    # --train.reference_learned without the weights is refused, named
+    unweighted = TrainSettings(steps=1, batch_size=4, warmup_steps=0, reference_weight=1.0, reference_learned=True)
+    with pytest.raises(ValueError, match=r"train.reference_learned.*needs each frame's learned guidance weights"):
+        finetune(copy.deepcopy(reference).train().requires_grad_(True), pre, episodes, uncond, cond, unweighted,
                  uncond_ratio=0.4, progress=False, reference=reference)
-    unlabelled = TrainSettings(steps=1, batch_size=4, warmup_steps=0, reference_weight=1.0, reference_state_above=0.0)
-    with pytest.raises(ValueError, match=r"reference_state_above.*needs the episodes' frame labels"):
-        finetune(copy.deepcopy(reference).train().requires_grad_(True), pre, episodes, uncond, cond, unlabelled,
-                 uncond_ratio=0.4, progress=False, reference=reference)
-
-
-def test_guidance_gate_below_converts_the_robots_units_with_the_policys_stats():
-    """--guidance_gate_below: robot units -> the policy's normalised units, by its own normaliser."""
-    from types import SimpleNamespace
-
-    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
-    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
-
-    from lerobot_prefpi.policy.guidance import CFGConfig
-    from lerobot_prefpi.steering.state_gate import gated, normalised_state_value
-
-    feature = {"observation.state": PolicyFeature(FeatureType.STATE, (3,))}
-    stats = {"observation.state": {"min": np.array([0.0, 0.0, 0.5]), "max": np.array([1.0, 2.0, 1.0]),
-                                   "mean": np.array([0.0, 0.0, 0.8]), "std": np.array([1.0, 1.0, 0.05])}}
-    for mode, expected in ((NormalizationMode.MIN_MAX, 2 * (0.9 - 0.5) / 0.5 - 1), (NormalizationMode.MEAN_STD, 2.0)):
-        pre = PolicyProcessorPipeline(steps=[NormalizerProcessorStep(features=feature, norm_map={FeatureType.STATE: mode},
-                                                                    stats=stats)])
-        assert normalised_state_value(pre, 3, -1, 0.9) == pytest.approx(expected, abs=1e-5)
-        assert normalised_state_value(pre, 3, 2, 0.9) == pytest.approx(expected, abs=1e-5)
-    with pytest.raises(ValueError, match=r"guidance_gate_dim.*size 3.*got 3"):
-        normalised_state_value(pre, 3, 3, 0.9)
-    policy_config = SimpleNamespace(input_features=feature)
-    base = CFGConfig(scale=16.0, stop=0.5)
-    out = gated(base, policy_config, pre, 0.9, -1)
-    assert (out.scale, out.stop, out.gate_dim, out.gate_below) == (16.0, 0.5, -1, pytest.approx(2.0))
-    assert base.gate_dim is None and gated(base, policy_config, pre, None, -1) is base  # the run's own config kept
-    with pytest.raises(ValueError, match=r"guidance_gate_below.*observation\.state.*does not take"):
-        gated(base, SimpleNamespace(input_features={}), pre, 0.9, -1)
-
-
-def test_guidance_gate_below_gates_every_deployed_policy(tmp_path, monkeypatch):
-    """The driver deploys pi_0 (its rollouts) and pi_1 (its checkpoint) with the gate in the policy's units
-    (and the near zone with the map from them to the robot's)."""
-    import json
-
-    from helpers import widowx_base_policy
-    from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
-    from lerobot_prefpi.steering.checkpoints import load_policy
-    from lerobot_prefpi.steering.preferences import FileSource
-    from lerobot_prefpi.steering.state_gate import normalised_state_value
-    from test_steering_e2e import make_cfg, rankings_dir, run
-
-    base = widowx_base_policy(tmp_path / "widowx")
-    _, pre, _ = load_policy(base, device="cpu")
-    expected = normalised_state_value(pre, 7, -1, 0.9)
-    seen = []
-    observe = ClassifierFreeGuidance.observe
-
-    def spy(self, state, batch=None):
-        gate = observe(self, state, batch)
-        seen.append((self.config.gate_dim, self.config.gate_below, None if gate is None else gate.shape[0]))
-        return gate
-
-    monkeypatch.setattr(ClassifierFreeGuidance, "observe", spy)
-    cfg = make_cfg(base, tmp_path / "run", guidance_gate_below=0.9, guidance_near_within=0.1,
-                   guidance_near_dims=[0, 1, 7, 8])
-    cfg.iterations, cfg.rollouts, cfg.env.episode_length = 1, 4, 6
-    run(cfg, FileSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json")))
-    assert seen and all(d == -1 and b == pytest.approx(expected) and n == 2 for d, b, n in seen), seen[:3]
-    saved = json.loads((tmp_path / "run" / "iter_000" / "pretrained_model" / "config.json").read_text())["guidance"]
-    assert saved["gate_dim"] == -1 and saved["gate_below"] == pytest.approx(expected)
-    assert saved["scale"] == cfg.guidance.scale and cfg.guidance.gate_dim is None
-    # the near zone (the cube within 10 cm of the plate): the distance in metres, the map back from the policy's units
-    from lerobot_prefpi.steering.state_gate import near_units
-
-    assert (saved["near_feature"], saved["near_dims"], saved["near_within"]) == (
-        "observation.environment_state", [0, 1, 7, 8], 0.1)
-    units = near_units(pre, "observation.environment_state", 10, [0, 1, 7, 8])
-    assert np.allclose(saved["near_units"], units) and len(units) == 4
-    assert cfg.guidance.near_dims is None
-    state = json.loads((tmp_path / "run" / "state.json").read_text())["settings"]
-    assert state["guidance_gate_below"] == 0.9 and state["guidance_gate_dim"] == -1
-
-
-def test_guidance_near_within_writes_the_zone_in_the_robots_units():
-    """--guidance_near_within / _dims: the policy's config carries the distance in the robot's units and
-    the affine map from its normalised entries back to them (its own normaliser, MIN_MAX or MEAN_STD)."""
-    from types import SimpleNamespace
-
-    import torch
-    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
-    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline, TransitionKey, create_transition
-
-    from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
-    from lerobot_prefpi.steering.state_gate import gated, near_units
-
-    key = "observation.environment_state"
-    feature = {key: PolicyFeature(FeatureType.ENV, (4,)), "observation.state": PolicyFeature(FeatureType.STATE, (2,))}
-    stats = {key: {"min": np.array([0.0, -1.0, 0.5, 0.2]), "max": np.array([1.0, 1.0, 2.5, 0.2]),
-                   "mean": np.array([0.3, 0.0, 1.0, 0.2]), "std": np.array([0.5, 2.0, 0.25, 0.0])},
-             "observation.state": {"min": np.zeros(2), "max": np.ones(2), "mean": np.zeros(2), "std": np.ones(2)}}
-    raw = torch.tensor([[0.2, 0.4, 1.4, 0.2], [0.9, -0.6, 0.7, 0.2]])  # two samples, robot units
-    for mode in (NormalizationMode.MIN_MAX, NormalizationMode.MEAN_STD):
-        pre = PolicyProcessorPipeline(steps=[NormalizerProcessorStep(
-            features=feature, norm_map={FeatureType.ENV: mode, FeatureType.STATE: mode}, stats=stats)])
-        norm = pre.steps[0](create_transition(observation={key: raw}))[TransitionKey.OBSERVATION][key]
-        units = torch.tensor(near_units(pre, key, 4, [0, 2]))  # (2, 2): [scale, offset] per entry
-        torch.testing.assert_close(norm[:, [0, 2]] * units[:, 0] + units[:, 1], raw[:, [0, 2]], rtol=0, atol=1e-5)
-        out = gated(CFGConfig(scale=8.0), SimpleNamespace(input_features=feature), pre, None, -1, 0.5, [0, 1, 2, 3])
-        assert (out.near_feature, out.near_dims, out.near_within, out.gate_dim) == (key, [0, 1, 2, 3], 0.5, None)
-        # in the guidance object the zone is measured in the robot's units: entries 0 and 1 are 0.2 apart in
-        # sample 0 (near), 1.5 in sample 1 (far); in either normalisation's units they are not
-        out.near_dims, out.near_within = [0, 1], 1.0
-        out.near_units = near_units(pre, key, 4, [0, 1])
-        assert ClassifierFreeGuidance(out).observe(None, {key: norm}).tolist() == [False, True]
-    # an entry that never varied (std 0: LeRobot's normaliser divides by its eps) still maps back
-    units = torch.tensor(near_units(pre, key, 4, [3]))
-    torch.testing.assert_close(norm[:, 3] * units[0, 0] + units[0, 1], raw[:, 3], rtol=0, atol=1e-5)
-    with pytest.raises(ValueError, match=r"guidance_near_dims.*size 4.*got \[0, 4\]"):
-        near_units(pre, key, 4, [0, 4])
-    with pytest.raises(ValueError, match=r"guidance_near_within.*observation\.environment_state.*does not take"):
-        gated(CFGConfig(), SimpleNamespace(input_features={}), pre, None, -1, 0.5, [0, 1])
 
 
 def test_a_run_recorded_with_removed_settings_at_their_old_defaults_resumes():
-    """--train.branch_difference_weight, reference_noise_above, anchor_dataset and guidance.smooth_degree,
-    smooth_from, carry_after_stop (removed): a run's state that records them at their old defaults resumes as
-    without them; recorded at anything else, they are a change, named."""
+    """--train.branch_difference_weight, reference_noise_above, anchor_dataset, reference_state_above /
+    reference_state_dim / reference_hold_before_s, --guidance_gate_below / --guidance_gate_dim and
+    guidance.smooth_degree, smooth_from, carry_after_stop, the state gate, the near zone, unguided_dims and
+    gate_off_scale (removed): a run's state that records them at their old defaults resumes as without them;
+    recorded at anything else, they are a change, named."""
     import json
     from types import SimpleNamespace
 
@@ -677,10 +537,24 @@ def test_a_run_recorded_with_removed_settings_at_their_old_defaults_resumes():
 
     cfg = SimpleNamespace(train=TrainSettings(), guidance=CFGConfig(scale=8.0, stop=0.5))
     now = {"train.seed": 0, "guidance": json.loads(json.dumps(draccus.encode(cfg.guidance)))}
+    hand_set = {"gate_dim": None, "gate_below": None, "gate_off_scale": 1.0, "unguided_dims": None,
+                "near_feature": "observation.environment_state", "near_dims": None, "near_within": None,
+                "near_units": None}
     old = {**now, "train.branch_difference_weight": 0.0, "train.reference_noise_above": 0.0,
-           "train.anchor_dataset": None,
-           "guidance": {**now["guidance"], "smooth_degree": None, "smooth_from": 0.0, "carry_after_stop": False}}
+           "train.anchor_dataset": None, "train.reference_state_above": None, "train.reference_state_dim": -1,
+           "train.reference_hold_before_s": 0.0, "guidance_gate_below": None, "guidance_gate_dim": -1,
+           "guidance": {**now["guidance"], "smooth_degree": None, "smooth_from": 0.0, "carry_after_stop": False,
+                        **hand_set}}
     assert changed_settings(old, now, cfg) == {}
+    # the hand-set regions at the values the hand-set recipe used: each a change, named
+    for key, value in (("train.reference_state_above", 0.9), ("train.reference_state_dim", 0),
+                       ("train.reference_hold_before_s", 1.0), ("guidance_gate_below", 0.9), ("guidance_gate_dim", 6)):
+        assert changed_settings({**old, key: value}, now, cfg) == {key: (value, _GONE)}, key
+    for field, value in (("gate_dim", -1), ("gate_below", 0.52), ("gate_off_scale", 0.0), ("unguided_dims", [6]),
+                         ("near_feature", "observation.state"), ("near_dims", [0, 1, 7, 8]), ("near_within", 0.15),
+                         ("near_units", [[0.1, 0.3]] * 4)):
+        assert list(changed_settings({**old, "guidance": {**old["guidance"], field: value}}, now, cfg)) == [
+            "guidance"], field
     assert changed_settings({**old, "train.branch_difference_weight": 0.1}, now, cfg) == {
         "train.branch_difference_weight": (0.1, _GONE)}
     assert changed_settings({**old, "train.anchor_dataset": "demos"}, now, cfg) == {

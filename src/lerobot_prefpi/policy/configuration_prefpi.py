@@ -197,13 +197,6 @@ class PrefPIConfig(PreTrainedConfig):
             raise ValueError(f"`policy.condition_embed_dim` must be > 0, got {self.condition_embed_dim}.")
         if not isinstance(self.guidance, GuidanceConfig):
             raise ValueError(f"`policy.guidance` must be a GuidanceConfig, got {type(self.guidance).__name__}.")
-        off = getattr(self.guidance, "gate_off_scale", 1.0)
-        g = self.guidance
-        if (off != 1.0 and getattr(g, "gate_dim", None) is None and not getattr(g, "unguided_dims", None)
-                and getattr(g, "near_dims", None) is None):
-            raise ValueError(f"`policy.guidance.gate_off_scale` is the w of the samples the state gate leaves out (and of "
-                             f"unguided_dims and the near zone); set policy.guidance.gate_dim / gate_below, unguided_dims "
-                             f"or near_dims / near_within too, or leave it 1 (got {off}).")
         paths = ("embedding", "mlp")
         if self.condition_path not in paths:
             raise ValueError(f"`policy.condition_path` must be one of {paths}, got {self.condition_path!r}.")
@@ -221,7 +214,7 @@ class PrefPIConfig(PreTrainedConfig):
                 f"`policy.tokenizer_name` / `policy.vlm_size` apply to the flow backbones (pi0, pi05, smolvla); "
                 f"the backbone is {self.backbone_type!r}."
             )
-        if getattr(self.guidance, "join_hold", 0) != 0 and self.is_flow:
+        if self.guidance.join_hold != 0 and self.is_flow:
             raise ValueError(f"`policy.guidance.join_hold` applies to the diffusion backbone; the backbone is "
                              f"{self.backbone_type!r}: leave it 0.")
         if self.guidance_weights is not None and self.is_flow:

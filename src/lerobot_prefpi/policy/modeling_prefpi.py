@@ -177,13 +177,13 @@ class PrefPIPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Guided action chunk, (B, n_action_steps, action_dim)."""
-        self.guidance.observe(batch.get(OBS_STATE), batch)  # the state gate / near zone, when set
+        self.guidance.observe()  # a new chunk: the last one's guidance weights forgotten
         return self.backbone.predict_action_chunk(batch, **kwargs)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Next guided action, (B, action_dim); a new chunk is sampled when the queue is empty."""
-        self.guidance.observe(batch.get(OBS_STATE), batch)  # the state gate / near zone read the current observation
+        self.guidance.observe()  # a chunk sampled now gets its own guidance weights
         return self.backbone.select_action(batch, **kwargs)
 
     def _get_default_peft_targets(self) -> dict[str, Any] | None:

@@ -12,7 +12,6 @@ LeRobot robot through the adapter interface).
 from __future__ import annotations
 
 import datetime as dt
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig
 
 from lerobot_prefpi.policy.configuration_prefpi import read_config
-from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig, check_near_zone
+from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.settings import DPOSettings, TrainSettings, WeightsSettings
 
@@ -32,6 +31,10 @@ from lerobot_prefpi.steering.settings import DPOSettings, TrainSettings, Weights
 METHODS = ("prefpi", "ifbc", "dpo")
 MIXES = ("branch", "episode")
 CONDITION_PATHS = ("embedding", "mlp")
+# SteerConfig run settings an older version had, with their defaults there (the state gate in the robot's units: a
+# hand-set region, replaced by --weights.learned): a resumed run whose state records one of them at that default
+# resumes (steering/loop.py); the command line refuses them
+REMOVED_RUN_SETTINGS = {"guidance_gate_below": None, "guidance_gate_dim": -1}
 
 
 @dataclass
@@ -113,15 +116,6 @@ class SteerConfig:
     # where to guide, learned from each iteration's ranked rollouts: --weights.learned=true deploys
     # w(s, d) = 1 + (w - 1) m(s, d) with m fit on D+ against the unconditional branch's data and a null (steering/weights.py)
     weights: WeightsSettings = field(default_factory=WeightsSettings)
-    # guide each deployed PrefPI policy only while observation.state[guidance_gate_dim] is below this, in the
-    # robot's units (the WidowX gripper opening: 0.9 = while the fingers are closed, i.e. carrying); null: always
-    guidance_gate_below: float | None = None
-    guidance_gate_dim: int = -1  # the observation.state entry the gate reads (negative: from the end)
-    # no guidance (gate_off_scale's w) while two observed points are closer than this, in the robot's units: e.g.
-    # the WidowX's cube and plate, 0.10 m apart horizontally (--guidance_near_dims=[0,1,7,8]): the place; null: never
-    guidance_near_within: float | None = None
-    guidance_near_dims: list[int] | None = None  # 2k entries of guidance_near_feature: one point, then the other
-    guidance_near_feature: str = "observation.environment_state"
     condition_path: str = "embedding"  # embedding | mlp: the condition path when --policy.path is a plain checkpoint
     eval_rollouts: int = 0  # rollouts of the final policy pi_K into iter_K/ (no ranking, no training); 0 = none
     # with eval_rollouts: also roll out the starting policy pi_0 on the final evaluation's env seeds
@@ -158,22 +152,6 @@ class SteerConfig:
             self.dataset.repo_id = f"local/{self.output_dir.name}"
         self.validate()
 
-    def _check_near(self) -> None:
-        within, dims = self.guidance_near_within, self.guidance_near_dims
-        if within is None:
-            if dims is not None:
-                raise ValueError(f"`guidance_near_dims` names the near zone's two points; set `guidance_near_within` (the "
-                                 f"distance, the robot's units) too, or leave it null (got {dims!r}).")
-            return
-        check_near_zone(dims, within, self.guidance_near_feature, "guidance_near_dims", "guidance_near_within",
-                        " (the robot's units) or null")
-        if getattr(self.guidance, "near_dims", None) is not None:
-            raise ValueError("give the near zone once: `guidance_near_within` / `guidance_near_dims` (the robot's units; the "
-                             "driver converts them) or `guidance.near_dims` / `near_within` (with near_units), not both.")
-        if self.method != "prefpi":
-            raise ValueError(f"`guidance_near_within` shapes PrefPI's guidance; --method={self.method} deploys its policy "
-                             "unguided. Unset it.")
-
     def validate(self) -> None:
         if self.policy is None or self.policy.pretrained_path is None:
             raise ValueError("give the starting policy with --policy.path=<checkpoint dir> (prefpi or a plain "
@@ -203,17 +181,6 @@ class SteerConfig:
             raise ValueError(f"`mix` must be one of {MIXES}, got {self.mix!r}.")
         if self.action_margin is not None and not (0.0 <= self.action_margin < 10.0):
             raise ValueError(f"`action_margin` must be in [0, 10) normalised action units or null, got {self.action_margin}.")
-        if self.guidance_gate_below is not None:
-            if not math.isfinite(self.guidance_gate_below):
-                raise ValueError(f"`guidance_gate_below` must be a finite number (the robot's units) or null, got "
-                                 f"{self.guidance_gate_below}.")
-            if getattr(self.guidance, "gate_dim", None) is not None:
-                raise ValueError("give the state gate once: `guidance_gate_below` (the robot's units; the driver "
-                                 "converts it) or `guidance.gate_dim`/`gate_below` (normalised units), not both.")
-            if self.method != "prefpi":
-                raise ValueError(f"`guidance_gate_below` gates PrefPI's guidance; --method={self.method} deploys "
-                                 "its policy unguided. Unset it.")
-        self._check_near()
         if self.weights.learned and self.method != "prefpi":
             raise ValueError(f"`weights.learned` weighs PrefPI's guidance; --method={self.method} deploys its policy "
                              "unguided. Unset it.")
@@ -224,13 +191,6 @@ class SteerConfig:
         if self.train.reference_learned and not self.weights.learned:
             raise ValueError("`train.reference_learned` holds frames by the learned guidance weights; set "
                              "`weights.learned=true` too, or leave it false.")
-        off = getattr(self.guidance, "gate_off_scale", 1.0)
-        if (off != 1.0 and self.guidance_gate_below is None and getattr(self.guidance, "gate_dim", None) is None
-                and not getattr(self.guidance, "unguided_dims", None) and self.guidance_near_within is None
-                and getattr(self.guidance, "near_dims", None) is None):
-            raise ValueError(f"`guidance.gate_off_scale` is the w of the samples the state gate leaves out (and of "
-                             f"guidance.unguided_dims and the near zone); set `guidance_gate_below` (or guidance.gate_dim / "
-                             f"gate_below), guidance.unguided_dims or `guidance_near_within` too, or leave it 1 (got {off}).")
         if self.post_success_steps < 0:
             raise ValueError(f"`post_success_steps` must be >= 0, got {self.post_success_steps}.")
         if self.condition_path not in CONDITION_PATHS:

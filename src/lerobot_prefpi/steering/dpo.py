@@ -48,8 +48,8 @@ def dpo_finetune(policy, preprocessor, episodes: BranchedEpisodes, preferred: Se
 
     ``reference``: with ``settings.reference_weight > 0``, the frozen starting policy pi_0: the loss adds that
     weight times the mean squared difference of the policy's and pi_0's noise predictions on the winners' and
-    the losers' frames (the same DPOK penalty PrefPI and IFBC get; the frames ``settings`` holds: all of them,
-    or those ``--train.reference_state_above`` picks)."""
+    the losers' frames (the same DPOK penalty PrefPI and IFBC get; each frame by its ``reference_held`` weight
+    where ``episodes`` carries one, else all of them)."""
     if not preferred or not negative:
         raise ValueError(f"dpo needs preferred and negative rollouts, got {len(preferred)} and {len(negative)}.")
     anchor = reference if reference is not None and settings.reference_weight > 0 else None

@@ -54,12 +54,11 @@ from lerobot_prefpi.ranking import (
 from lerobot_prefpi.steering import report
 from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
 from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, set_guidance
-from lerobot_prefpi.steering.config import SteerConfig
+from lerobot_prefpi.steering.config import REMOVED_RUN_SETTINGS, SteerConfig
 from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
 from lerobot_prefpi.steering.methods import finetune_method
 from lerobot_prefpi.steering.rollout import EpisodeRecord, PolicyRunner, finished_episodes, rollout_episodes
 from lerobot_prefpi.steering.settings import REMOVED_TRAIN_SETTINGS, TrainSettings
-from lerobot_prefpi.steering.state_gate import gated
 from lerobot_prefpi.steering.targets import RolloutTarget, max_episode_steps
 from lerobot_prefpi.steering.train import TrainResult
 
@@ -235,8 +234,6 @@ class SteeringRun:
                                         guidance=self._deployed_guidance() if first else None,
                                         condition_path=self.cfg.condition_path,
                                         config=self.cfg.policy if first else None)
-        if first and self.cfg.guidance_gate_below is not None:
-            set_guidance(policy, self._deployed_guidance(policy, pre))
         return policy, pre, post
 
     def _train_start(self, k: int, policy, pre, post):
@@ -379,7 +376,7 @@ class SteeringRun:
             result = finetune_method(cfg.method, policy, pre, {it: self.iter_dir(it) / "dataset" for it in
                                                               buffers.iterations()}, buffers, cfg,
                                      desc=f"iter {k} {cfg.method}", reference=self._reference(k), held_weights=held)
-            set_guidance(policy, self._deployed_guidance(policy, pre))  # pi_{k+1}'s (baselines: the uncond branch)
+            set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s (baselines: the uncond branch)
             if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)
         if weights is not None:
@@ -428,16 +425,9 @@ class SteeringRun:
         logger.info("iteration %d: pi_%d samples within action_bounds %s (normalised units)", k, k + 1,
                     [[round(lo, 3), round(hi, 3)] for lo, hi in policy.config.action_bounds])
 
-    def _deployed_guidance(self, policy=None, pre=None) -> GuidanceConfig:
-        """PrefPI deploys --guidance (with ``policy`` and its preprocessor: and --guidance_gate_below,
-        converted to its normalised units); the baselines their unconditional branch (w = 0)."""
-        if self.cfg.method != "prefpi":
-            return CFGConfig(scale=0.0)
-        if policy is None:
-            return self.cfg.guidance
-        cfg = self.cfg
-        return gated(cfg.guidance, policy.config, pre, cfg.guidance_gate_below, cfg.guidance_gate_dim,
-                     cfg.guidance_near_within, cfg.guidance_near_dims, cfg.guidance_near_feature)
+    def _deployed_guidance(self) -> GuidanceConfig:
+        """PrefPI deploys --guidance; the baselines their unconditional branch (w = 0)."""
+        return self.cfg.guidance if self.cfg.method == "prefpi" else CFGConfig(scale=0.0)
 
     def _record_config(self) -> None:
         """``output_dir/config.json``: the run's whole configuration, as draccus encodes it (the recipe file and the
@@ -479,12 +469,12 @@ class SteeringRun:
 # (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
 _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "uncond_window", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
-                 "guidance_gate_below", "guidance_gate_dim", "env", "gym", "robot", "dpo", "weights")
+                 "env", "gym", "robot", "dpo", "weights")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
-                   "seed", "ema_decay", "reference_weight", "reference", "init", "reference_state_above",
-                   "reference_state_dim", "reference_hold_before_s", "reference_cond_weight", "reference_learned")
+                   "seed", "ema_decay", "reference_weight", "reference", "init", "reference_cond_weight",
+                   "reference_learned")
 # settings (and guidance fields) an older version had and this one removed, with the default they had there: a
-# run's state that records one of them at that default resumes as without it
+# run's state that records one of them at that default resumes as without it (SteerConfig's own: REMOVED_RUN_SETTINGS)
 _REMOVED = ((TrainSettings, REMOVED_TRAIN_SETTINGS), (CFGConfig, REMOVED_GUIDANCE_FIELDS))
 
 
@@ -496,12 +486,15 @@ def changed_settings(before: dict[str, Any], now: dict[str, Any], cfg: SteerConf
     """The settings a resume may not change, ``{key: (was, now)}``. A setting (or a field of one, e.g. a
     guidance option) that a later version of the package added counts as unchanged at its default, so a
     run started before an upgrade still resumes; set to anything else it is a change. One that a later
-    version removed (``_REMOVED``) counts as unchanged where the state records it at its old default."""
+    version removed (``REMOVED_RUN_SETTINGS``, ``_REMOVED``) counts as unchanged where the state records it at its
+    old default."""
     changed = {}
     for key in sorted(set(before) | set(now)):
         owner, name = (cfg.train, key[len("train."):]) if key.startswith("train.") else (cfg, key)
         if key not in now:  # recorded, and this version has no such setting
-            if before[key] is not None and not _removed_at_default(owner, name, before[key]):
+            removed = (_removed_at_default(owner, name, before[key]) if owner is cfg.train
+                       else name in REMOVED_RUN_SETTINGS and before[key] == REMOVED_RUN_SETTINGS[name])
+            if before[key] is not None and not removed:
                 changed[key] = (before[key], _GONE)
         elif key not in before:
             if now[key] != _encoded_default(owner, name):

@@ -14,7 +14,6 @@ from lerobot_prefpi.steering.train import (
     TrainResult,
     check_dataset_features,
     finetune,
-    reference_hold,
     training_view,
 )
 
@@ -47,7 +46,7 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
                 for it, root in dataset_roots.items()}
     prefpi = method == "prefpi"
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb,
-                                held=reference_hold(cfg.train), held_weights=held_weights if prefpi else None)
+                                held_weights=held_weights if prefpi else None)
     with training_view(policy, cfg.train, desc) as model:
         return _finetune_method(method, model, preprocessor, episodes, buffers, cfg, desc, reference)
 

@@ -16,7 +16,10 @@ REFERENCE_CHOICES = ("start", "previous")
 INIT_CHOICES = ("previous", "start")
 # --train.* settings an older version had, with their defaults there (measured without a gain, removed): a resumed
 # run whose state records one of them at that default resumes (steering/loop.py); the command line refuses them
-REMOVED_TRAIN_SETTINGS = {"anchor_dataset": None, "branch_difference_weight": 0.0, "reference_noise_above": 0.0}
+# (reference_state_above / _dim / hold_before_s: the penalty held by the task's phases, a hand-set region replaced by
+# --train.reference_learned)
+REMOVED_TRAIN_SETTINGS = {"anchor_dataset": None, "branch_difference_weight": 0.0, "reference_noise_above": 0.0,
+                          "reference_state_above": None, "reference_state_dim": -1, "reference_hold_before_s": 0.0}
 
 
 @dataclass
@@ -39,20 +42,11 @@ class TrainSettings:
     # frames (same noise and timesteps; DPOK's bound on the KL between the two denoising processes); 0 = off
     reference_weight: float = 0.0
     # with reference_weight > 0: that penalty's weight on the [cfg] branch's samples (D+), the unconditional
-    # branch's staying reference_weight; None = reference_weight for both. With the state gate's
-    # gate_off_scale = 0 the [cfg] branch acts only where the gate guides, so it can be held less
+    # branch's staying reference_weight; None = reference_weight for both
     reference_cond_weight: float | None = None
     # the policy that penalty holds the fine-tune to: start = pi_0 (every iteration) | previous = pi_k (a trust
     # region per iteration: the shift may compound over iterations, the drift too)
     reference: str = "start"
-    # with reference_weight > 0: hold only the training frames whose own observation.state[reference_state_dim]
-    # is above this, in the dataset's units (e.g. the gripper opening: the approach and the release held, the
-    # carry, gripper closed on the object, free); None = every frame
-    reference_state_above: float | None = None
-    reference_state_dim: int = -1  # the observation.state entry --train.reference_state_above reads (-1 = last)
-    # with reference_state_above: also hold the frames up to this many seconds before that entry next rises above
-    # it (for the gripper: the descent and the release), so that only the lift and the transport are free
-    reference_hold_before_s: float = 0.0
     # with reference_weight > 0 and --weights.learned: hold each training frame by 1 - max_d m(s, d), the learned
     # guidance weights of that iteration (the frames where the preference lives train free, the rest is held)
     reference_learned: bool = False
@@ -96,22 +90,6 @@ class TrainSettings:
         if self.reference_learned and self.reference_weight <= 0:
             raise ValueError(f"`train.reference_learned` weighs the reference penalty's frames; it needs "
                              f"`train.reference_weight` > 0, got {self.reference_weight}.")
-        if self.reference_learned and self.reference_state_above is not None:
-            raise ValueError("`train.reference_learned` and `train.reference_state_above` both choose the frames the "
-                             "reference penalty holds; give one.")
-        if self.reference_state_above is None and self.reference_hold_before_s != 0:
-            raise ValueError(f"`train.reference_hold_before_s` extends the frames `train.reference_state_above` holds; "
-                             f"set that too, or leave it 0 (got {self.reference_hold_before_s}).")
-        if self.reference_state_above is not None:
-            if not math.isfinite(self.reference_state_above):
-                raise ValueError(f"`train.reference_state_above` must be a finite number (or None = every frame), "
-                                 f"got {self.reference_state_above}.")
-            if not (math.isfinite(self.reference_hold_before_s) and self.reference_hold_before_s >= 0):
-                raise ValueError(f"`train.reference_hold_before_s` must be a finite number >= 0 [s], "
-                                 f"got {self.reference_hold_before_s}.")
-            if self.reference_weight <= 0:
-                raise ValueError(f"`train.reference_state_above` chooses the frames the reference penalty holds; it "
-                                 f"needs `train.reference_weight` > 0, got {self.reference_weight}.")
         if self.init not in INIT_CHOICES:
             raise ValueError(f"`train.init` must be one of {INIT_CHOICES}, got {self.init!r}.")
         if self.reference not in REFERENCE_CHOICES:

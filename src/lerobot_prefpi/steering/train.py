@@ -18,7 +18,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
@@ -41,18 +40,13 @@ class BranchedEpisodes(torch.utils.data.Dataset):
         token: the condition token (``"[cfg]"``).
         cache_mb: keep items read from the datasets in memory up to this many MiB (items are not
             modified: each draw gets a shallow copy with its own ``task``).
-        held: labels an episode's frames for the reference penalty, ``(states (L, D), fps) -> (L,)``
-            bool (:func:`reference_hold`); each item then has ``reference_held`` (a bool tensor).
-        held_weights: instead of ``held``, each episode's per-frame penalty weights, (L,) float (episodes
-            absent from it: 1); each item then has ``reference_held`` (a float tensor).
+        held_weights: each episode's per-frame reference-penalty weights, (L,) float (episodes absent from it:
+            1; ``--train.reference_learned``); each item then has ``reference_held`` (a float tensor).
     """
 
-    def __init__(self, datasets: dict[int, object], token: str, cache_mb: int = 0, held=None,
+    def __init__(self, datasets: dict[int, object], token: str, cache_mb: int = 0,
                  held_weights: dict[EpisodeRef, torch.Tensor] | None = None):
-        if held is not None and held_weights is not None:
-            raise ValueError("BranchedEpisodes: give `held` (a labelling) or `held_weights` (per-frame weights), not both.")
-        self.datasets, self.token, self.held, self.held_weights = datasets, token, held, held_weights
-        self._held: dict[EpisodeRef, torch.Tensor] = {}
+        self.datasets, self.token, self.held_weights = datasets, token, held_weights
         self._starts = {
             it: [int(v) for v in ds.meta.episodes["dataset_from_index"]] for it, ds in datasets.items()
         }
@@ -62,19 +56,6 @@ class BranchedEpisodes(torch.utils.data.Dataset):
     def episode_length(self, ref: EpisodeRef) -> int:
         eps = self.datasets[ref.iteration].meta.episodes
         return int(eps["length"][ref.episode])
-
-    def episode_states(self, ref: EpisodeRef) -> torch.Tensor:
-        """The episode's ``observation.state`` column, (L, D), one row per frame."""
-        ds, start = self.datasets[ref.iteration], self._starts[ref.iteration][ref.episode]
-        rows = ds.hf_dataset.select_columns("observation.state")[start:start + self.episode_length(ref)]
-        return torch.stack([torch.as_tensor(v) for v in rows["observation.state"]])
-
-    def held_frames(self, ref: EpisodeRef) -> torch.Tensor:
-        """``held``'s labels of the episode's frames, (L,) bool (computed once per episode)."""
-        if ref not in self._held:
-            fps = self.datasets[ref.iteration].meta.fps
-            self._held[ref] = torch.as_tensor(np.asarray(self.held(self.episode_states(ref).numpy(), fps), dtype=bool))
-        return self._held[ref]
 
     def __getitem__(self, draw: Draw) -> dict:
         it = draw.episode.iteration
@@ -87,9 +68,7 @@ class BranchedEpisodes(torch.utils.data.Dataset):
                 self._cache[key], self._cache_left = item, self._cache_left - size
         task = strip_condition(item["task"], self.token)
         out = {**item, "task": add_condition(task, self.token) if draw.conditioned else task}
-        if self.held is not None:
-            out["reference_held"] = self.held_frames(draw.episode)[draw.frame]
-        elif self.held_weights is not None:
+        if self.held_weights is not None:
             weights = self.held_weights.get(draw.episode)
             out["reference_held"] = torch.tensor(1.0) if weights is None else weights[draw.frame].float()
         return out
@@ -213,8 +192,6 @@ def finetune(policy, preprocessor, episodes: BranchedEpisodes, uncond: Sequence[
         if accelerator.num_processes > 1:
             raise ValueError("`train.reference_weight` runs in one process; it got "
                              f"{accelerator.num_processes} (launch without accelerate / torchrun, or set it to 0).")
-        if settings.reference_state_above is not None:
-            check_state_dim(policy.config, settings.reference_state_dim)
         penalty = ReferencePenalty(policy, reference)
     try:
         return _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, accelerator, settings,
@@ -234,13 +211,10 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
     bar = tqdm(range(settings.steps), desc=desc, disable=not (progress and accelerator.is_main_process))
     for step in bar:
         raw = next(batches)
-        held = raw.pop("reference_held", None)  # (B,) bool, from the episodes' labels (reference_hold)
+        held = raw.pop("reference_held", None)  # (B,) float: each frame's penalty weight (held_weights)
         if penalty is not None and held is None and settings.reference_learned:
             raise ValueError("`train.reference_learned` needs each frame's learned guidance weights: build "
                              "BranchedEpisodes with held_weights (the driver does, with --weights.learned=true).")
-        if penalty is not None and held is None and settings.reference_state_above is not None:
-            raise ValueError("`train.reference_state_above` needs the episodes' frame labels: build BranchedEpisodes "
-                             "with held=reference_hold(settings).")
         batch = preprocessor(raw)
         with accelerator.autocast():
             loss, info = model(batch)
@@ -274,39 +248,6 @@ def _train_steps(model, policy, preprocessor, loader, optimizer, scheduler, acce
     if accelerator.num_processes > 1:
         check_synchronised(accelerator, [p for p in policy.parameters() if p.requires_grad])
     return result
-
-
-def check_state_dim(policy_config, dim: int) -> None:
-    """``--train.reference_state_dim`` must index the policy's ``observation.state``."""
-    feature = policy_config.input_features.get("observation.state")
-    if feature is None:
-        raise ValueError("`train.reference_state_above` reads observation.state, which the policy's input features "
-                         f"lack (they are {sorted(policy_config.input_features)}); unset it.")
-    size = feature.shape[-1]
-    if not -size <= dim < size:
-        raise ValueError(f"`train.reference_state_dim` must index observation.state of size {size} "
-                         f"(-{size} .. {size - 1}), got {dim}.")
-
-
-def reference_hold(settings: TrainSettings):
-    """The frames ``--train.reference_state_above`` holds, as a labelling of one episode:
-    ``(states (L, D), fps) -> (L,) bool`` — True where ``states[:, reference_state_dim]`` is above the
-    threshold (the dataset's units; with the gripper opening: open), and in the
-    ``reference_hold_before_s`` seconds before each rise above it (the descent and release before the
-    gripper opens). None (every frame held) when the threshold is unset."""
-    if settings.reference_state_above is None:
-        return None
-    dim, above, before_s = settings.reference_state_dim, settings.reference_state_above, settings.reference_hold_before_s
-
-    def label(states, fps: float) -> np.ndarray:
-        held = np.asarray(states)[:, dim] > above
-        before = int(round(before_s * fps))
-        if before > 0:
-            for rise in np.flatnonzero(~held[:-1] & held[1:]) + 1:
-                held[max(0, rise - before):rise] = True
-        return held
-
-    return label
 
 
 class UNetForwardRecord:

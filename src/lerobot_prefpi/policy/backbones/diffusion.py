@@ -264,7 +264,7 @@ class GuidedDiffusionPolicy(DiffusionPolicy):
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """LeRobot's ``select_action``; with ``guidance.join_hold`` a new chunk's first entries are held to what
         the previous chunk planned for the same time steps."""
-        hold = getattr(self.diffusion.guidance.config, "join_hold", 0)
+        hold = self.diffusion.guidance.config.join_hold
         if len(self._queues[ACTION]) > 0:
             return super().select_action(batch, noise=noise)
         k = self.config.n_action_steps  # the previous chunk's entry k is the new chunk's entry 0
