@@ -36,7 +36,8 @@ def train_args(demos: Path, out: Path, steps: int, batch: int, dims: str, num_wo
         "--dataset.repo_id=local/widowx_height_demos", f"--dataset.root={demos}",
         "--policy.horizon=16", "--policy.n_action_steps=4", "--policy.n_obs_steps=2", f"--policy.down_dims=[{dims}]",
         "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10",
-        '--policy.normalization_mapping={"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ACTION": "MIN_MAX", "ENV": "MIN_MAX"}',
+        ('--policy.normalization_mapping={"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", '
+         '"ACTION": "MIN_MAX", "ENV": "MIN_MAX"}'),
         "--policy.optimizer_lr=1e-3", f"--policy.scheduler_warmup_steps={min(200, steps // 10)}",
         f"--batch_size={batch}", f"--steps={steps}", f"--save_freq={steps}", f"--log_freq={max(50, steps // 10)}",
         f"--num_workers={num_workers}", f"--output_dir={out}",

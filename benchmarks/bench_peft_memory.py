@@ -91,7 +91,8 @@ def part1() -> list[dict]:
           f"{'act/sample (x12)':>18s} {'ckpt (x12)':>14s}")
     for r in rows:
         static = r["weights_gb"] + r["grads_gb"] + r["adam_gb"]
-        print(f"{r['setting']:12s} {r['trainable']:>15,d} {r['weights_gb']:8.2f} {r['grads_gb']:7.2f} {r['adam_gb']:7.2f} "
+        print(f"{r['setting']:12s} {r['trainable']:>15,d} {r['weights_gb']:8.2f} {r['grads_gb']:7.2f} "
+              f"{r['adam_gb']:7.2f} "
               f"{static:7.2f} {r['act_per_sample_gb']:7.2f} ({12 * r['act_per_sample_gb']:6.1f}) "
               f"{r['act_per_sample_ckpt_gb']:5.2f} ({12 * r['act_per_sample_ckpt_gb']:5.1f})")
     return rows
@@ -156,7 +157,8 @@ def main() -> None:
     if args.part in (None, 1):
         result["full_size"] = part1()
     if args.part in (None, 2):
-        print(f"== one fine-tune step on this CPU (batch {args.batch}, median of {args.steps - 1}), a fresh process each ==")
+        print(f"== one fine-tune step on this CPU (batch {args.batch}, median of {args.steps - 1}), "
+              "a fresh process each ==")
         result["measured"] = part2(args.batch, args.steps)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))

@@ -7,7 +7,8 @@ fine-tune — and prints the per-phase times the driver records in `metrics.json
     # after the README's main job (uses its base policy):
     .venv/bin/python benchmarks/bench_steer_iteration.py
     # any policy, paper settings (50 rollouts, 3000 steps at batch 12):
-    .venv/bin/python benchmarks/bench_steer_iteration.py --policy outputs/widowx_height/base/checkpoints/last/pretrained_model \
+    .venv/bin/python benchmarks/bench_steer_iteration.py --policy \
+outputs/widowx_height/base/checkpoints/last/pretrained_model \
         --rollouts 50 --steps 3000 --batch-size 12
 
 Goal: <= 6 minutes for 50 rollouts plus the fine-tune on a 2-core CPU (measured: docs/results.md, "Components").
@@ -72,7 +73,8 @@ def main() -> None:
     inner = sum(m["timing_s"].values())
     print(f"{'sum':>8}: {inner:8.1f} s  ({inner / 60:.2f} min; goal <= 6 min)")
     print(f"{'process':>8}: {total:8.1f} s  (incl. start-up, imports, env creation)")
-    print(f"success {100 * m['success_rate']:.0f}% (detector; --mark-all-successful overrides it for selection), D_acc {m['buffers']['accumulated']}, D+ {m['buffers']['preferred']}")
+    print(f"success {100 * m['success_rate']:.0f}% (detector; --mark-all-successful overrides it for selection), "
+          f"D_acc {m['buffers']['accumulated']}, D+ {m['buffers']['preferred']}")
 
 
 if __name__ == "__main__":

@@ -119,7 +119,8 @@ def main() -> None:
         print(f"\n{run}\n{'iter':>4} {'group':>10} {'n':>3} {'max cm':>7} {'mean cm':>8} {'held':>5} {'jerk mm':>8}"
               f" {'join mrad':>10} {'inside mrad':>12}")
         for r in rows:
-            joins = (f" {1000 * r['join']:10.1f} {1000 * r['inside']:12.1f}" if "join" in r else f" {'-':>10} {'-':>12}")
+            joins = (f" {1000 * r['join']:10.1f} {1000 * r['inside']:12.1f}" if "join" in r
+                     else f" {'-':>10} {'-':>12}")
             print(f"{r['iteration']:>4} {r['group']:>10} {r['n']:>3} {100 * r['max']:7.1f} {100 * r['mean']:8.1f} "
                   f"{r['held']:5.0f} {1000 * r['jerk']:8.2f}" + joins)
     if args.json is not None:

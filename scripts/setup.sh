@@ -83,6 +83,8 @@ if [ "$venv" != "$root/.venv" ]; then
     { echo "#!$root/.venv/bin/python"; tail -n +2 "$f"; } > ".venv/bin/$name.tmp"
     chmod +x ".venv/bin/$name.tmp"; mv ".venv/bin/$name.tmp" ".venv/bin/$name"
   done
+  # ruff (the test extra's linter, run by scripts/test.sh) is a native binary, not a script: link it as it is.
+  if [ -x "$venv/bin/ruff" ]; then ln -sfn "$venv/bin/ruff" .venv/bin/ruff; fi
 fi
 .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e "$root" 2>/dev/null \
   || .venv/bin/python -m pip install -q --no-deps -e "$root"

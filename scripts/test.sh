@@ -13,6 +13,11 @@ if ! bash scripts/install_browser.sh; then
 fi
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
 export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
+# Lint first (ruff, from the test extra; its rules are pyproject's [tool.ruff]): any finding fails the run.
+if ! .venv/bin/ruff check .; then
+  echo "test.sh: ruff check found errors (listed above); fix them (.venv/bin/ruff check .) before the tests run" >&2
+  exit 1
+fi
 set +e
 .venv/bin/python -m pytest "$@"
 rc=$?

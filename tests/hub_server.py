@@ -368,7 +368,8 @@ class LoopbackHub:
             setenv("HF_TOKEN", token)
             old_endpoint = constants.ENDPOINT
             setattr_(constants, "ENDPOINT", self.endpoint)
-            setattr_(constants, "HUGGINGFACE_CO_URL_TEMPLATE", self.endpoint + "/{repo_id}/resolve/{revision}/{filename}")
+            setattr_(constants, "HUGGINGFACE_CO_URL_TEMPLATE",
+                     self.endpoint + "/{repo_id}/resolve/{revision}/{filename}")
             setattr_(constants, "HF_URL_HOSTS", frozenset(constants.HF_URL_HOSTS | {HOST}))
             setattr_(constants, "HF_HUB_OFFLINE", False)
             setattr_(constants, "HF_HUB_DISABLE_XET", True)

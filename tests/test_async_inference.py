@@ -82,8 +82,9 @@ def test_lerobots_policy_server_serves_a_guided_prefpi_checkpoint(checkpoint, tm
 
         combined = []
         real = policy.guidance.combine
-        monkeypatch.setattr(policy.guidance, "combine",
-                            lambda u, c, step, n: combined.append((u is not None, c is not None)) or real(u, c, step, n))
+        monkeypatch.setattr(
+            policy.guidance, "combine",
+            lambda u, c, step, n: combined.append((u is not None, c is not None)) or real(u, c, step, n))
         rng = np.random.default_rng(0)
         raw = {"a": 0.1, "b": -0.2, "c": 0.3, "d": 0.0, "cam": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
                "task": TASK}

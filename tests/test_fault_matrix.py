@@ -67,7 +67,8 @@ def person(rankings: Path, out: Path, waited: dict) -> None:
         if f.exists():
             continue
         rollouts = out / f"iter_{k:03d}" / "rollouts"
-        ready = k == 0 or (len(list(rollouts.glob("ep_*.json"))) == N and not (rollouts.parent / "ranking.json").exists())
+        ready = k == 0 or (len(list(rollouts.glob("ep_*.json"))) == N
+                           and not (rollouts.parent / "ranking.json").exists())
         if not ready:
             return
         waited.setdefault(k, time.monotonic())

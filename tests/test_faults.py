@@ -101,8 +101,8 @@ def test_a_run_started_before_an_upgrade_resumes_while_the_new_settings_keep_the
     run(one_iteration(base, out, resume=True), src)
     newer = one_iteration(base, out, resume=True)
     newer.train.reference_cond_weight = 0.3
-    with pytest.raises(ValueError, match=r"other settings \(train.reference_cond_weight: was not recorded \(its default\), "
-                                         r"now 0.3\)"):
+    with pytest.raises(ValueError, match=r"other settings \(train.reference_cond_weight: was not recorded "
+                                         r"\(its default\), now 0.3\)"):
         run(newer, src)
     state = read_json(out / "state.json")
     state["settings"]["guidance"].pop("join_hold", None)

@@ -221,7 +221,8 @@ def test_hub_semantics_errors_and_listing(tmp_path):
         assert err.value.response.status_code == 400
         c2 = api.create_commit("me/data", [CommitOperationDelete("d/"), CommitOperationAdd("new.txt", b"n")],
                                commit_message="prune", repo_type="dataset", revision="b", parent_commit=c.oid)
-        assert api.list_repo_files("me/data", repo_type="dataset", revision="b") == [".gitattributes", "new.txt", "top.txt"]
+        assert api.list_repo_files("me/data", repo_type="dataset", revision="b") == [".gitattributes", "new.txt",
+                                                                                     "top.txt"]
         assert hub.refs("me/data", "dataset") == {"branches": {"main": c.oid, "b": c2.oid}, "tags": {"v1": c.oid}}
         with pytest.raises(HfHubHTTPError) as err:  # parent_commit no longer the head
             api.create_commit("me/data", [CommitOperationAdd("z", b"z")], commit_message="stale",

@@ -148,7 +148,8 @@ def test_two_steering_iterations_with_the_preset_end_to_end(assets, tmp_path):  
     policy_cfg = PreTrainedConfig.from_pretrained(tmp_path / "start")
     policy_cfg.pretrained_path = tmp_path / "start"
     gcfg = GymTargetConfig(id=gym_id, task=TASK, obs_map={"agent_pos": "agent_pos",
-                                                          "environment_state": "environment_state", "cam": "pixels/cam"})
+                                                          "environment_state": "environment_state",
+                                                          "cam": "pixels/cam"})
     cfg = SteerConfig(policy=policy_cfg, gym=gcfg, preference=MetricPreference(metric="return"), iterations=2,
                       rollouts=2, n_envs=2, post_success_steps=1, output_dir=tmp_path / "steer", progress=False)
     cfg.train.steps, cfg.train.batch_size = 2, 2

@@ -67,7 +67,8 @@ def test_import_is_cheap():
             "bad=[m for m in sys.modules if m.startswith('lerobot_prefpi') and ('modeling' in m or 'backbones' in m "
             "or 'steering' in m)]; "
             "assert not bad, bad; assert 'mujoco' not in sys.modules; "
-            "from lerobot.configs.policies import PreTrainedConfig; assert 'prefpi' in PreTrainedConfig.get_known_choices()")
+            "from lerobot.configs.policies import PreTrainedConfig; "
+            "assert 'prefpi' in PreTrainedConfig.get_known_choices()")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

@@ -497,7 +497,8 @@ def test_init_start_fine_tunes_pi_0_every_iteration(base, tmp_path, monkeypatch)
     assert len(seen) == K >= 2
     start = {k: v for k, v in load_policy(base)[0].state_dict().items() if "condition_embedding" not in k}
     for k, (weights, _, settings) in enumerate(seen):
-        assert all(torch.equal(weights[n], v) for n, v in start.items()), f"iteration {k}'s fine-tune did not start at pi_0"
+        assert all(torch.equal(weights[n], v) for n, v in start.items()), \
+            f"iteration {k}'s fine-tune did not start at pi_0"
         assert settings.init == "start" and settings.ema_decay == 0.5
     assert seen[-1][1] >= seen[0][1]  # D_acc kept growing
     pi_1 = load_policy(out / "iter_000" / "pretrained_model")[0].state_dict()

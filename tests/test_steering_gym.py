@@ -94,6 +94,7 @@ def test_goal_dict_env_through_obs_map(tmp_path):
     ranking = json.loads((tmp_path / "steer" / "iter_000" / "ranking.json").read_text())
     assert "return" in m["metrics"] and ranking["source"] == "metric:return"
     returns = {int(k): v for k, v in ranking["scores"].items()}
-    succ = {e: json.loads((tmp_path / f"steer/iter_000/rollouts/ep_{e:04d}.json").read_text())["success"] for e in returns}
+    succ = {e: json.loads((tmp_path / f"steer/iter_000/rollouts/ep_{e:04d}.json").read_text())["success"]
+            for e in returns}
     ordered_ok = [e for e in ranking["order"] if succ[e]]
     assert [returns[e] for e in ordered_ok] == sorted((returns[e] for e in ordered_ok), reverse=True)

@@ -250,7 +250,8 @@ def test_prefpi_trains_the_unconditional_branch_on_d_acc_and_ifbc_on_d_plus(tmp_
     later = Buffers(40, 40, accumulated=[EpisodeRef(0, 0), EpisodeRef(0, 2), EpisodeRef(1, 1)],
                     preferred=[EpisodeRef(0, 2), EpisodeRef(1, 1)])
     cfg.uncond_window = 1
-    methods_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000", 1: tmp_path / "iter_001"}, later, cfg)
+    methods_mod.finetune_method("prefpi", policy, None, {0: tmp_path / "iter_000", 1: tmp_path / "iter_001"}, later,
+                                cfg)
     assert seen["uncond"] == [EpisodeRef(1, 1)]
     assert seen["cond"] == [EpisodeRef(0, 2), EpisodeRef(1, 1)]
     cfg.uncond_window = None

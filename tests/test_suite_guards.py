@@ -33,7 +33,8 @@ def test_a_hanging_test_fails_and_the_next_one_still_runs(tmp_path):
         def test_after():
             pass
     """))
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-c", str(ROOT / "pyproject.toml"), "--rootdir", str(tmp_path),
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-c", str(ROOT / "pyproject.toml"),
+                           "--rootdir", str(tmp_path),
                            "-p", "no:cacheprovider", "-o", "timeout=3", "-o", "faulthandler_timeout=0",
                            str(tmp_path / "test_hang.py")],
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)

@@ -218,8 +218,8 @@ class PrefPIConfig(PreTrainedConfig):
             raise ValueError(f"`policy.guidance.join_hold` applies to the diffusion backbone; the backbone is "
                              f"{self.backbone_type!r}: leave it 0.")
         if self.guidance_weights is not None and self.is_flow:
-            raise ValueError(f"`policy.guidance_weights` (learned where-to-guide weights) apply to the diffusion backbone; "
-                             f"the backbone is {self.backbone_type!r}: leave it null.")
+            raise ValueError(f"`policy.guidance_weights` (learned where-to-guide weights) apply to the diffusion "
+                             f"backbone; the backbone is {self.backbone_type!r}: leave it null.")
         if (self.condition_path != "embedding" or self.action_bounds is not None) and self.is_flow:
             raise ValueError(
                 f"`policy.condition_path` / `policy.action_bounds` apply to the diffusion backbone; the backbone "

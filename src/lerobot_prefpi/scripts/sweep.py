@@ -59,8 +59,8 @@ def sweep(cfg: SweepConfig):
 
     with closing_all([make_target(cfg.env) for _ in range(cfg.n_envs)]) as targets:
         return guidance_sweep(cfg.policy.pretrained_path, targets, cfg.scales, cfg.rollouts, cfg.output_dir,
-                              metric=cfg.metric or targets[0].default_metric, seed=cfg.seed, max_steps=cfg.max_steps, device=cfg.device,
-                              progress=cfg.progress)
+                              metric=cfg.metric or targets[0].default_metric, seed=cfg.seed, max_steps=cfg.max_steps,
+                              device=cfg.device, progress=cfg.progress)
 
 
 def main() -> None:

@@ -54,7 +54,8 @@ class GymTargetConfig:
     id: str = ""  # gymnasium id, e.g. FetchPickAndPlace-v4
     package: str | None = None  # module imported first so the id is registered (gymnasium_robotics, ...)
     kwargs: dict = field(default_factory=dict)  # gym.make keyword arguments (JSON)
-    obs_map: dict[str, str] = field(default_factory=dict)  # raw key -> agent_pos | environment_state | pixels/<cam> (JSON)
+    # raw key -> agent_pos | environment_state | pixels/<cam> (JSON)
+    obs_map: dict[str, str] = field(default_factory=dict)
     success_key: str = "is_success"  # info key of per-step success
     task: str = ""  # language task recorded in datasets; default the env's
     fps: int = 10  # control rate [Hz]
@@ -92,7 +93,8 @@ class DatasetOutputConfig:
 class SteerConfig:
     """PrefPI's Algorithm 1 for K iterations of N rollouts from a starting policy."""
 
-    policy: PreTrainedConfig | None = None  # --policy.path=<checkpoint dir>: prefpi or a plain diffusion/pi0/pi05/smolvla one
+    # --policy.path=<checkpoint dir>: prefpi or a plain diffusion/pi0/pi05/smolvla one
+    policy: PreTrainedConfig | None = None
     env: EnvConfig | None = None  # a target (exactly one of env, gym, robot): --env.type=prefpi_widowx, ...
     gym: GymTargetConfig | None = None  # a target: any gymnasium id, --gym.id=... --gym.obs_map=...
     robot: RobotConfig | None = None  # a target: a LeRobot robot, --robot.type=prefpi_widowx250, ...
@@ -111,10 +113,12 @@ class SteerConfig:
     # successful rollouts, the same policy D+'s newest came from, so the branches differ by the ranking alone);
     # null: all of D_acc (the paper's)
     uncond_window: int | None = None
-    # the guidance each deployed PrefPI policy samples with: --guidance.type=cfg|apg|cfg_zero_star, .scale, .start, .stop, .schedule
+    # the guidance each deployed PrefPI policy samples with: --guidance.type=cfg|apg|cfg_zero_star, .scale, .start,
+    # .stop, .schedule
     guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))
     # where to guide, learned from each iteration's ranked rollouts: --weights.learned=true deploys
-    # w(s, d) = 1 + (w - 1) m(s, d) with m fit on D+ against the unconditional branch's data and a null (steering/weights.py)
+    # w(s, d) = 1 + (w - 1) m(s, d) with m fit on D+ against the unconditional branch's data and a null
+    # (steering/weights.py)
     weights: WeightsSettings = field(default_factory=WeightsSettings)
     condition_path: str = "embedding"  # embedding | mlp: the condition path when --policy.path is a plain checkpoint
     eval_rollouts: int = 0  # rollouts of the final policy pi_K into iter_K/ (no ranking, no training); 0 = none
@@ -123,7 +127,8 @@ class SteerConfig:
     eval_base: bool = False
     train: TrainSettings = field(default_factory=TrainSettings)  # the fine-tune per iteration (--train.*)
     dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only (--dpo.*)
-    # diffusion: pi_{k+1} may sample this far (normalised units) beyond what any successful rollout reached, per action dimension; null: the starting box
+    # diffusion: pi_{k+1} may sample this far (normalised units) beyond what any successful rollout reached, per action
+    # dimension; null: the starting box
     action_margin: float | None = None
 
     # ---- Rollouts
@@ -159,7 +164,8 @@ class SteerConfig:
         targets = [n for n in ("env", "gym", "robot") if getattr(self, n) is not None]
         if len(targets) != 1:
             raise ValueError(
-                f"give exactly one rollout target (--env.type=..., --gym.id=... or --robot.type=...), got {targets or 'none'}."
+                "give exactly one rollout target (--env.type=..., --gym.id=... or --robot.type=...), "
+                f"got {targets or 'none'}."
             )
         if self.method not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}, got {self.method!r}.")
@@ -176,18 +182,20 @@ class SteerConfig:
         if self.uncond_ratio < 0:
             raise ValueError(f"`uncond_ratio` must be >= 0, got {self.uncond_ratio}.")
         if self.uncond_window is not None and (isinstance(self.uncond_window, bool) or self.uncond_window < 1):
-            raise ValueError(f"`uncond_window` must be an integer >= 1 (or null = all of D_acc), got {self.uncond_window!r}.")
+            raise ValueError(f"`uncond_window` must be an integer >= 1 (or null = all of D_acc), "
+                             f"got {self.uncond_window!r}.")
         if self.mix not in MIXES:
             raise ValueError(f"`mix` must be one of {MIXES}, got {self.mix!r}.")
         if self.action_margin is not None and not (0.0 <= self.action_margin < 10.0):
-            raise ValueError(f"`action_margin` must be in [0, 10) normalised action units or null, got {self.action_margin}.")
+            raise ValueError(f"`action_margin` must be in [0, 10) normalised action units or null, "
+                             f"got {self.action_margin}.")
         if self.weights.learned and self.method != "prefpi":
             raise ValueError(f"`weights.learned` weighs PrefPI's guidance; --method={self.method} deploys its policy "
                              "unguided. Unset it.")
         kind = getattr(self.policy, "backbone_type", getattr(self.policy, "type", None))
         if self.weights.learned and kind in ("pi0", "pi05", "smolvla"):
-            raise ValueError(f"`weights.learned` (learned guidance weights) applies to diffusion policies; --policy.path "
-                             f"holds a {kind} policy. Unset it.")
+            raise ValueError(f"`weights.learned` (learned guidance weights) applies to diffusion policies; "
+                             f"--policy.path holds a {kind} policy. Unset it.")
         if self.train.reference_learned and not self.weights.learned:
             raise ValueError("`train.reference_learned` holds frames by the learned guidance weights; set "
                              "`weights.learned=true` too, or leave it false.")

@@ -145,13 +145,14 @@ def check_dataset_features(policy_config, features: dict, root: Path) -> None:
     for key, feat in wanted.items():
         have = features.get(key)
         if have is None:
-            raise ValueError(f"dataset {root} has no feature {key!r}, which the policy needs (it has "
-                             f"{sorted(k for k in features if not k.startswith(('timestamp', 'frame_', 'episode_', 'index', 'task_')))}).")
+            has = sorted(k for k in features if not k.startswith(('timestamp', 'frame_', 'episode_', 'index', 'task_')))
+            raise ValueError(f"dataset {root} has no feature {key!r}, which the policy needs (it has {has}).")
         shape = tuple(have["shape"])
         if key.startswith("observation.image") and len(shape) == 3 and have.get("names", [None])[0] == "height":
             shape = (shape[2], shape[0], shape[1])  # stored HWC, the policy's features are CHW
         if shape != tuple(feat.shape):
-            raise ValueError(f"dataset {root}: feature {key!r} has shape {shape}, the policy expects {tuple(feat.shape)}.")
+            raise ValueError(f"dataset {root}: feature {key!r} has shape {shape}, "
+                             f"the policy expects {tuple(feat.shape)}.")
 
 
 def build_optimizer(params, settings: TrainSettings):

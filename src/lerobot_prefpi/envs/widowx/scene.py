@@ -95,8 +95,8 @@ def build_spec(max_render_size: int = 256) -> mujoco.MjSpec:
     )
 
     world = spec.worldbody
-    world.add_light(name="top", pos=[0.3, 0.0, 1.2], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=False,
-                    diffuse=[0.6, 0.6, 0.6])
+    world.add_light(name="top", pos=[0.3, 0.0, 1.2], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                    castshadow=False, diffuse=[0.6, 0.6, 0.6])
     world.add_geom(
         name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.45, 0.5, 0.02], pos=[0.2, 0.0, -0.02],
         rgba=[0.55, 0.45, 0.35, 1.0], friction=[1.0, 0.005, 0.0001],

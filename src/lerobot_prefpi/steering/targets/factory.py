@@ -56,7 +56,8 @@ def make_target(
             importlib.import_module(env.package_name)
         kwargs = {"fps": env.fps, **kwargs, "gym_kwargs": {**env.gym_kwargs, **kwargs.get("gym_kwargs", {})}}
         env = env.gym_id
-    is_widowx = env == WIDOWX_GYM_ID if isinstance(env, str) else (env.spec is not None and env.spec.id == WIDOWX_GYM_ID)
+    is_widowx = (env == WIDOWX_GYM_ID if isinstance(env, str)
+                 else (env.spec is not None and env.spec.id == WIDOWX_GYM_ID))
     if is_widowx:  # keeps the WidowX metrics and detector whatever else is passed (task, fps, ...)
         return WidowXSimTarget(env if isinstance(env, gym.Env) else None, **kwargs)
     return GymTarget(env, **kwargs)
