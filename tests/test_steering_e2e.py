@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -518,3 +519,30 @@ def test_policy_overrides_on_the_command_line_reach_the_deployed_policy(base, tm
     run(cfg, src)
     saved = json.loads((out / "iter_000" / "pretrained_model" / "config.json").read_text())
     assert saved["backbone"]["n_action_steps"] == 2 and saved["backbone"]["horizon"] == 8
+
+
+def test_record_video_keeps_frames_of_a_file_ranked_run(base, tmp_path, capsys):
+    """--record_video=true: the rollouts of a run ranked without watching (a file, a scorer) keep what people
+    watch, so lerobot-prefpi-rank can show them later; without it, the rank CLI says how to get them."""
+    from lerobot_prefpi.ranking_ui.video import views_in
+    from lerobot_prefpi.scripts import rank
+
+    rankings = rankings_dir(tmp_path)
+    for record, name in ((True, "with"), (False, "without")):
+        cfg = make_cfg(base, tmp_path / name, record_video=record)
+        cfg.iterations = 1
+        run(cfg, FileSource(str(rankings / "iter_{iteration:03d}.json")))
+        rollouts = tmp_path / name / "iter_000" / "rollouts"
+        views = views_in(rollouts, 0)
+        assert bool(views) is record, views
+    path, key = next(iter(views_in(tmp_path / "with" / "iter_000" / "rollouts", 0).values()))
+    with np.load(path) as data:
+        frames = data[key]
+    assert frames.ndim == 4 and frames.shape[-1] == 3 and frames.dtype == np.uint8  # (T, H, W, 3)
+    # the run's own ranking removed, the rank CLI serves the page: the hint only where nothing is watchable
+    for name, hinted in (("without", True), ("with", False)):
+        d = tmp_path / name / "iter_000"
+        (d / "ranking.json").unlink()
+        assert rank.main([str(d), "--port=0", "--timeout_s=0.5"]) == 3
+        err = capsys.readouterr().err
+        assert ("--record_video=true" in err) is hinted, err

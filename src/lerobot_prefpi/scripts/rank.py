@@ -82,6 +82,12 @@ def main(argv: list[str] | None = None) -> int:
     if not infos:
         print(f"lerobot-prefpi-rank: {iteration_dir}/rollouts holds no finished episode yet.", file=sys.stderr)
         return 2
+    from lerobot_prefpi.ranking_ui.video import views_in
+
+    if not any(views_in(iteration_dir / "rollouts", r.episode) for r in infos):
+        print(f"lerobot-prefpi-rank: the rollouts in {iteration_dir} have no frames to watch (state observations, "
+              "ranked by a scorer); steer with --record_video=true to watch them here.",
+              file=sys.stderr)
     source = WebSource(host=args.host, port=args.port, timeout_s=args.timeout_s, fps=args.fps,
                        open_browser=args.open_browser, top_fraction=args.top_fraction)
     try:

@@ -135,6 +135,9 @@ class SteerConfig:
     n_envs: int = 4  # episodes rolled out in lockstep (one batched policy call per step)
     max_steps: int | None = None  # per-episode cap [control steps]; default: the target's episode length
     post_success_steps: int = 10  # frames recorded past a rollout's first success (judged there); 0 = stop at it
+    # record what people watch of every rollout (the target's render, as a web or terminal ranking does) whatever
+    # ranks them, so that lerobot-prefpi-rank can show a scripted run's rollouts later
+    record_video: bool = False
     seed: int = 1000  # env seed of iteration k's episode i: seed + 100000 k + i
 
     # ---- Outputs

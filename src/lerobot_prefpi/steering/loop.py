@@ -263,7 +263,8 @@ class SteeringRun:
         records = rollout_episodes(self.targets, runner, n, rollout_dir, seed=cfg.seed + 100_000 * k,
                                    max_steps=cfg.max_steps or max_episode_steps(self.targets[0]),
                                    reset_act=runner.reset, progress=cfg.progress, desc=f"iter {k} rollouts",
-                                   render=self.preference.wants_video, post_success_steps=cfg.post_success_steps)
+                                   render=self.preference.wants_video or cfg.record_video,
+                                   post_success_steps=cfg.post_success_steps)
         if subdir == "rollouts":
             self._note(k, "rollout")
         return records

@@ -156,15 +156,17 @@ function makeVideo(url) {
   return v;
 }
 
+const NO_VIDEO = "no video recorded (steer with --record_video=true to watch rollouts ranked by a scorer)";
+
 function fillViews(container, r, {large = false} = {}) {
   const views = Object.keys(r.videos);
   const have = new Set($$("video", container).map(v => v.dataset.view));
   if (views.length === 0) {
     if (!$(".placeholder", container)) {
       const done = S.server.status !== "preparing";
-      container.innerHTML = `<div class="view"><div class="placeholder">${done ? "no video recorded" : "encoding…"}</div></div>`;
+      container.innerHTML = `<div class="view"><div class="placeholder">${done ? NO_VIDEO : "encoding…"}</div></div>`;
     } else if (S.server.status !== "preparing") {
-      $(".placeholder", container).textContent = "no video recorded";
+      $(".placeholder", container).textContent = NO_VIDEO;
     }
     return;
   }
