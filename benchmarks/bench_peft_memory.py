@@ -40,7 +40,7 @@ def full_size_model(lora: bool, bf16: bool):
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
     from lerobot_prefpi.policy.backbones.flow import GuidedPI05Model
-    from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
+    from lerobot_prefpi.policy.guidance import CFGConfig, make_guider
     from lerobot_prefpi.policy.lora import paper_lora_config
 
     config = PI05Config(device="cpu", dtype="float32",
@@ -48,7 +48,7 @@ def full_size_model(lora: bool, bf16: bool):
                                         "observation.state": PolicyFeature(FeatureType.STATE, (8,))},
                         output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))})
     with torch.device("meta"):
-        model = GuidedPI05Model(config, guidance=ClassifierFreeGuidance(CFGConfig()))
+        model = GuidedPI05Model(config, guidance=make_guider(CFGConfig()))
         if bf16:
             model.paligemma_with_expert.to_bfloat16_for_selected_params("bfloat16")
         if lora:

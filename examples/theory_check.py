@@ -10,7 +10,7 @@ Part B, a trained 2-D model with real classifier-free guidance:
   * rounds of N samples from p, the top m by U form the preferred set D+ (PrefPI's selection);
   * one small MLP denoiser with a condition embedding {uncond, cond}, trained on p (uncond) and
     D+ (cond), episodes drawn uncond : cond = 0.4 : 1 as in PrefPI;
-  * sampled with ``lerobot_prefpi.policy.guidance.ClassifierFreeGuidance`` at each w, mean U vs w,
+  * sampled with ``lerobot_prefpi.policy.guidance``'s CFG guider at each w, mean U vs w,
     next to the tilted-density prediction E_w[U] under p g^w (importance weights on base samples).
 
     .venv/bin/python examples/theory_check.py                   # flow matching, ~25 s on 2 CPU cores
@@ -33,7 +33,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_prefpi import theory
-from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
+from lerobot_prefpi.policy.guidance import CFGConfig, make_guider
 
 # ---- Part A: the 1-D toy --------------------------------------------------------------------
 TOY_WEIGHTS, TOY_MEANS, TOY_STDS = [0.7, 0.3], [0.0, 2.5], [1.0, 0.5]  # utility distribution p(u)
@@ -205,10 +205,10 @@ def sample_cfg(
     seed: int = 0,
 ) -> np.ndarray:
     """Guided samples (num_samples, 2): both branches in one 2B forward per step, combined by PrefPI's
-    ``ClassifierFreeGuidance`` (pred_uncond + w (pred_cond - pred_uncond)).
+    CFG guider (pred_uncond + w (pred_cond - pred_uncond)).
 
     Euler steps for "flow", deterministic DDIM (eta = 0) for "ddim"."""
-    guidance = ClassifierFreeGuidance(CFGConfig(scale=float(scale)))
+    guidance = make_guider(CFGConfig(scale=float(scale)))
     x = torch.randn(num_samples, 2, generator=torch.Generator().manual_seed(seed))
     c = torch.cat([torch.zeros(num_samples, dtype=torch.long), torch.ones(num_samples, dtype=torch.long)])
     ts = (

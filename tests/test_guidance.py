@@ -9,11 +9,18 @@ import pytest
 import torch
 
 from lerobot_prefpi.policy.guidance import (
+    GUIDERS,
     APGConfig,
+    APGGuider,
     CFGConfig,
+    CFGGuider,
     CFGZeroStarConfig,
+    CFGZeroStarGuider,
     ClassifierFreeGuidance,
+    EntryWeights,
     GuidanceConfig,
+    guides,
+    make_guider,
 )
 
 N = 10
@@ -26,7 +33,7 @@ def preds(seed=0, shape=(3, 8, 7)):
 
 def test_cfg_formula_and_its_ends():
     u, c = preds()
-    g = ClassifierFreeGuidance(CFGConfig(scale=5.0))
+    g = make_guider(CFGConfig(scale=5.0))
     torch.testing.assert_close(g.combine(u, c, 0, N), u + 5 * (c - u), rtol=0, atol=0)
     g.config.scale = 0.0
     assert g.combine(u, c, 0, N) is u and g.branches(0, N) == (True, False)
@@ -43,7 +50,7 @@ def test_cfg_formula_and_its_ends():
 ])
 def test_schedules_over_the_interval(schedule, expected):
     # interval [0.2, 0.6) of 10 steps = steps 2..5; f = 0, 0.25, 0.5, 0.75 there; stop itself is outside
-    g = ClassifierFreeGuidance(CFGConfig(scale=5.0, start=0.2, stop=0.6, schedule=schedule))
+    g = make_guider(CFGConfig(scale=5.0, start=0.2, stop=0.6, schedule=schedule))
     got = [g.effective_scale(k, N) for k in (2, 3, 4, 5)]
     assert got == pytest.approx(expected[:4])
     assert g.effective_scale(1, N) == 1.0 and g.effective_scale(6, N) == 1.0
@@ -52,22 +59,22 @@ def test_schedules_over_the_interval(schedule, expected):
 
 
 def test_uses_tells_which_branches_a_trajectory_needs():
-    assert ClassifierFreeGuidance(CFGConfig(scale=1.0)).uses(N) == (False, True)
-    assert ClassifierFreeGuidance(CFGConfig(scale=0.0)).uses(N) == (True, False)
-    assert ClassifierFreeGuidance(CFGConfig(scale=3.0, stop=0.5)).uses(N) == (True, True)
-    assert ClassifierFreeGuidance(CFGConfig(scale=3.0, enabled=False)).uses(N) == (False, True)
+    assert make_guider(CFGConfig(scale=1.0)).uses(N) == (False, True)
+    assert make_guider(CFGConfig(scale=0.0)).uses(N) == (True, False)
+    assert make_guider(CFGConfig(scale=3.0, stop=0.5)).uses(N) == (True, True)
+    assert make_guider(CFGConfig(scale=3.0, enabled=False)).uses(N) == (False, True)
 
 
 def test_apg_without_cap_and_with_full_parallel_part_is_cfg():
     u, c = preds()
-    g = ClassifierFreeGuidance(APGConfig(scale=4.0, norm_threshold=0.0, eta=1.0))
+    g = make_guider(APGConfig(scale=4.0, norm_threshold=0.0, eta=1.0))
     torch.testing.assert_close(g.combine(u, c, 0, N), u + 4 * (c - u), rtol=1e-6, atol=1e-6)
 
 
 def test_apg_caps_the_guidance_term_per_sample():
     u, c = preds()
     cap = 0.5
-    g = ClassifierFreeGuidance(APGConfig(scale=4.0, norm_threshold=cap, eta=1.0))
+    g = make_guider(APGConfig(scale=4.0, norm_threshold=cap, eta=1.0))
     diff = c - u
     norms = diff.flatten(1).norm(dim=1).view(-1, 1, 1)
     expected = u + 4 * diff * torch.clamp(cap / norms, max=1.0)
@@ -78,7 +85,7 @@ def test_apg_caps_the_guidance_term_per_sample():
 
 def test_apg_eta_zero_drops_the_part_parallel_to_the_conditional_prediction():
     u, c = preds()
-    g = ClassifierFreeGuidance(APGConfig(scale=3.0, norm_threshold=0.0, eta=0.0))
+    g = make_guider(APGConfig(scale=3.0, norm_threshold=0.0, eta=0.0))
     update = (g.combine(u, c, 0, N) - u) / 3
     dot = (update * c).flatten(1).sum(1)
     assert torch.allclose(dot, torch.zeros_like(dot), atol=1e-5)
@@ -87,7 +94,7 @@ def test_apg_eta_zero_drops_the_part_parallel_to_the_conditional_prediction():
 
 def test_apg_momentum_restarts_with_each_trajectory():
     u, c = preds()
-    g = ClassifierFreeGuidance(APGConfig(scale=3.0, norm_threshold=0.0, eta=1.0, momentum=-0.5))
+    g = make_guider(APGConfig(scale=3.0, norm_threshold=0.0, eta=1.0, momentum=-0.5))
     first = [g.combine(u, c, k, N) for k in range(3)]
     again = [g.combine(u, c, k, N) for k in range(3)]
     for a, b in zip(first, again, strict=True):
@@ -98,7 +105,7 @@ def test_apg_momentum_restarts_with_each_trajectory():
 
 def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     u, c = preds()
-    g = ClassifierFreeGuidance(CFGZeroStarConfig(scale=4.0, zero_init_steps=1))
+    g = make_guider(CFGZeroStarConfig(scale=4.0, zero_init_steps=1))
     assert torch.equal(g.combine(u, c, 0, N), torch.zeros_like(c))
     alpha = ((c * u).flatten(1).sum(1) / (u.flatten(1) ** 2).sum(1)).view(-1, 1, 1)
     torch.testing.assert_close(g.combine(u, c, 1, N), alpha * u + 4 * (c - alpha * u), rtol=1e-5, atol=1e-6)
@@ -197,10 +204,80 @@ def test_a_config_saved_with_removed_guidance_fields_at_their_defaults_loads_wit
 def test_a_new_chunk_forgets_the_last_chunks_weights():
     """observe() (each chunk) and weigh(None) drop the weights: every entry is guided at w again."""
     u, c = preds()  # (3, 8, 7)
-    g = ClassifierFreeGuidance(CFGConfig(scale=5.0))
+    g = make_guider(CFGConfig(scale=5.0))
     for forget in (lambda: g.observe(), lambda: g.weigh(None)):
         g.weigh(torch.zeros(3, 7))
         assert g.branches(0, N) == (False, True) and g.combine(None, c, 0, N) is c
         forget()
         assert g.branches(0, N) == (True, True)
         torch.testing.assert_close(g.combine(u, c, 0, N), u + 5 * (c - u), rtol=0, atol=0)
+
+
+def test_the_factory_builds_the_guider_of_each_type():
+    expected = {"cfg": CFGGuider, "apg": APGGuider, "cfg_zero_star": CFGZeroStarGuider}
+    choices = GuidanceConfig.get_known_choices()
+    assert set(choices) == set(expected)  # a new guidance type needs its guider here and in GUIDERS
+    for name, config_cls in choices.items():
+        assert GUIDERS[config_cls] is expected[name]
+        config = config_cls(scale=3.0)
+        guider = make_guider(config)
+        assert type(guider) is expected[name] and guider.config is config
+    with pytest.raises(TypeError, match="abstract"):  # the base has no rule of its own
+        ClassifierFreeGuidance(CFGConfig())
+
+
+def test_an_unregistered_config_type_is_refused_by_name():
+    from dataclasses import dataclass
+
+    @dataclass
+    class HalfConfig(CFGConfig):
+        pass
+
+    with pytest.raises(ValueError, match=r"no guider for the guidance config HalfConfig.*@guides\(HalfConfig\)"):
+        make_guider(HalfConfig())
+
+
+def test_a_new_rule_is_a_subclass_with_only_its_rule(monkeypatch):
+    """The base does the rest: the ends of w, the window, the branches a step needs, the weights."""
+    from dataclasses import dataclass
+
+    @dataclass
+    class MidpointConfig(CFGConfig):
+        pass
+
+    class MidpointGuider(ClassifierFreeGuidance):
+        def _rule(self, pred_uncond, pred_cond, scale):
+            return 0.5 * (pred_uncond + pred_cond) + 0 * scale
+
+    monkeypatch.setitem(GUIDERS, MidpointConfig, guides(MidpointConfig)(MidpointGuider))
+    u, c = preds()  # (3, 8, 7)
+    g = make_guider(MidpointConfig(scale=5.0, stop=0.5))
+    assert type(g) is MidpointGuider
+    torch.testing.assert_close(g.combine(u, c, 0, N), 0.5 * (u + c), rtol=0, atol=0)
+    assert g.combine(u, c, 5, N) is c and g.branches(5, N) == (False, True)  # outside [start, stop): w = 1
+    m = torch.rand(3, 7, generator=torch.Generator().manual_seed(1))
+    g.weigh(m)
+    torch.testing.assert_close(g.combine_batched(torch.cat([u, c]), 1, N), c + m[:, None] * (0.5 * (u + c) - c))
+    g.weigh(torch.zeros(3, 7))
+    assert g.branches(1, N) == (False, True) and g.combine(None, c, 1, N) is c
+    g.config.scale = 0.0
+    g.weigh(None)
+    assert g.combine(u, None, 1, N) is u and g.branches(1, N) == (True, False)  # w = 0: the rule is not asked
+
+
+def test_entry_weights_hold_one_chunks_m():
+    none = EntryWeights.of(None)
+    assert none == EntryWeights() and none.guided_any and none.guided_all
+    guided = torch.randn(2, 4, 3)
+    assert none.apply(guided, torch.zeros_like(guided)) is guided
+    w = EntryWeights.of(torch.tensor([[-1.0, 0.5, 2.0], [0.0, 0.0, 0.0]]))
+    torch.testing.assert_close(w.m, torch.tensor([[0.0, 0.5, 1.0], [0.0, 0.0, 0.0]]), rtol=0, atol=0)
+    assert w.guided_any and not w.guided_all
+    left_out = torch.ones_like(guided)
+    expected = left_out + w.m[:, None] * (guided - left_out)
+    torch.testing.assert_close(w.apply(guided, left_out), expected, rtol=0, atol=0)
+    assert not EntryWeights.of(torch.zeros(2, 3)).guided_any and EntryWeights.of(torch.ones(2, 3)).guided_all
+    with pytest.raises(ValueError, match=r"\(batch, action_dim\)"):
+        EntryWeights.of(torch.ones(2, 3, 1))
+    with pytest.raises(ValueError, match="one weight per sample and action dimension"):
+        w.apply(torch.zeros(2, 4, 5), torch.zeros(2, 4, 5))

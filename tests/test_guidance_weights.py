@@ -10,7 +10,7 @@ import torch
 import lerobot_prefpi  # noqa: F401  (registers the configs)
 from helpers import features_of, tiny_dataset, tiny_diffusion_backbone
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
-from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
+from lerobot_prefpi.policy.guidance import CFGConfig, make_guider
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeights, GuidanceWeightsConfig, fit_guidance_weights
 
 N_EP, LEN, PREF = 40, 50, 12
@@ -69,7 +69,7 @@ def test_a_preference_in_one_dimension_over_one_region_is_found_there():
 
 def test_the_weighted_combination_is_w_per_entry():
     u, c = torch.randn(2, 5, 3), torch.randn(2, 5, 3)
-    g = ClassifierFreeGuidance(CFGConfig(scale=5.0))
+    g = make_guider(CFGConfig(scale=5.0))
     m = torch.tensor([[0.0, 0.5, 1.0], [1.0, 1.0, 1.0]])
     g.observe(None)
     g.weigh(m)

@@ -14,7 +14,7 @@ import lerobot_prefpi  # noqa: F401  (registers the configs)
 from helpers import TASK, features_of, tiny_dataset, tiny_diffusion_backbone
 from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
-from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
+from lerobot_prefpi.policy.guidance import CFGConfig, make_guider
 
 
 @dataclass
@@ -173,9 +173,33 @@ def test_single_branch_runs_one_unet_pass(dataset):
         hook.remove()
 
 
+def test_set_guidance_hands_the_sampler_the_guider_of_the_new_type(dataset):
+    from lerobot_prefpi.policy.guidance import CFGGuider, CFGZeroStarConfig, CFGZeroStarGuider
+    from lerobot_prefpi.steering.checkpoints import set_guidance
+
+    policy = make_policy(dataset, scale=0.0)
+    model = policy.backbone.diffusion
+    assert type(policy.guidance) is CFGGuider and model.guidance is policy.guidance
+    sizes = []
+    hook = model.unet.register_forward_hook(lambda m, i, o: sizes.append(i[0].shape[0]))
+    try:
+        policy.predict_action_chunk(obs_batch())
+        assert sizes == [3] * model.num_inference_steps  # cfg at w = 0: the unconditional branch alone
+        wanted = CFGZeroStarConfig(scale=0.0)
+        set_guidance(policy, wanted)
+        assert type(policy.guidance) is CFGZeroStarGuider and model.guidance is policy.guidance
+        assert policy.config.guidance is policy.guidance.config == wanted and policy.guidance.config is not wanted
+        sizes.clear()
+        policy.reset()
+        policy.predict_action_chunk(obs_batch())
+        assert sizes == [6] * model.num_inference_steps  # CFG-Zero*'s rescale reads both branches at w = 0
+    finally:
+        hook.remove()
+
+
 def test_guidance_window():
     cfg = CFGConfig(scale=4.0, start=0.2, stop=0.6)
-    g = ClassifierFreeGuidance(cfg)
+    g = make_guider(cfg)
     u, c = torch.zeros(2), torch.ones(2)
     assert torch.equal(g.combine(u, c, 1, 10), c)
     assert torch.equal(g.combine(u, c, 3, 10), 4 * c)

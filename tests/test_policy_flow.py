@@ -20,7 +20,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 import lerobot_prefpi  # noqa: F401  (registers the configs and the processor step)
 from helpers import TASK, features_of, run_cli, tiny_dataset
 from lerobot_prefpi.policy.condition_prompt import branch_keys
-from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
+from lerobot_prefpi.policy.guidance import CFGConfig, make_guider
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
 
 KINDS = ["pi05", "pi0", "smolvla"]
@@ -245,7 +245,7 @@ def test_batched_guidance_equals_two_lerobot_passes(assets, kind, window):
 
     v_uncond = captured_velocity(plain, with_prompt(batch, "uncond"))
     v_cond = captured_velocity(plain, with_prompt(batch, "cond"))
-    cfg = ClassifierFreeGuidance(policy.config.guidance)
+    cfg = make_guider(policy.config.guidance)
     n = num_steps(policy.config.backbone)
     step = lambda t: round((1 - float(t[0])) * n)  # noqa: E731
     reference = flow_matching.euler_integrate(
@@ -253,6 +253,30 @@ def test_batched_guidance_equals_two_lerobot_passes(assets, kind, window):
     reference = reference[:, :, : guided.shape[-1]]
     torch.testing.assert_close(guided, reference, rtol=1e-4, atol=1e-5)
     assert not torch.allclose(guided, predict_plain(plain, with_prompt(batch, "cond"), noise), atol=1e-3)
+
+
+@pytest.mark.parametrize("kind", ["pi05", "smolvla"])
+def test_set_guidance_hands_the_sampler_the_guider_of_the_new_type(assets, kind):
+    from lerobot_prefpi.policy.guidance import CFGZeroStarConfig, CFGZeroStarGuider
+    from lerobot_prefpi.steering.checkpoints import set_guidance
+
+    policy = make_policy(assets, kind, scale=4.0)
+    plain = plain_twin(policy)
+    batch, noise = observations(assets, policy), noise_for(policy)
+    cfg_chunk = policy.predict_action_chunk(batch, noise=noise)
+    set_guidance(policy, CFGZeroStarConfig(scale=4.0, zero_init_steps=1))
+    assert type(policy.guidance) is CFGZeroStarGuider
+    assert policy.backbone.guidance is policy.guidance and policy.backbone.model.guidance is policy.guidance
+    policy.reset()
+    chunk = policy.predict_action_chunk(batch, noise=noise)
+    v_uncond = captured_velocity(plain, with_prompt(batch, "uncond"))
+    v_cond = captured_velocity(plain, with_prompt(batch, "cond"))
+    g, n = make_guider(policy.config.guidance), num_steps(policy.config.backbone)
+    step = lambda t: round((1 - float(t[0])) * n)  # noqa: E731
+    reference = flow_matching.euler_integrate(lambda x, t: g.combine(v_uncond(x, t), v_cond(x, t), step(t), n),
+                                              noise, n)
+    torch.testing.assert_close(chunk, reference[:, :, : chunk.shape[-1]], rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(chunk, cfg_chunk, atol=1e-3)
 
 
 @pytest.mark.parametrize("kind", ["pi05", "smolvla"])

@@ -1,4 +1,4 @@
-"""Classifier-free guidance as one small reusable object, with its well-known variants.
+"""Classifier-free guidance as small objects, one guider per combination rule, with its well-known variants.
 
     pred = pred_uncond + w (pred_cond - pred_uncond)                       (type "cfg", the paper's)
 
@@ -26,27 +26,37 @@ And one across action chunks, the **join hold** (``join_hold``, diffusion backbo
 are held to the previous chunk's plan for the same time steps (inpainting in the predicted clean chunk, at every
 denoising step), so whatever guidance does to one chunk, the next one starts where it left off.
 
-Variants (``--policy.guidance.type=``), the combination formulas taken from diffusers'
+Variants (``--policy.guidance.type=``), one guider each, the combination formulas taken from diffusers'
 ``diffusers.guiders`` (pinned in pyproject: its API is marked experimental), not re-derived:
 
-- ``cfg``: the formula above (Ho & Salimans 2022, "Classifier-Free Diffusion Guidance").
-- ``apg``: adaptive projected guidance (Sadat et al. 2024, "Eliminating Oversaturation and
+- ``cfg`` (:class:`CFGGuider`): the formula above (Ho & Salimans 2022, "Classifier-Free Diffusion Guidance").
+- ``apg`` (:class:`APGGuider`): adaptive projected guidance (Sadat et al. 2024, "Eliminating Oversaturation and
   Artifacts of High Guidance Scales in Diffusion Models"): the guidance term ``pred_cond -
   pred_uncond`` is capped to an L2 norm (``norm_threshold``, per sample over the action chunk) and
   its component parallel to ``pred_cond`` is scaled by ``eta``; optional reverse ``momentum``.
   ``diffusers.guiders.adaptive_projected_guidance.normalized_guidance``.
-- ``cfg_zero_star``: CFG-Zero* (Fan et al. 2025): the unconditional prediction is rescaled by its
-  projection coefficient onto the conditional one before guiding, and the first
+- ``cfg_zero_star`` (:class:`CFGZeroStarGuider`): CFG-Zero* (Fan et al. 2025): the unconditional prediction is
+  rescaled by its projection coefficient onto the conditional one before guiding, and the first
   ``zero_init_steps`` steps predict zero. ``diffusers.guiders.classifier_free_zero_star_guidance``.
 
 A step whose effective ``w`` is 1 (or 0) needs one branch only: :meth:`ClassifierFreeGuidance.branches` tells
 the caller, which then skips the other network pass (``cfg``/``apg``; CFG-Zero*'s rescale needs
 both). The two branches are batched: callers stack ``[uncond; cond]`` along the batch dimension
 (``2B``), run the network once, and hand the ``(2B, ...)`` output to :meth:`combine_batched`.
+
+The guiders share one base, :class:`ClassifierFreeGuidance` (as diffusers' guiders share ``BaseGuidance``): the
+interval and schedule, the guidance weights (an :class:`EntryWeights`), which branches a step needs, and
+``combine`` / ``combine_batched``. A subclass overrides its rule, ``_rule(pred_uncond, pred_cond, w)``, and where
+needed the hooks ``needs_both``, ``zero_step`` and ``restart``. :func:`make_guider` builds the guider registered
+for a config's type (``@guides(ConfigClass)``):
+
+    guider = make_guider(APGConfig(scale=5.0))  # an APGGuider
+    pred = guider.combine_batched(unet_out, step, num_steps)  # unet_out = net([uncond; cond]), (2B, ...)
 """
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
 
@@ -170,39 +180,86 @@ class CFGZeroStarConfig(CFGConfig):
             raise ValueError(f"`guidance.zero_init_steps` must be >= 0, got {self.zero_init_steps}.")
 
 
-class ClassifierFreeGuidance:
-    """Combines the conditional and unconditional denoiser outputs of one sampling trajectory.
+@dataclass(frozen=True)
+class EntryWeights:
+    """One chunk's where-to-guide weights: m (B, D) in [0, 1] per sample and action dimension, or None (every
+    entry at the full w); ``guided_any`` / ``guided_all``: whether some entry has m > 0 / every entry m = 1 (read
+    once per chunk, so the steps do not synchronise with the device to ask)."""
+
+    m: Tensor | None = None
+    guided_any: bool = True
+    guided_all: bool = True
+
+    @classmethod
+    def of(cls, weights: Tensor | None) -> EntryWeights:
+        """``weights`` (B, D), clamped to [0, 1]; None: no weights."""
+        if weights is None:
+            return cls()
+        if weights.ndim != 2:
+            raise ValueError(f"guidance weights must be (batch, action_dim), got shape {tuple(weights.shape)}.")
+        m = weights.clamp(0.0, 1.0)
+        return cls(m, bool((m > 0).any()), bool((m == 1).all()))
+
+    def apply(self, guided: Tensor, left_out: Tensor) -> Tensor:
+        """``left_out + m (guided - left_out)`` over the prediction (B, ..., D); ``guided`` itself without weights."""
+        m = self.m
+        if m is None:
+            return guided
+        if m.shape[0] != guided.shape[0] or m.shape[1] != guided.shape[-1]:
+            raise ValueError(f"the guidance weights have shape {tuple(m.shape)}, the prediction {tuple(guided.shape)}: "
+                             f"they need one weight per sample and action dimension.")
+        if self.guided_all:
+            return guided
+        m = m.to(guided.device, guided.dtype).view(m.shape[0], *(1,) * (guided.ndim - 2), m.shape[1])
+        return left_out + m * (guided - left_out)
+
+
+class ClassifierFreeGuidance(abc.ABC):
+    """The shared base of the guiders: combines the conditional and unconditional denoiser outputs of one sampling
+    trajectory by a rule (:meth:`_rule`, one subclass per guidance type), with what every rule shares: the
+    interval and schedule of w (:meth:`effective_scale`), the where-to-guide weights (:meth:`weigh`), which
+    branches a step needs (:meth:`branches`) and the batched call (:meth:`combine_batched`).
 
     Args:
-        config: a :class:`GuidanceConfig` choice (read at every call, so changing
-            ``config.scale`` on a loaded policy takes effect at the next action chunk).
+        config: a :class:`GuidanceConfig` choice (read at every call, so changing ``config.scale`` on a loaded
+            policy takes effect at the next action chunk). Build a guider with :func:`make_guider`, which picks
+            the subclass for the config's type.
 
-    Calls come step by step, ``step = 0 .. num_steps - 1``; APG's momentum restarts at step 0.
+    Calls come step by step, ``step = 0 .. num_steps - 1``; per-trajectory state (APG's momentum) restarts at
+    step 0.
     """
+
+    # True: the rule reads both branches at every w != 1, w = 0 included (CFG-Zero*'s rescale of pred_uncond
+    # reads pred_cond); False: w = 0 is the unconditional branch alone
+    needs_both: bool = False
 
     def __init__(self, config: GuidanceConfig):
         self.config = config
-        self._momentum = None
-        self._weights: Tensor | None = None  # (B, D) in [0, 1]: this chunk's where-to-guide weights (weigh)
-        self._guided_any = self._guided_all = True  # whether any entry of the chunk is guided / all at the full w
+        self.weights = EntryWeights()
+        self.restart()
+
+    @abc.abstractmethod
+    def _rule(self, pred_uncond: Tensor, pred_cond: Tensor, scale: float) -> Tensor:
+        """The guided prediction (B, ...) from both branches' (B, ...) at a w that is not 1 (nor 0 unless
+        :attr:`needs_both`)."""
+
+    def zero_step(self, step: int) -> bool:
+        """Whether this step predicts zero whatever the branches say (CFG-Zero*'s first steps)."""
+        return False
+
+    def restart(self) -> None:
+        """A new trajectory begins: per-trajectory state is dropped (none here)."""
 
     def observe(self, state: Tensor | None = None, batch: dict[str, Tensor] | None = None) -> None:
         """A new chunk begins: the previous chunk's guidance weights are forgotten (:meth:`weigh` gives this
         chunk's). The chunk's observation (``observation.state``, the batch) is not read."""
-        self._weights, self._guided_any, self._guided_all = None, True, True
+        self.weights = EntryWeights()
 
     def weigh(self, weights: Tensor | None) -> None:
         """This chunk's where-to-guide weights m, (B, D) in [0, 1] per sample and action dimension (the learned
         guidance weights, ``policy/guidance_weights.py``): each entry is sampled with ``w(s, d) = 1 + (w - 1) m``
         (m = 0: the conditional branch alone). None: no weights (every entry at w)."""
-        if weights is None:
-            self._weights, self._guided_any, self._guided_all = None, True, True
-            return
-        if weights.ndim != 2:
-            raise ValueError(f"guidance weights must be (batch, action_dim), got shape {tuple(weights.shape)}.")
-        m = weights.clamp(0.0, 1.0)
-        self._weights = m
-        self._guided_any, self._guided_all = bool((m > 0).any()), bool((m == 1).all())
+        self.weights = EntryWeights.of(weights)
 
     def effective_scale(self, step: int, num_steps: int) -> float:
         """w at this step: the scale on its schedule inside [start, stop), else 1."""
@@ -222,14 +279,15 @@ class ClassifierFreeGuidance:
 
     def branches(self, step: int, num_steps: int) -> tuple[bool, bool]:
         """Which branches this step needs: (uncond, cond)."""
-        if self._zero_step(step):  # the guided entries predict zero, the others (m < 1) take the conditional branch
+        if self.zero_step(step):  # the guided entries predict zero, the others (m < 1) take the conditional branch
             return False, True
         scale = self.effective_scale(step, num_steps)
-        scales = [scale] if self._guided_any else []  # the w of each group of entries in the batch
-        if not self._guided_all:
+        weights = self.weights
+        scales = [scale] if weights.guided_any else []  # the w of each group of entries in the batch
+        if not weights.guided_all:
             scales.append(1.0)  # the entries weighted below 1 mix in the conditional branch (w = 1)
-        if isinstance(self.config, CFGZeroStarConfig) and self._guided_any and scale != 1.0:
-            return True, True  # the rescale of pred_uncond needs pred_cond even at w = 0
+        if self.needs_both and weights.guided_any and scale != 1.0:
+            return True, True
         return any(s != 1.0 for s in scales), any(s != 0.0 for s in scales)
 
     def uses(self, num_steps: int) -> tuple[bool, bool]:
@@ -244,55 +302,97 @@ class ClassifierFreeGuidance:
         (:meth:`weigh`), each entry is ``pred_cond + m (guided - pred_cond)``.
         """
         if step == 0:
-            self._momentum = None  # APG's momentum restarts with each trajectory
-        if self._weights is None:
-            return self._combine(pred_uncond, pred_cond, step, num_steps)
-        if not self._guided_any:
+            self.restart()
+        if not self.weights.guided_any:
             return pred_cond  # nobody guided: the conditional branch alone (branches() asked for it only)
-        return self._weighted(self._combine(pred_uncond, pred_cond, step, num_steps), pred_cond)
-
-    def _weighted(self, guided: Tensor, left_out: Tensor) -> Tensor:
-        """``left_out + m (guided - left_out)`` with this chunk's weights m (B, D) over the prediction (B, ..., D)."""
-        m = self._weights
-        if m.shape[0] != guided.shape[0] or m.shape[1] != guided.shape[-1]:
-            raise ValueError(f"the guidance weights have shape {tuple(m.shape)}, the prediction {tuple(guided.shape)}: "
-                             f"they need one weight per sample and action dimension.")
-        if self._guided_all:
-            return guided
-        m = m.to(guided.device, guided.dtype).view(m.shape[0], *(1,) * (guided.ndim - 2), m.shape[1])
-        return left_out + m * (guided - left_out)
-
-    def _combine(self, pred_uncond: Tensor | None, pred_cond: Tensor | None, step: int, num_steps: int) -> Tensor:
-        cfg = self.config
-        if self._zero_step(step):
-            return torch.zeros_like(pred_cond)
-        scale = self.effective_scale(step, num_steps)
-        if isinstance(cfg, CFGZeroStarConfig):
-            if scale == 1.0:
-                return pred_cond
-            from diffusers.guiders.classifier_free_zero_star_guidance import cfg_zero_star_scale
-
-            alpha = cfg_zero_star_scale(pred_cond.flatten(1), pred_uncond.flatten(1))
-            pred_uncond = pred_uncond * alpha.view(-1, *(1,) * (pred_cond.ndim - 1))
-            return pred_uncond + scale * (pred_cond - pred_uncond)
-        if scale == 1.0:
-            return pred_cond
-        if scale == 0.0:
-            return pred_uncond
-        if isinstance(cfg, APGConfig):
-            from diffusers.guiders.adaptive_projected_guidance import MomentumBuffer, normalized_guidance
-
-            if cfg.momentum is not None and self._momentum is None:
-                self._momentum = MomentumBuffer(cfg.momentum)
-            return normalized_guidance(pred_cond, pred_uncond, scale, self._momentum, cfg.eta,
-                                       cfg.norm_threshold, use_original_formulation=False)
-        return pred_uncond + scale * (pred_cond - pred_uncond)
+        return self.weights.apply(self._guided(pred_uncond, pred_cond, step, num_steps), pred_cond)
 
     def combine_batched(self, pred: Tensor, step: int, num_steps: int) -> Tensor:
         """``pred`` is ``[uncond; cond]`` stacked on dim 0, shape (2B, ...); returns (B, ...)."""
         pred_uncond, pred_cond = pred.chunk(2, dim=0)
         return self.combine(pred_uncond, pred_cond, step, num_steps)
 
-    def _zero_step(self, step: int) -> bool:
+    def _guided(self, pred_uncond: Tensor | None, pred_cond: Tensor | None, step: int, num_steps: int) -> Tensor:
+        """Every entry at this step's w: zero on a zero step, a branch alone at w = 1 (and w = 0), else the rule."""
+        if self.zero_step(step):
+            return torch.zeros_like(pred_cond)
+        scale = self.effective_scale(step, num_steps)
+        if scale == 1.0:
+            return pred_cond
+        if scale == 0.0 and not self.needs_both:
+            return pred_uncond
+        return self._rule(pred_uncond, pred_cond, scale)
+
+
+# The guider of each guidance config type (exactly that type), filled by @guides; make_guider reads it.
+GUIDERS: dict[type[GuidanceConfig], type[ClassifierFreeGuidance]] = {}
+
+
+def guides(config_cls: type[GuidanceConfig]):
+    """Class decorator: the decorated guider is the one :func:`make_guider` builds for ``config_cls``."""
+
+    def register(guider_cls: type[ClassifierFreeGuidance]) -> type[ClassifierFreeGuidance]:
+        GUIDERS[config_cls] = guider_cls
+        return guider_cls
+
+    return register
+
+
+def make_guider(config: GuidanceConfig) -> ClassifierFreeGuidance:
+    """The guider for ``config``'s type (``cfg``: :class:`CFGGuider`, ``apg``: :class:`APGGuider`,
+    ``cfg_zero_star``: :class:`CFGZeroStarGuider`)."""
+    guider_cls = GUIDERS.get(type(config))
+    if guider_cls is None:
+        raise ValueError(f"no guider for the guidance config {type(config).__name__}; the guiders known are for "
+                         f"{sorted(c.__name__ for c in GUIDERS)}. Register one with @guides({type(config).__name__}) "
+                         f"on a ClassifierFreeGuidance subclass.")
+    return guider_cls(config)
+
+
+@guides(CFGConfig)
+class CFGGuider(ClassifierFreeGuidance):
+    """``pred_uncond + w (pred_cond - pred_uncond)`` (Ho & Salimans 2022)."""
+
+    def _rule(self, pred_uncond: Tensor, pred_cond: Tensor, scale: float) -> Tensor:
+        return pred_uncond + scale * (pred_cond - pred_uncond)
+
+
+@guides(APGConfig)
+class APGGuider(ClassifierFreeGuidance):
+    """Adaptive projected guidance (Sadat et al. 2024): diffusers'
+    ``guiders.adaptive_projected_guidance.normalized_guidance``, with its ``MomentumBuffer`` per trajectory."""
+
+    config: APGConfig
+
+    def restart(self) -> None:
+        self._momentum = None  # the MomentumBuffer, made at the trajectory's first guided step
+
+    def _rule(self, pred_uncond: Tensor, pred_cond: Tensor, scale: float) -> Tensor:
+        from diffusers.guiders.adaptive_projected_guidance import MomentumBuffer, normalized_guidance
+
         cfg = self.config
-        return isinstance(cfg, CFGZeroStarConfig) and cfg.enabled and step < cfg.zero_init_steps
+        if cfg.momentum is not None and self._momentum is None:
+            self._momentum = MomentumBuffer(cfg.momentum)
+        return normalized_guidance(pred_cond, pred_uncond, scale, self._momentum, cfg.eta, cfg.norm_threshold,
+                                   use_original_formulation=False)
+
+
+@guides(CFGZeroStarConfig)
+class CFGZeroStarGuider(ClassifierFreeGuidance):
+    """CFG-Zero* (Fan et al. 2025): ``pred_uncond`` rescaled by diffusers'
+    ``guiders.classifier_free_zero_star_guidance.cfg_zero_star_scale`` (its projection coefficient onto
+    ``pred_cond``, per sample) before the CFG formula; the first ``zero_init_steps`` steps predict zero."""
+
+    config: CFGZeroStarConfig
+    needs_both = True  # the rescale reads pred_cond, at w = 0 too
+
+    def zero_step(self, step: int) -> bool:
+        cfg = self.config
+        return cfg.enabled and step < cfg.zero_init_steps
+
+    def _rule(self, pred_uncond: Tensor, pred_cond: Tensor, scale: float) -> Tensor:
+        from diffusers.guiders.classifier_free_zero_star_guidance import cfg_zero_star_scale
+
+        alpha = cfg_zero_star_scale(pred_cond.flatten(1), pred_uncond.flatten(1))
+        pred_uncond = pred_uncond * alpha.view(-1, *(1,) * (pred_cond.ndim - 1))
+        return pred_uncond + scale * (pred_cond - pred_uncond)

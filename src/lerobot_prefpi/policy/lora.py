@@ -106,12 +106,13 @@ def paper_lora_config(backbone_type: str = "pi05"):
     return LoraConfig(**paper_lora_targets(backbone_type))
 
 
-def _backbone_type(policy: nn.Module) -> str:
-    config = getattr(policy, "config", None)
-    kind = getattr(config, "backbone_type", None)  # PrefPIConfig
-    if kind is None:
-        kind = getattr(config, "type", None)  # a plain LeRobot PI0/PI05 config
-    return str(kind)
+def _backbone_config(policy: nn.Module):
+    """The LeRobot config of ``policy``'s backbone: a PrefPIPolicy's ``config.backbone``, a plain LeRobot
+    PI0/PI05 policy's (or model's) ``config``."""
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+
+    config = policy.config
+    return config.backbone if isinstance(config, PrefPIConfig) else config
 
 
 def _paligemma_with_expert(policy: nn.Module) -> nn.Module:
@@ -130,11 +131,10 @@ def apply_paper_lora(policy: nn.Module, *, bf16: bool = True):
     """
     from peft import get_peft_model
 
-    kind = _backbone_type(policy)
-    config = paper_lora_config(kind)
+    backbone_config = _backbone_config(policy)
+    config = paper_lora_config(backbone_config.type)
     if bf16:
         _paligemma_with_expert(policy).to_bfloat16_for_selected_params("bfloat16")
-        backbone_config = getattr(policy.config, "backbone", policy.config)
         backbone_config.dtype = "bfloat16"
     for p in policy.parameters():
         p.requires_grad_(False)
@@ -164,7 +164,7 @@ def full_size_report(backbone_type: str = "pi05") -> tuple[ParamCount, ParamCoun
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
     from lerobot_prefpi.policy.backbones.flow import GuidedPI0Model, GuidedPI05Model
-    from lerobot_prefpi.policy.guidance import CFGConfig, ClassifierFreeGuidance
+    from lerobot_prefpi.policy.guidance import CFGConfig, make_guider
 
     _check_backbone(backbone_type)
     config_cls, model_cls = (PI05Config, GuidedPI05Model) if backbone_type == "pi05" else (PI0Config, GuidedPI0Model)
@@ -174,7 +174,7 @@ def full_size_report(backbone_type: str = "pi05") -> tuple[ParamCount, ParamCoun
                         "observation.state": PolicyFeature(FeatureType.STATE, (8,))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
     )
-    guidance = ClassifierFreeGuidance(CFGConfig())
+    guidance = make_guider(CFGConfig())
     with torch.device("meta"):
         model = model_cls(config, guidance=guidance)
         plain = count_parameters(model)

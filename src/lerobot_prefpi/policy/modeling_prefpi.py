@@ -33,7 +33,7 @@ from torch import Tensor
 from lerobot_prefpi.policy.condition import CONDITION_KEY, condition_from_tasks
 from lerobot_prefpi.policy.condition_prompt import TASK_AS_GIVEN_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
-from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
+from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance, GuidanceConfig, make_guider
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeights
 
 logger = logging.getLogger(__name__)
@@ -68,7 +68,7 @@ class PrefPIPolicy(PreTrainedPolicy):
         config.sync_backbone()
         _check_backbone_features(config)
         config.validate_features()
-        self.guidance = ClassifierFreeGuidance(config.guidance)
+        self.guidance = make_guider(config.guidance)
         self.backbone = make_backbone(config, self.guidance)
         if config.guidance_weights is not None:
             self.set_guidance_weights(GuidanceWeights(config.guidance_weights))
@@ -131,6 +131,13 @@ class PrefPIPolicy(PreTrainedPolicy):
             condition = torch.zeros(noisy.shape[0], dtype=torch.long, device=noisy.device)
         batch[CONDITION_KEY] = condition
         return model.unet(noisy, timesteps, global_cond=model._prepare_global_conditioning(batch))
+
+    def set_guidance(self, guidance: GuidanceConfig) -> None:
+        """Sample with ``guidance`` (held, not copied) from the next action chunk on: the guider for its type
+        replaces the policy's and its backbone's."""
+        self.config.guidance = guidance
+        self.guidance = make_guider(guidance)
+        self.backbone.set_guider(self.guidance)
 
     def set_guidance_weights(self, weights: GuidanceWeights | None) -> None:
         """Sample with these learned where-to-guide weights (None: none) from the next chunk on; they are saved with

@@ -56,7 +56,7 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance: Guidan
 
 def set_guidance(policy, guidance: GuidanceConfig) -> None:
     """Sample with (a copy of) ``guidance`` from the next action chunk on."""
-    policy.config.guidance = policy.guidance.config = copy.deepcopy(guidance)
+    policy.set_guidance(copy.deepcopy(guidance))
 
 
 def save_checkpoint(policy, preprocessor, postprocessor, final_dir: Path) -> None:

@@ -20,7 +20,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig
 
-from lerobot_prefpi.policy.configuration_prefpi import read_config
+from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.settings import DPOSettings, TrainSettings, WeightsSettings
@@ -195,7 +195,7 @@ class SteerConfig:
         if self.weights.learned and self.method != "prefpi":
             raise ValueError(f"`weights.learned` weighs PrefPI's guidance; --method={self.method} deploys its policy "
                              "unguided. Unset it.")
-        kind = getattr(self.policy, "backbone_type", getattr(self.policy, "type", None))
+        kind = self.policy.backbone_type if isinstance(self.policy, PrefPIConfig) else self.policy.type
         if self.weights.learned and kind in ("pi0", "pi05", "smolvla"):
             raise ValueError(f"`weights.learned` (learned guidance weights) applies to diffusion policies; "
                              f"--policy.path holds a {kind} policy. Unset it.")

@@ -57,6 +57,7 @@ from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, se
 from lerobot_prefpi.steering.config import REMOVED_RUN_SETTINGS, SteerConfig
 from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
 from lerobot_prefpi.steering.methods import finetune_method
+from lerobot_prefpi.steering.preferences import MetricPreference
 from lerobot_prefpi.steering.rollout import EpisodeRecord, PolicyRunner, finished_episodes, rollout_episodes
 from lerobot_prefpi.steering.settings import REMOVED_TRAIN_SETTINGS, TrainSettings
 from lerobot_prefpi.steering.targets import RolloutTarget, max_episode_steps
@@ -134,7 +135,7 @@ class SteeringRun:
                            else self.evaluate(k))
         base_same_scenes = self.evaluate_base(cfg.iterations) if cfg.eval_base and self.main else None
         if self.main:
-            metric = getattr(cfg.preference, "metric", None)
+            metric = cfg.preference.metric if isinstance(cfg.preference, MetricPreference) else None
             report.summarize(self.out, history, metric=metric, path_plot=self.targets[0].path_plot,
                              metric_label=getattr(self.targets[0], "metric_labels", {}).get(metric),
                              base_same_scenes=base_same_scenes)
@@ -416,7 +417,7 @@ class SteeringRun:
         from lerobot_prefpi.steering.action_range import normalized_actions, widened_bounds
 
         backbone = policy.config.backbone
-        if policy.config.is_flow or not getattr(backbone, "clip_sample", False) or not buffers.accumulated:
+        if policy.config.is_flow or not backbone.clip_sample or not buffers.accumulated:
             logger.warning("iteration %d: --action_margin applies to diffusion policies that clip their samples "
                            "and needs successful rollouts; bounds left as they are.", k)
             return

@@ -24,8 +24,8 @@ predicted clean chunk at every scheduler step, with weights falling from 1 at en
 executed). The plan is kept on the policy and cleared by ``reset()``.
 
 Guided sampling: observation features are encoded once; at every scheduler step the UNet runs
-once on ``[uncond; cond]`` (2B) and the two noise predictions are combined by
-:class:`~lerobot_prefpi.policy.guidance.ClassifierFreeGuidance`. A step that needs only one
+once on ``[uncond; cond]`` (2B) and the two noise predictions are combined by the guider for the guidance type
+(a :class:`~lerobot_prefpi.policy.guidance.ClassifierFreeGuidance` subclass). A step that needs only one
 branch (w = 0, w = 1, or outside the guidance window) runs only that branch.
 
 Guidance weights (``PrefPIConfig.guidance_weights``, ``policy/guidance_weights.py``): with them, each chunk's
@@ -253,6 +253,10 @@ class GuidedDiffusionPolicy(DiffusionPolicy):
         self.diffusion = PrefPIDiffusionModel(config, guidance, condition_embed_dim, condition_path=condition_path,
                                               condition_mlp_dim=condition_mlp_dim, action_bounds=action_bounds)
         self.reset()
+
+    def set_guider(self, guider: ClassifierFreeGuidance) -> None:
+        """Sample with ``guider`` from the next action chunk on."""
+        self.diffusion.guidance = guider
 
     def reset(self) -> None:
         """LeRobot's queues, and no previous plan for the join hold."""

@@ -267,6 +267,10 @@ class GuidedFlowPolicy:
     def _num_steps(self) -> int:
         return int(getattr(self.config, self.model.num_steps_field))
 
+    def set_guider(self, guider: ClassifierFreeGuidance) -> None:
+        """Sample with ``guider`` from the next action chunk on."""
+        self.guidance = self.model.guidance = guider
+
     def adapt_plain_state_dict(self, state: dict[str, Tensor]) -> dict[str, Tensor]:
         """A plain LeRobot checkpoint's tensors, with the key fixes LeRobot's ``from_pretrained`` applies."""
         return state
