@@ -220,7 +220,7 @@ def main() -> None:
                            "env_seeds": {s: env_seed(args.seed_set, s) for s in args.seeds},
                            "demos_highest": args.demos_highest}
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
-    _plot(summary, m, args.out / tag / "headline.png")
+    _plot({k: v for k, v in summary.items() if k != "protocol"}, m, args.out / tag / "headline.png")
     print(f"wrote {args.out / tag / 'headline.json'} and headline.png")
 
 

@@ -120,3 +120,24 @@ def test_the_demos_highest_is_read_from_the_demos_dataset(tmp_path, capsys):
     assert steer_widowx.demos_highest(tmp_path / "demos", "max_height_grasped") == 0.137
     assert steer_widowx.demos_highest(tmp_path / "demos", "completion_time") is None
     assert "do not record prefpi/metric/completion_time" in capsys.readouterr().out
+
+
+def test_table_only_writes_the_tables_the_summary_and_the_plot(tmp_path, monkeypatch, capsys):
+    """--table-only over a finished run: the tables, headline.json with its protocol, and the plot (which reads the
+    methods only, not the protocol beside them)."""
+    def row(k, h):
+        metric = {"max_height_grasped": {"mean": h}}
+        return {"iteration": k, "success_rate": 1.0, "metrics": metric, "metrics_successful": metric}
+
+    run = tmp_path / "out" / "height_K1_N4_eval" / "prefpi_seed0"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text(json.dumps({"history": [row(0, 0.10), row(1, 0.15)]}))
+    monkeypatch.setattr(sys, "argv", ["steer_widowx.py", "--table-only", "--methods", "prefpi", "--seeds", "0",
+                                      "--iterations", "1", "--rollouts", "4", "--out", str(tmp_path / "out"),
+                                      "--seed-set", "evaluation", "--demos", str(tmp_path / "none")])
+    steer_widowx.main()
+    out = capsys.readouterr().out
+    assert "1.50" in out  # final / base over the iterations' own scenes
+    summary = json.loads((tmp_path / "out" / "height_K1_N4_eval" / "headline.json").read_text())
+    assert summary["protocol"]["seed_set"] == "evaluation" and summary["prefpi"]["metric_mean"] == [0.10, 0.15]
+    assert (tmp_path / "out" / "height_K1_N4_eval" / "headline.png").stat().st_size > 1000
