@@ -71,7 +71,7 @@ def test_the_weighted_combination_is_w_per_entry():
     u, c = torch.randn(2, 5, 3), torch.randn(2, 5, 3)
     g = make_guider(CFGConfig(scale=5.0))
     m = torch.tensor([[0.0, 0.5, 1.0], [1.0, 1.0, 1.0]])
-    g.observe(None)
+    g.observe()
     g.weigh(m)
     assert g.branches(0, 10) == (True, True)
     w = 1 + 4 * m[:, None, :]

@@ -250,10 +250,10 @@ class ClassifierFreeGuidance(abc.ABC):
     def restart(self) -> None:
         """A new trajectory begins: per-trajectory state is dropped (none here)."""
 
-    def observe(self, state: Tensor | None = None, batch: dict[str, Tensor] | None = None) -> None:
+    def observe(self) -> None:
         """A new chunk begins: the previous chunk's guidance weights are forgotten (:meth:`weigh` gives this
-        chunk's). The chunk's observation (``observation.state``, the batch) is not read."""
-        self.weights = EntryWeights()
+        chunk's), as ``weigh(None)``."""
+        self.weigh(None)
 
     def weigh(self, weights: Tensor | None) -> None:
         """This chunk's where-to-guide weights m, (B, D) in [0, 1] per sample and action dimension (the learned
@@ -378,7 +378,7 @@ class APGGuider(ClassifierFreeGuidance):
 
 
 @guides(CFGZeroStarConfig)
-class CFGZeroStarGuider(ClassifierFreeGuidance):
+class CFGZeroStarGuider(CFGGuider):
     """CFG-Zero* (Fan et al. 2025): ``pred_uncond`` rescaled by diffusers'
     ``guiders.classifier_free_zero_star_guidance.cfg_zero_star_scale`` (its projection coefficient onto
     ``pred_cond``, per sample) before the CFG formula; the first ``zero_init_steps`` steps predict zero."""
@@ -394,5 +394,4 @@ class CFGZeroStarGuider(ClassifierFreeGuidance):
         from diffusers.guiders.classifier_free_zero_star_guidance import cfg_zero_star_scale
 
         alpha = cfg_zero_star_scale(pred_cond.flatten(1), pred_uncond.flatten(1))
-        pred_uncond = pred_uncond * alpha.view(-1, *(1,) * (pred_cond.ndim - 1))
-        return pred_uncond + scale * (pred_cond - pred_uncond)
+        return super()._rule(pred_uncond * alpha.view(-1, *(1,) * (pred_cond.ndim - 1)), pred_cond, scale)
