@@ -332,11 +332,11 @@ class SteeringRun:
             self._finish(k, "weights", {"skipped": True})
             return None
         features = self._episode_features(policy, pre, buffers)
-        ranked = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
-                  for e in read_json(self.iter_dir(it) / "selection.json")["preferred"]]  # every ranking's D+_k
-        failed = [EpisodeRef(it, e) for it in sorted({r.iteration for r in buffers.accumulated})
-                  for e in finished_episodes(self.iter_dir(it) / "rollouts")
-                  if e not in set(read_json(self.iter_dir(it) / "selection.json")["successful"])]
+        selections = {it: read_json(self.iter_dir(it) / "selection.json")
+                      for it in sorted({r.iteration for r in buffers.accumulated})}
+        ranked = [EpisodeRef(it, e) for it, sel in selections.items() for e in sel["preferred"]]  # every D+_k
+        failed = [EpisodeRef(it, e) for it, sel in selections.items()
+                  for e in finished_episodes(self.iter_dir(it) / "rollouts") if e not in set(sel["successful"])]
         first = next((j for j in range(k) if self.finished(j, "weights")
                       and not read_json(self.iter_dir(j) / ARTEFACTS["weights"]).get("skipped")), None)
         regions = None if first is None else where.load_weights(self.iter_dir(first),
