@@ -2,7 +2,8 @@
 # The bundled default main job, end to end on a CPU (no Hub; datasets stay local). Each stage is one LeRobot-style
 # command reading its recipe from examples/configs/ (any setting can be overridden there flag by flag, as usual):
 #   1. scripted-expert demonstrations on the WidowX 250 sim            examples/configs/widowx_demos.yaml
-#   2. a small base diffusion policy trained by LeRobot's lerobot-train   examples/configs/widowx_base.yaml
+#   2. a small base diffusion policy trained by LeRobot's trainer         examples/configs/widowx_base.yaml
+#      (lerobot-prefpi-train: lerobot-train with the state-only demos served from memory)
 #   3. PrefPI steering the carry upward with the scripted height scorer, then the final policy and the base rolled
 #      out on the same scenes; a summary table and plots                 examples/configs/widowx_steer.yaml
 # Re-running skips the stages that already finished; a killed steering run resumes.
@@ -26,7 +27,7 @@ timed() {  # timed NAME CMD...: run CMD, remember how long it took
   "$@"
   STAGES+=("$(printf '%-40s %6d s' "$name" $((SECONDS - t0)))")
 }
-# lerobot-train's output without its ~140-line config dump (kept, with everything else, in the log file $1)
+# the trainer's output without its ~140-line config dump (kept, with everything else, in the log file $1)
 without_config_dump() {
   tee "$1" | perl -e '$| = 1; my ($buf, $skip) = ("", 0);
     while (sysread(STDIN, my $chunk, 4096)) { $buf .= $chunk;
@@ -45,14 +46,15 @@ demos() {
 base() {
   if [ -f "$BASE/model.safetensors" ]; then echo "already there"; return; fi
   rm -rf "$OUT/base"
-  # One single-threaded training process fed by two loader workers (the 1.1 M-parameter UNet's step is small on
-  # two cores). Python's resource_tracker can warn about a semaphore the workers held when they are torn down at
-  # exit ("leaked semaphore objects"): harmless, and only that warning is silenced.
+  # lerobot-prefpi-train is LeRobot's lerobot-train (same flags, checkpoints, logs) reading the state-only demos
+  # once into memory: LeRobot's per-item reads cost more than the 1.1 M-parameter UNet's step on two cores. With
+  # loader workers (--num_workers), Python's resource_tracker can warn about a semaphore they held when they are
+  # torn down at exit ("leaked semaphore objects"): harmless, and only that warning is silenced.
   # shellcheck disable=SC2046
-  PYTHONWARNINGS="${PYTHONWARNINGS:+$PYTHONWARNINGS,}ignore:resource_tracker:UserWarning" OMP_NUM_THREADS=1 \
-    $BIN/lerobot-train --config_path=$CONFIGS/widowx_base.yaml --dataset.root="$OUT/demos" --output_dir="$OUT/base" \
+  PYTHONWARNINGS="${PYTHONWARNINGS:+$PYTHONWARNINGS,}ignore:resource_tracker:UserWarning" \
+    $BIN/lerobot-prefpi-train --config_path=$CONFIGS/widowx_base.yaml --dataset.root="$OUT/demos" --output_dir="$OUT/base" \
     $(sizes BASE_STEPS=--steps BASE_STEPS=--save_freq) 2>&1 | without_config_dump "$OUT/base_train.log"
-  echo "lerobot-train's full log (its configuration included): $OUT/base_train.log"
+  echo "the trainer's full log (its configuration included): $OUT/base_train.log"
 }
 steer() {
   local resume=false; [ -f "$OUT/steer/state.json" ] && resume=true
@@ -63,8 +65,8 @@ steer() {
 
 step "1/3 scripted demonstrations ($CONFIGS/widowx_demos.yaml) -> $OUT/demos"
 timed "1 demonstrations" demos
-step "2/3 base diffusion policy with lerobot-train ($CONFIGS/widowx_base.yaml) -> $OUT/base"
-timed "2 base policy (lerobot-train)" base
+step "2/3 base diffusion policy with lerobot-prefpi-train ($CONFIGS/widowx_base.yaml) -> $OUT/base"
+timed "2 base policy (lerobot-prefpi-train)" base
 step "3/3 PrefPI, higher carries preferred ($CONFIGS/widowx_steer.yaml) -> $OUT/steer"
 timed "3 PrefPI steering" steer
 

@@ -18,6 +18,7 @@ FORBIDDEN: dict[str, set[str]] = {
     # torch-free leaves
     "ranking": {"policy", "envs", "robots", "steering", "ranking_ui", "scripts", "io"},
     "io": {"policy", "envs", "robots", "steering", "ranking_ui", "scripts", "ranking"},
+    "memory_dataset": {"policy", "envs", "robots", "steering", "ranking_ui", "scripts", "io", "ranking"},
     "widowx_spec": {"policy", "envs", "robots", "steering", "ranking_ui", "scripts", "io", "ranking"},
     # leaves over LeRobot / MuJoCo
     "policy": {"envs", "robots", "steering", "ranking_ui", "scripts", "ranking", "io"},
