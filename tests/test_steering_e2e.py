@@ -546,3 +546,42 @@ def test_record_video_keeps_frames_of_a_file_ranked_run(base, tmp_path, capsys):
         assert rank.main([str(d), "--port=0", "--timeout_s=0.5"]) == 3
         err = capsys.readouterr().err
         assert ("--record_video=true" in err) is hinted, err
+
+
+def test_reward_model_through_the_driver_and_resume(base, tmp_path, monkeypatch):
+    """--reward_model.fit: each iteration fits the Bradley–Terry model after the selection (warm-started from the
+    previous iteration's), saves it beside the checkpoint and reports its accuracy in the iteration's metrics; a crash
+    while fitting resumes without asking for a ranking again, and the saved model loads back."""
+    from lerobot_prefpi.steering import reward_model as rm
+
+    src = CountingSource(str(rankings_dir(tmp_path) / "iter_{iteration:03d}.json"))
+    out = tmp_path / "run"
+
+    def cfg(resume=False):
+        c = make_cfg(base, out, resume=resume, method="ifbc")  # any method: the model only reads the labels
+        c.reward_model.fit, c.reward_model.steps, c.reward_model.held_out = True, 20, 0.5
+        return c
+
+    with monkeypatch.context() as m:
+        _crash_once(m, rm, "fit_iteration_reward_model", after_calls=1)  # iteration 1's fit dies
+        with pytest.raises(Crash):
+            run(cfg(), src)
+    assert (out / "iter_000" / "reward_model.json").is_file() and not (out / "iter_001" / "reward_model.json").exists()
+    run(cfg(resume=True), src)
+    assert src.calls == K
+    for k in range(K):
+        d = out / f"iter_{k:03d}"
+        report = json.loads((d / "reward_model.json").read_text())
+        assert report["iterations"] == list(range(k + 1)) and report["warm_started"] == (k > 0)
+        # 4 rollouts an iteration, 2 held out: 1 pair each side per iteration so far
+        assert report["pairs_fit"] == k + 1 and report["pairs_held_out"] == k + 1
+        assert 0.0 <= report["held_out_accuracy"] <= 1.0
+        assert (report["next_accuracy"] is None) == (k == 0)
+        metrics = json.loads((d / "metrics.json").read_text())
+        assert metrics["reward_model"]["held_out_accuracy"] == report["held_out_accuracy"]
+        model = rm.load_reward_model(d)
+        assert model.shape.input_dim == report["shape"]["input_dim"]
+    c = make_cfg(base, tmp_path / "bad")
+    c.reward_model.held_out = 1.5
+    with pytest.raises(ValueError, match=r"`reward_model\.held_out` must be a share in \[0, 1\)"):
+        c.reward_model.__post_init__()

@@ -23,7 +23,7 @@ from lerobot.robots.config import RobotConfig
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
-from lerobot_prefpi.steering.settings import DPOSettings, TrainSettings, WeightsSettings
+from lerobot_prefpi.steering.settings import DPOSettings, RewardModelSettings, TrainSettings, WeightsSettings
 
 # prefpi: the paper's method. ifbc: iterative filtered behaviour cloning (fine-tune on the preferred
 # buffer D+ only, unconditional, deployed without guidance: w = 0). dpo: iterative Diffusion-DPO
@@ -120,6 +120,9 @@ class SteerConfig:
     # w(s, d) = 1 + (w - 1) m(s, d) with m fit on D+ against the unconditional branch's data and a null
     # (steering/weights.py)
     weights: WeightsSettings = field(default_factory=WeightsSettings)
+    # a Bradley–Terry reward model fit to every iteration's ranking, on what the policy observes; its held-out pairwise
+    # accuracy reported each iteration (steering/reward_model.py)
+    reward_model: RewardModelSettings = field(default_factory=RewardModelSettings)
     condition_path: str = "embedding"  # embedding | mlp: the condition path when --policy.path is a plain checkpoint
     eval_rollouts: int = 0  # rollouts of the final policy pi_K into iter_K/ (no ranking, no training); 0 = none
     # with eval_rollouts: also roll out the starting policy pi_0 on the final evaluation's env seeds
@@ -199,6 +202,9 @@ class SteerConfig:
         if self.weights.learned and kind in ("pi0", "pi05", "smolvla"):
             raise ValueError(f"`weights.learned` (learned guidance weights) applies to diffusion policies; "
                              f"--policy.path holds a {kind} policy. Unset it.")
+        if self.reward_model.fit and kind in ("pi0", "pi05", "smolvla"):
+            raise ValueError(f"`reward_model.fit` reads the observation features of a diffusion policy; "
+                             f"--policy.path is a {kind} policy: leave it false.")
         if self.train.reference_learned and not self.weights.learned:
             raise ValueError("`train.reference_learned` holds frames by the learned guidance weights; set "
                              "`weights.learned=true` too, or leave it false.")

@@ -71,6 +71,7 @@ ARTEFACTS = {
     "select": "buffers.json",  # after selection.json
     "dataset": "dataset/meta/info.json",  # the dataset dir is moved into place complete
     "weights": "weights.json",  # --weights.learned: after guidance_weights.safetensors
+    "reward": "reward_model.json",  # --reward_model.fit: after reward_model.safetensors
     "train": "train.json",  # after pretrained_model/
     "push": "push.json",
     "done": "metrics.json",
@@ -165,12 +166,17 @@ class SteeringRun:
             self._dataset(k, records, ranking, preferred, success)            # -> LeRobot dataset
         with clock("weights"):
             weights = self._weights(k, policy, pre, buffers)                 # where to guide (--weights.learned)
+        with clock("reward"):
+            reward = self._reward_model(k, policy, pre)                      # --reward_model.fit
         self.procs.wait_for_everyone()
         with clock("train"):
             train = self._train(k, *self._train_start(k, policy, pre, post), buffers, weights)  # pi_{k+1}
         with clock("push"):
             self._push(k)                                                     # -> Hub
         metrics = report.iteration_metrics(k, records, success, ranking, preferred, buffers, train)
+        if reward is not None:
+            keys = ("held_out_accuracy", "next_accuracy", "fit_accuracy", "pairs_fit", "pairs_held_out")
+            metrics["reward_model"] = {key: reward[key] for key in keys}
         metrics["timing_s"] = clock.seconds  # this process's wall time per phase (a resumed phase counts 0)
         self._finish(k, "done", metrics)
         report.log_iteration(metrics)
@@ -351,6 +357,37 @@ class SteeringRun:
         self._note(k, "weights")
         return module
 
+    def _reward_model(self, k: int, policy, pre) -> dict | None:
+        """--reward_model.fit: the Bradley–Terry reward model after iteration k's ranking (warm-started from iteration
+        k-1's, refit on every iteration's labels so far, on pi_k's observation features); its report, or None when
+        off. Read back when fit already."""
+        from lerobot_prefpi.steering import reward_model as rm
+        from lerobot_prefpi.steering.weights import EpisodeFeatures
+
+        cfg, d = self.cfg, self.iter_dir(k)
+        if not cfg.reward_model.fit:
+            return None
+        if self.finished(k, "reward"):
+            return read_json(d / ARTEFACTS["reward"])
+        labels, dirs = [], {}
+        for j in range(k + 1):
+            dirs[j] = self.iter_dir(j) / "rollouts"
+            order = Ranking.from_json(read_json(self.iter_dir(j) / ARTEFACTS["rank"])).order
+            successful = read_json(self.iter_dir(j) / "selection.json")["successful"]
+            held = rm.split_held_out(order, cfg.reward_model.held_out, seed=cfg.reward_model.seed + j)
+            labels.append(rm.IterationLabels(j, order, list(successful), held))
+        frames = rm.rollout_inputs(EpisodeFeatures(policy, pre, dirs),
+                                   [EpisodeRef(lab.iteration, e) for lab in labels for e in lab.order])
+        previous = rm.load_reward_model(self.iter_dir(k - 1)) if k > 0 and self.finished(k - 1, "reward") else None
+        model, report = rm.fit_iteration_reward_model(frames, labels, cfg.reward_model, seed=cfg.reward_model.seed + k,
+                                                      previous=previous)
+        logger.info("iteration %d: reward model: pairwise accuracy %s on held-out rollouts (%d pairs), %s on this "
+                    "iteration's by iteration %d's model; fit on %d pairs", k, report["held_out_accuracy"],
+                    report["pairs_held_out"], report["next_accuracy"], k - 1, report["pairs_fit"])
+        rm.save_reward_model(model, report, d)
+        self._note(k, "reward")
+        return report
+
     def _episode_features(self, policy, pre, buffers: Buffers):
         from lerobot_prefpi.steering.weights import EpisodeFeatures
 
@@ -471,7 +508,7 @@ class SteeringRun:
 # (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
 _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "uncond_window", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
-                 "env", "gym", "robot", "dpo", "weights")
+                 "env", "gym", "robot", "dpo", "weights", "reward_model")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
                    "seed", "ema_decay", "reference_weight", "reference", "init", "reference_cond_weight",
                    "reference_learned")

@@ -1,7 +1,9 @@
-"""The steering driver's settings groups, one dataclass each (``--train.*``, ``--dpo.*``, ``--weights.*``).
+"""The steering driver's settings groups, one dataclass each (``--train.*``, ``--dpo.*``, ``--weights.*``,
+``--reward_model.*``).
 
 Settings only: the code that uses them lives in ``train.py`` (the fine-tune), ``dpo.py`` (the DPO baseline),
-``weights.py`` (the learned guidance weights) and ``methods.py`` (which fine-tune a method runs).
+``weights.py`` (the learned guidance weights), ``reward_model.py`` (the preference reward model) and ``methods.py``
+(which fine-tune a method runs).
 """
 
 from __future__ import annotations
@@ -156,3 +158,41 @@ class WeightsSettings:
         q = self.null_quantile
         if isinstance(q, bool) or not isinstance(q, (int, float)) or not 0.0 < q < 1.0:
             raise ValueError(f"`weights.null_quantile` must be in (0, 1), got {q!r}.")
+
+
+@dataclass
+class RewardModelSettings:
+    """The Bradley–Terry preference reward model (``--reward_model.*``; ``reward_model.py`` says what it fits).
+
+    Attributes:
+        fit: fit it after each iteration's selection and report its pairwise accuracy (any method).
+        hidden_dim: width of its two hidden layers.
+        steps / lr / weight_decay: each iteration's full-batch AdamW fit over every iteration's pairs so far.
+        held_out: share of each iteration's rollouts left out of every fit (its pairs give the held-out accuracy).
+        seed: the held-out split's and the fit's seed (iteration k: seed + k).
+    """
+
+    fit: bool = False  # fit the reward model each iteration (reward_model.json beside the checkpoint)
+    hidden_dim: int = 64
+    steps: int = 300
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    held_out: float = 0.25  # share of each iteration's rollouts never fit: the held-out accuracy's pairs
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.fit, bool):
+            raise ValueError(f"`reward_model.fit` must be true or false, got {self.fit!r}.")
+        for name in ("hidden_dim", "steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"`reward_model.{name}` must be an integer >= 1, got {value!r}.")
+        for name in ("lr", "weight_decay"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0 \
+                    or (name == "lr" and value == 0):
+                raise ValueError(f"`reward_model.{name}` must be a finite number {'> 0' if name == 'lr' else '>= 0'}, "
+                                 f"got {value!r}.")
+        share = self.held_out
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share < 1.0:
+            raise ValueError(f"`reward_model.held_out` must be a share in [0, 1), got {share!r}.")
