@@ -381,9 +381,9 @@ class SteeringRun:
         previous = rm.load_reward_model(self.iter_dir(k - 1)) if k > 0 and self.finished(k - 1, "reward") else None
         model, report = rm.fit_iteration_reward_model(frames, labels, cfg.reward_model, seed=cfg.reward_model.seed + k,
                                                       previous=previous)
-        logger.info("iteration %d: reward model: pairwise accuracy %s on held-out rollouts (%d pairs), %s on this "
-                    "iteration's by iteration %d's model; fit on %d pairs", k, report["held_out_accuracy"],
-                    report["pairs_held_out"], report["next_accuracy"], k - 1, report["pairs_fit"])
+        before = f"; iteration {k - 1}'s model on this iteration's pairs: {report['next_accuracy']}" if k else ""
+        logger.info("iteration %d: reward model: pairwise accuracy %s on held-out rollouts (%d pairs), fit on %d "
+                    "pairs%s", k, report["held_out_accuracy"], report["pairs_held_out"], report["pairs_fit"], before)
         rm.save_reward_model(model, report, d)
         self._note(k, "reward")
         return report
