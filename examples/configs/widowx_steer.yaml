@@ -15,8 +15,7 @@ n_envs: 6
 eval_rollouts: 30
 eval_base: true
 # the deployed guidance: w = 20 over the first 85% of the denoising steps, per state and action dimension
-# w(s, d) = 1 + (w - 1) m(s, d) with m learned from the rankings (4 regions of like states); each chunk starts on
-# the previous one's plan
+# w(s, d) = 1 + (w - 1) m(s, d) with m learned from the rankings; each chunk starts on the previous one's plan
 guidance:
   type: cfg
   scale: 20
@@ -24,7 +23,6 @@ guidance:
   join_hold: 4
 weights:
   learned: true
-  regions: 4
 # the unconditional branch on the last policy's successful rollouts, the preferred one on the last ranking's
 # D+ (a buffer of one iteration's selection): the two differ by that ranking alone, not by older policies
 uncond_window: 1
@@ -34,7 +32,7 @@ buffer_size: 12
 train:
   steps: 300
   batch_size: 64
-  lr: 1.0e-4
+  lr: 3.0e-5
   ema_decay: 0.995
   reference_weight: 10
   reference_learned: true
