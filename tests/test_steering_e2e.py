@@ -585,3 +585,7 @@ def test_reward_model_through_the_driver_and_resume(base, tmp_path, monkeypatch)
     c.reward_model.held_out = 1.5
     with pytest.raises(ValueError, match=r"`reward_model\.held_out` must be a share in \[0, 1\)"):
         c.reward_model.__post_init__()
+    c = make_cfg(base, tmp_path / "bad")
+    c.reward_model.fit, c.rollouts = True, 1
+    with pytest.raises(ValueError, match=r"`reward_model\.fit` learns from pairs .* `rollouts` must be >= 2, got 1"):
+        c.validate()

@@ -202,6 +202,9 @@ class SteerConfig:
         if self.weights.learned and kind in ("pi0", "pi05", "smolvla"):
             raise ValueError(f"`weights.learned` (learned guidance weights) applies to diffusion policies; "
                              f"--policy.path holds a {kind} policy. Unset it.")
+        if self.reward_model.fit and self.rollouts < 2:
+            raise ValueError(f"`reward_model.fit` learns from pairs of one iteration's rollouts: `rollouts` must "
+                             f"be >= 2, got {self.rollouts}.")
         if self.reward_model.fit and kind in ("pi0", "pi05", "smolvla"):
             raise ValueError(f"`reward_model.fit` reads the observation features of a diffusion policy; "
                              f"--policy.path is a {kind} policy: leave it false.")
