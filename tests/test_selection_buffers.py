@@ -168,3 +168,7 @@ def test_summary_reports_a_shift_not_a_ratio_for_a_signed_metric_or_a_base_near_
     assert "successful shift +0.0393, all shift +0.0393" in signed, signed
     positive = summary_table([base, final], "h", base_same_scenes=base).splitlines()[-1]
     assert "successful 1.30x, all 1.30x" in positive, positive
+    # a height whose failure sits a fraction of a millimetre under 0 (a rounding, not a sign) keeps its ratio
+    low, high = metrics(0, [-0.00014, 0.1, 0.12]), metrics(1, [0.14, 0.15, 0.16], evaluation=True)
+    rounding = summary_table([low, high], "d", base_same_scenes=low).splitlines()[-1]
+    assert "successful 2.05x, all 2.05x" in rounding, rounding

@@ -81,14 +81,18 @@ def summary_table(history: list[dict[str, Any]], metric: str | None,
 
 
 def _ratio(final: dict[str, Any], base: dict[str, Any], key: str, metric: str) -> str:
-    """``final / base`` of the metric's mean; for a metric that takes signs, or a base whose mean lies within
-    one standard deviation of 0 (where a ratio says nothing), the shift ``final - base`` in the metric's unit."""
+    """``final / base`` of the metric's mean; for a metric that takes signs (below 0 by more than 1% of its largest
+    magnitude), or a base whose mean lies within one standard deviation of 0 (where a ratio says nothing), the shift
+    ``final - base`` in the metric's unit."""
     fs = final.get(key, {}).get(metric, _stats([]))
     bs = base.get(key, {}).get(metric, _stats([]))
     a, b = fs["mean"], bs["mean"]
     if not (np.isfinite(a) and np.isfinite(b)):
         return "n/a"
-    signed = min(fs.get("min", 0.0), bs.get("min", 0.0)) < 0 or "signed" in metric
+    # signed: values below 0 beyond rounding (a failure's cube a fraction of a millimetre under its start is not)
+    lowest = min(fs.get("min", 0.0), bs.get("min", 0.0))
+    scale = max(abs(v) for v in (fs.get("min", 0.0), fs.get("max", 0.0), bs.get("min", 0.0), bs.get("max", 0.0)))
+    signed = "signed" in metric or lowest < -0.01 * scale
     if signed or b == 0 or abs(b) <= bs.get("std", 0.0):
         return f"shift {a - b:+.4f}"
     return f"{a / b:.2f}x"
