@@ -7,7 +7,8 @@ action window, and each access copies the dataset's feature spec: about 6 ms per
 UNet's own step is a small part of the time (``benchmarks/bench_base_train.py``).
 
 :class:`InMemoryDataset` reads each item once, with the wrapped dataset's own ``__getitem__`` (the same
-windows, padding flags and task strings, bit for bit), and then serves shallow copies of them. Everything
+windows, padding flags and task strings, bit for bit), stacks them into one tensor per key, and then serves
+each item as views into those. Everything
 else (``meta``, ``episodes``, ``num_frames``, ``hf_dataset`` ...) is the wrapped dataset's, so LeRobot's
 sampler, collate and training loop see the dataset they expect. Only datasets without cameras qualify
 (their items are small and do not change between reads; images would be decoded and transformed afresh on

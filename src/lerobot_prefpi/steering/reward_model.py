@@ -23,10 +23,9 @@ iteration's rollouts never enters the fit; the report gives
 - ``next_accuracy``: before the refit, the previous iteration's model on all of this iteration's pairs (rollouts
   of a policy it never saw): how well the model generalises to the next policy.
 
-Artefacts, written atomically (the phase is done when ``reward_model.json`` exists): ``iter_KKK/reward_model
-.safetensors`` (the module's state) and ``iter_KKK/reward_model.json`` (its shape and the fit's report);
-:func:`load_reward_model` reads them back. The same model is the reward of the methods that learn from one
-(DSRL, FDPP).
+Artefacts, written atomically (the phase is done when ``reward_model.json`` exists):
+``iter_KKK/reward_model.safetensors`` (the module's state) and ``iter_KKK/reward_model.json`` (its shape and the
+fit's report); :func:`load_reward_model` reads them back.
 """
 
 from __future__ import annotations
