@@ -103,3 +103,19 @@ def test_loader_workers_started_with_spawn_get_the_same_batches(tmp_path):
     for ours, theirs in zip(torch.utils.data.DataLoader(served, **kw), torch.utils.data.DataLoader(plain, **kw),
                             strict=True):
         _assert_same_item(ours, theirs)
+
+
+def test_lerobot_prefpi_train_resumes_like_lerobot_train(tmp_path):
+    """A run stopped after its first checkpoint continues from it with LeRobot's own `--resume=true`."""
+    tiny_dataset(tmp_path / "ds", n_episodes=4, episode_len=12)
+    out = tmp_path / "out"
+    run_cli(["lerobot-prefpi-train", "--policy.type=prefpi", "--policy.backbone.type=diffusion", *TINY_DIFFUSION_ARGS,
+             "--dataset.repo_id=local/tiny", f"--dataset.root={tmp_path / 'ds'}", "--steps=2", "--save_freq=2",
+             "--batch_size=4", "--num_workers=0", "--policy.push_to_hub=false", "--policy.device=cpu",
+             f"--output_dir={out}"], cwd=tmp_path)
+    saved = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    proc = run_cli(["lerobot-prefpi-train", f"--config_path={saved}", "--resume=true", "--steps=4", "--save_freq=2"],
+                   cwd=tmp_path)
+    log = proc.stdout + proc.stderr
+    assert "dataset served from memory: 48 items" in log and "Resuming data order at epoch 0, sample 8" in log
+    assert (out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
