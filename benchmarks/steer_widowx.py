@@ -52,6 +52,9 @@ def episode_seeds(seed_set: str, seeds, iterations: int, rollouts: int) -> set[i
 
 # what a baseline run changes in the PrefPI recipe: its method, and no guidance weights (it deploys w = 0)
 BASELINE_OVERRIDES = ("--weights.learned=false", "--train.reference_learned=false")
+# and what DSRL changes beyond that: it trains no policy weights (no reference penalty) and learns from the reward
+# model fit to the rankings
+METHOD_OVERRIDES = {"dsrl": ("--train.reference_weight=0", "--reward_model.fit=true")}
 
 
 def run_command(args, method: str, seed: int, out: Path) -> list[str]:
@@ -67,7 +70,7 @@ def run_command(args, method: str, seed: int, out: Path) -> list[str]:
             *(f"{flag}={getattr(args, name)}" for name, flag in given.items() if getattr(args, name) is not None),
             *(["--env.mirror_scene=true"] if args.mirror else []),
             *(["--preference.lower=true"] if args.lower_is_better else []),
-            *(BASELINE_OVERRIDES if method != "prefpi" else ()),
+            *(BASELINE_OVERRIDES if method != "prefpi" else ()), *METHOD_OVERRIDES.get(method, ()),
             *args.extra, *(args.prefpi_extra if method == "prefpi" else []),
             f"--output_dir={out}", "--progress=false", f"--resume={str((out / 'state.json').is_file()).lower()}"]
 

@@ -26,7 +26,7 @@ def test_prefpi_extra_options_reach_the_prefpi_runs_only(tmp_path, monkeypatch):
                            n_envs=10, ft_steps=300, batch_size=64, lr=3e-5, w=8.0, eval_rollouts=0, env={},
                            extra=["--train.ema_decay=0.995"], prefpi_extra=["--guidance.join_hold=4"],
                            lower_is_better=False, seed_set="tuning", recipe="recipe.yaml")
-    for method in ("prefpi", "ifbc", "dpo"):
+    for method in ("prefpi", "ifbc", "dpo", "dsrl"):
         assert steer_widowx.run_method(args, method, 1, tmp_path / method) == [{"iteration": 0}]
     assert "--guidance.join_hold=4" in seen["--method=prefpi"]
     for method in ("--method=ifbc", "--method=dpo"):
@@ -37,6 +37,10 @@ def test_prefpi_extra_options_reach_the_prefpi_runs_only(tmp_path, monkeypatch):
     for method in ("--method=ifbc", "--method=dpo"):
         assert "--weights.learned=false" in seen[method] and "--train.reference_learned=false" in seen[method]
     assert not any(c.startswith("--weights.") for c in seen["--method=prefpi"])
+    # DSRL trains no policy weights (no reference penalty) and learns from the reward model
+    dsrl_overrides = {"--train.reference_weight=0", "--reward_model.fit=true", "--weights.learned=false"}
+    assert dsrl_overrides <= set(seen["--method=dsrl"])
+    assert not any(c.startswith("--reward_model.") for m, cmd in seen.items() if m != "--method=dsrl" for c in cmd)
 
 
 def test_only_the_options_given_override_the_recipe():

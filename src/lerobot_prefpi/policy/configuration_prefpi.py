@@ -36,6 +36,7 @@ from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 from lerobot_prefpi.policy import condition_prompt as _condition_prompt  # noqa: F401  (registers its processor step)
 from lerobot_prefpi.policy.guidance import REMOVED_GUIDANCE_FIELDS, CFGConfig, GuidanceConfig
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeightsConfig
+from lerobot_prefpi.policy.noise_actor import NoiseActorConfig
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
 
 logger = logging.getLogger(__name__)
@@ -142,6 +143,9 @@ class PrefPIConfig(PreTrainedConfig):
         guidance_weights: diffusion backbone: the learned where-to-guide weights' shape (``policy/guidance_weights.py``;
             their values are buffers in the weights file): w(s, d) = 1 + (w - 1) m(s, d) per chunk; None = w
             everywhere. The steering driver fits and sets them (``--weights.learned=true``).
+        noise_actor: diffusion backbone: DSRL's noise actor's shape (``policy/noise_actor.py``; its weights are in the
+            weights file): each new chunk's sampler starts from the actor's noise for the observation instead of
+            N(0, I); None = N(0, I). The steering driver trains and sets it (``--method=dsrl``).
         tokenizer_name: flow backbones: tokenizer (Hub id or local dir) replacing the backbone's
             (pi0/pi0.5: LeRobot's hard-coded ``google/paligemma-3b-pt-224``; SmolVLA:
             ``backbone.vlm_model_name``). Set it to a local copy to run offline.
@@ -163,6 +167,7 @@ class PrefPIConfig(PreTrainedConfig):
     # Inference
     guidance: GuidanceConfig = field(default_factory=CFGConfig)  # type: ignore[assignment]
     guidance_weights: GuidanceWeightsConfig | None = None
+    noise_actor: NoiseActorConfig | None = None
     action_bounds: list[list[float]] | None = None
 
     # Flow backbones (pi0 / pi05 / smolvla)
@@ -220,6 +225,9 @@ class PrefPIConfig(PreTrainedConfig):
         if self.guidance_weights is not None and self.is_flow:
             raise ValueError(f"`policy.guidance_weights` (learned where-to-guide weights) apply to the diffusion "
                              f"backbone; the backbone is {self.backbone_type!r}: leave it null.")
+        if self.noise_actor is not None and self.is_flow:
+            raise ValueError(f"`policy.noise_actor` (DSRL's noise actor) applies to the diffusion backbone; the "
+                             f"backbone is {self.backbone_type!r}: leave it null.")
         if (self.condition_path != "embedding" or self.action_bounds is not None) and self.is_flow:
             raise ValueError(
                 f"`policy.condition_path` / `policy.action_bounds` apply to the diffusion backbone; the backbone "

@@ -35,6 +35,7 @@ from lerobot_prefpi.policy.condition_prompt import TASK_AS_GIVEN_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance, GuidanceConfig, make_guider
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeights
+from lerobot_prefpi.policy.noise_actor import NoiseActor
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +73,8 @@ class PrefPIPolicy(PreTrainedPolicy):
         self.backbone = make_backbone(config, self.guidance)
         if config.guidance_weights is not None:
             self.set_guidance_weights(GuidanceWeights(config.guidance_weights))
+        if config.noise_actor is not None:
+            self.set_noise_actor(NoiseActor(config.noise_actor))
         if config.init_from:
             self.load_backbone_weights(config.init_from)
             config.base_policy, config.init_from = config.init_from, None
@@ -148,6 +151,15 @@ class PrefPIPolicy(PreTrainedPolicy):
         model.guidance_weights = weights
         self.config.guidance_weights = None if weights is None else weights.config
 
+    def set_noise_actor(self, actor: NoiseActor | None) -> None:
+        """Start each new chunk's sampler from ``actor``'s noise for the observation (None: from N(0, I)); saved with
+        the policy (its weights in the state dict, its shape in ``config.noise_actor``). Diffusion backbone."""
+        model = self._diffusion()
+        if actor is not None:
+            actor = actor.to(get_device_from_parameters(self)).eval().requires_grad_(False)
+        model.noise_actor = actor
+        self.config.noise_actor = None if actor is None else actor.config
+
     def guidance_features(self, batch: dict[str, Any]) -> Tensor:
         """The observation features the learned guidance weights read, (B, F), for a normalised batch with the
         observation history (B, n_obs_steps, ...) per feature. Diffusion backbone."""
@@ -160,8 +172,8 @@ class PrefPIPolicy(PreTrainedPolicy):
     def _diffusion(self):
         if self.config.backbone_type != "diffusion":
             raise NotImplementedError(
-                f"denoising predictions (--method=dpo, --train.reference_weight) and learned guidance weights need the "
-                f"diffusion backbone, "
+                f"denoising predictions (--method=dpo, --train.reference_weight), learned guidance weights and the "
+                f"noise actor (--method=dsrl) need the diffusion backbone, "
                 f"not {self.config.backbone_type!r}."
             )
         return self.backbone.diffusion
@@ -254,7 +266,8 @@ class PrefPIPolicy(PreTrainedPolicy):
 
 # Tensors PrefPI adds to a plain backbone (absent from plain checkpoints; initialised so that the
 # plain checkpoint's behaviour is reproduced).
-_NEW_TENSOR_PREFIXES = ("diffusion.condition_embedding.", "diffusion.condition_mlp.", "diffusion.guidance_weights.")
+_NEW_TENSOR_PREFIXES = ("diffusion.condition_embedding.", "diffusion.condition_mlp.", "diffusion.guidance_weights.",
+                         "diffusion.noise_actor.")
 
 
 def _resolve_weights_file(path: str | Path) -> str:

@@ -23,12 +23,19 @@ from lerobot.robots.config import RobotConfig
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
-from lerobot_prefpi.steering.settings import DPOSettings, RewardModelSettings, TrainSettings, WeightsSettings
+from lerobot_prefpi.steering.settings import (
+    DPOSettings,
+    DSRLSettings,
+    RewardModelSettings,
+    TrainSettings,
+    WeightsSettings,
+)
 
 # prefpi: the paper's method. ifbc: iterative filtered behaviour cloning (fine-tune on the preferred
 # buffer D+ only, unconditional, deployed without guidance: w = 0). dpo: iterative Diffusion-DPO
-# against the previous iteration (steering/dpo.py). The baselines share everything else.
-METHODS = ("prefpi", "ifbc", "dpo")
+# against the previous iteration (steering/dpo.py). dsrl: DSRL's noise actor over the frozen starting policy, trained on
+# the reward model's rewards (steering/dsrl.py). The baselines share everything else.
+METHODS = ("prefpi", "ifbc", "dpo", "dsrl")
 MIXES = ("branch", "episode")
 CONDITION_PATHS = ("embedding", "mlp")
 # SteerConfig run settings an older version had, with their defaults there (the state gate in the robot's units: a
@@ -100,7 +107,8 @@ class SteerConfig:
     robot: RobotConfig | None = None  # a target: a LeRobot robot, --robot.type=prefpi_widowx250, ...
     # Preference source: --preference.type=height|time|direction|throw|metric|success|file|web|terminal
     preference: PreferenceConfig = field(default_factory=HeightPreference)
-    method: str = "prefpi"  # prefpi | ifbc (behaviour cloning of D+) | dpo (iterative Diffusion-DPO)
+    # prefpi | ifbc (behaviour cloning of D+) | dpo (iterative Diffusion-DPO) | dsrl (a noise actor, the policy frozen)
+    method: str = "prefpi"
 
     # ---- Algorithm 1
     iterations: int = 3  # K: PrefPI iterations (rollout -> rank -> select -> fine-tune)
@@ -130,6 +138,7 @@ class SteerConfig:
     eval_base: bool = False
     train: TrainSettings = field(default_factory=TrainSettings)  # the fine-tune per iteration (--train.*)
     dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only (--dpo.*)
+    dsrl: DSRLSettings = field(default_factory=DSRLSettings)  # --method=dsrl only (--dsrl.*)
     # diffusion: pi_{k+1} may sample this far (normalised units) beyond what any successful rollout reached, per action
     # dimension; null: the starting box
     action_margin: float | None = None
@@ -208,6 +217,8 @@ class SteerConfig:
         if self.reward_model.fit and kind in ("pi0", "pi05", "smolvla"):
             raise ValueError(f"`reward_model.fit` reads the observation features of a diffusion policy; "
                              f"--policy.path is a {kind} policy: leave it false.")
+        if self.method == "dsrl":
+            self._check_dsrl(kind)
         if self.train.reference_learned and not self.weights.learned:
             raise ValueError("`train.reference_learned` holds frames by the learned guidance weights; set "
                              "`weights.learned=true` too, or leave it false.")
@@ -219,6 +230,21 @@ class SteerConfig:
             raise ValueError(f"`max_steps` must be >= 1, got {self.max_steps}.")
         if self.dataset.push_to_hub and self.dataset.repo_id.startswith("local/"):
             raise ValueError("`dataset.push_to_hub=true` needs `--dataset.repo_id=<user>/<name>`.")
+
+    def _check_dsrl(self, kind: str) -> None:
+        if kind != "diffusion":
+            raise ValueError(f"`method=dsrl` steers a diffusion policy's initial noise; --policy.path holds a {kind} "
+                             f"policy.")
+        backbone = self.policy.backbone if isinstance(self.policy, PrefPIConfig) else self.policy
+        if backbone.noise_scheduler_type != "DDIM":
+            raise ValueError(f"`method=dsrl` needs a deterministic sampler (a noise names one chunk): the policy's "
+                             f"`noise_scheduler_type` must be DDIM, got {backbone.noise_scheduler_type!r}.")
+        if not self.reward_model.fit:
+            raise ValueError("`method=dsrl` learns from the preference reward model's rewards: set "
+                             "`reward_model.fit=true`.")
+        if self.train.reference_weight > 0:
+            raise ValueError(f"`train.reference_weight` holds a fine-tune near pi_0; `method=dsrl` trains no policy "
+                             f"weights (the policy stays frozen): set it to 0, got {self.train.reference_weight}.")
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:

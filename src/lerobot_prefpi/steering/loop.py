@@ -177,6 +177,10 @@ class SteeringRun:
         if reward is not None:
             keys = ("held_out_accuracy", "next_accuracy", "fit_accuracy", "pairs_fit", "pairs_held_out")
             metrics["reward_model"] = {key: reward[key] for key in keys}
+        dsrl_report = read_json(self.iter_dir(k) / "dsrl.json") if self.cfg.method == "dsrl" else None
+        if dsrl_report is not None:
+            keys = ("transitions", "reward_actor", "reward_base", "noise_critic_actor_minus_base", "alpha")
+            metrics["dsrl"] = {key: dsrl_report.get(key) for key in keys}
         metrics["timing_s"] = clock.seconds  # this process's wall time per phase (a resumed phase counts 0)
         self._finish(k, "done", metrics)
         report.log_iteration(metrics)
@@ -410,11 +414,14 @@ class SteeringRun:
         if not buffers.accumulated and not buffers.preferred:
             logger.warning("iteration %d: D_acc and D+ are empty; pi_{k+1} = pi_k (checkpoint copied).", k)
             result = None
+        elif cfg.method == "dsrl":
+            result = self._dsrl(k, policy, pre)
         else:
             held = self._held_weights(policy, pre, buffers, weights)
             result = finetune_method(cfg.method, policy, pre, {it: self.iter_dir(it) / "dataset" for it in
                                                               buffers.iterations()}, buffers, cfg,
                                      desc=f"iter {k} {cfg.method}", reference=self._reference(k), held_weights=held)
+        if result is not None:
             set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s (baselines: the uncond branch)
             if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)
@@ -425,6 +432,35 @@ class SteeringRun:
             self._finish(k, "train", TrainResult.to_json(result))
         self.procs.wait_for_everyone()  # the others load pi_{k+1} next
         return result
+
+    def _dsrl(self, k: int, policy, pre) -> TrainResult | None:
+        """--method=dsrl: pi_{k+1} = the starting policy's weights with a noise actor trained (DSRL-NA,
+        ``steering/dsrl.py``) on every iteration's rollouts so far, their rewards from iteration k's reward model;
+        warm-started from pi_k's actor. ``iter_k/dsrl.json`` reports the fit (written before the checkpoint). The main
+        process trains alone (the others wait)."""
+        if not self.main:
+            return None
+        from lerobot_prefpi.steering import dsrl
+        from lerobot_prefpi.steering.reward_model import load_reward_model
+        from lerobot_prefpi.steering.weights import EpisodeFeatures
+
+        cfg = self.cfg
+        reward = load_reward_model(self.iter_dir(k))
+        dirs = {j: self.iter_dir(j) / "rollouts" for j in range(k + 1)}
+        refs = [EpisodeRef(j, e) for j in dirs for e in finished_episodes(dirs[j])]
+        features = EpisodeFeatures(policy, pre, dirs)
+        transitions, scale = dsrl.episode_transitions(policy, features, reward, refs, cfg.dsrl)
+        previous = policy.backbone.diffusion.noise_actor
+        actor, report, losses = dsrl.train_noise_actor(policy, transitions, cfg.dsrl, seed=cfg.dsrl.seed + k,
+                                                       actor=previous, progress=cfg.progress,
+                                                       reward_of=dsrl.chunk_reward(reward, scale))
+        report.update(episodes=len(refs), reward_scale=round(scale, 6), warm_started=previous is not None)
+        logger.info("iteration %d: dsrl: %d transitions from %d rollouts; the reward model's reward of the actor's "
+                    "chunks %s, of N(0, I)'s %s (at the rollouts' states, unit spread)", k, report["transitions"],
+                    len(refs), report.get("reward_actor"), report.get("reward_base"))
+        atomic_write_json(self.iter_dir(k) / dsrl.REPORT_FILE, report)
+        policy.set_noise_actor(actor)
+        return TrainResult(steps=cfg.dsrl.steps, losses=losses)
 
     def _push(self, k: int) -> None:
         cfg, d = self.cfg, self.iter_dir(k)
@@ -508,7 +544,7 @@ class SteeringRun:
 # (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
 _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "uncond_window", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
-                 "env", "gym", "robot", "dpo", "weights", "reward_model")
+                 "env", "gym", "robot", "dpo", "weights", "reward_model", "dsrl")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
                    "seed", "ema_decay", "reference_weight", "reference", "init", "reference_cond_weight",
                    "reference_learned")

@@ -1,9 +1,9 @@
 """The steering driver's settings groups, one dataclass each (``--train.*``, ``--dpo.*``, ``--weights.*``,
-``--reward_model.*``).
+``--reward_model.*``, ``--dsrl.*``).
 
 Settings only: the code that uses them lives in ``train.py`` (the fine-tune), ``dpo.py`` (the DPO baseline),
-``weights.py`` (the learned guidance weights), ``reward_model.py`` (the preference reward model) and ``methods.py``
-(which fine-tune a method runs).
+``weights.py`` (the learned guidance weights), ``reward_model.py`` (the preference reward model), ``dsrl.py`` (the
+DSRL baseline's noise actor) and ``methods.py`` (which fine-tune a method runs).
 """
 
 from __future__ import annotations
@@ -196,3 +196,61 @@ class RewardModelSettings:
         share = self.held_out
         if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share < 1.0:
             raise ValueError(f"`reward_model.held_out` must be a share in [0, 1), got {share!r}.")
+
+
+@dataclass
+class DSRLSettings:
+    """The DSRL baseline (``--method=dsrl``, ``--dsrl.*``; ``dsrl.py`` says what each step does).
+
+    Attributes:
+        steps: gradient steps per iteration (each: one action-critic step, ``noise_critic_steps`` noise-critic
+            steps, one actor step).
+        batch_size: transitions (chunks) per step.
+        hidden_dim / layers: every network's MLP (the actor, both critics).
+        lr: Adam learning rate of the actor, the critics and the entropy coefficient.
+        discount: per control step; a chunk of n executed actions discounts ``discount ** n``.
+        tau: Polyak rate of the action critic's target network.
+        noise_critic_steps: noise-critic distillation steps per step (the reference's ``noise_critic_grad_steps``).
+        pool_noises: N(0, I) noise draws per transition state, decoded once by the frozen policy, that the noise
+            critic is distilled on.
+        target_refresh: steps between two decodings of the actor's noise at every next state (the action critic's
+            backup and more noise-critic targets; decoding is the slow part on a CPU).
+        magnitude: the actor's noise bound (the reference's ``action_magnitude``).
+        target_entropy: the entropy coefficient's target; null = -(horizon * action_dim) (Stable-Baselines3's "auto").
+        deterministic: deploy the actor's mode instead of drawing from it.
+        seed: the networks', noise draws' and batches' seed (iteration k: seed + k).
+    """
+
+    steps: int = 2000
+    batch_size: int = 256
+    hidden_dim: int = 256
+    layers: int = 2
+    lr: float = 3e-4
+    discount: float = 0.99
+    tau: float = 0.005
+    noise_critic_steps: int = 1
+    pool_noises: int = 4
+    target_refresh: int = 200
+    magnitude: float = 1.5
+    target_entropy: float | None = None
+    deterministic: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "hidden_dim", "layers", "noise_critic_steps", "pool_noises",
+                     "target_refresh"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"`dsrl.{name}` must be an integer >= 1, got {value!r}.")
+        for name, low, high in (("lr", 0.0, math.inf), ("magnitude", 0.0, math.inf), ("discount", 0.0, 1.0),
+                                ("tau", 0.0, 1.0)):
+            value = getattr(self, name)
+            ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+            if not ok or not (low < value <= high if name != "discount" else low <= value < high):
+                bound = "in [0, 1)" if name == "discount" else "in (0, 1]" if name == "tau" else "> 0"
+                raise ValueError(f"`dsrl.{name}` must be a finite number {bound}, got {value!r}.")
+        t = self.target_entropy
+        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t)):
+            raise ValueError(f"`dsrl.target_entropy` must be a finite number or null (= -noise dimensions), got {t!r}.")
+        if not isinstance(self.deterministic, bool):
+            raise ValueError(f"`dsrl.deterministic` must be true or false, got {self.deterministic!r}.")

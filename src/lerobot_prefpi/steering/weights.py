@@ -55,16 +55,23 @@ class EpisodeFeatures:
         self.obs_offsets = np.asarray(cfg.observation_delta_indices or [0])
         self.action_offsets = np.asarray(cfg.action_delta_indices)
         self.keys = [k for k in (cfg.input_features or {}) if k.startswith("observation.")]
-        self._cache: dict[EpisodeRef, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._cache: dict[EpisodeRef, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
     def __call__(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor]:
         """(features (L, F), targets (L, A)) of one episode's frames."""
+        return self._cached(ref)[:2]
+
+    def actions(self, ref: EpisodeRef) -> torch.Tensor:
+        """The actions one episode executed, normalised as the policy's outputs, (L, A)."""
+        return self._cached(ref)[2]
+
+    def _cached(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if ref not in self._cache:
             self._cache[ref] = self._compute(ref)
         return self._cache[ref]
 
     @torch.no_grad()
-    def _compute(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor]:
+    def _compute(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         from lerobot.processor import TransitionKey, create_transition
 
         frames = load_episode(self.rollout_dirs[ref.iteration], ref.episode).frames
@@ -91,7 +98,7 @@ class EpisodeFeatures:
             rows = hist[start:start + 256]
             batch = {k: v[rows].to(device) for k, v in obs.items()}
             features.append(self.policy.guidance_features(batch).float().cpu())
-        return torch.cat(features), targets.float()
+        return torch.cat(features), targets.float(), action.float()
 
 
 def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeRef], preferred: Sequence[EpisodeRef],

@@ -31,6 +31,9 @@ branch (w = 0, w = 1, or outside the guidance window) runs only that branch.
 Guidance weights (``PrefPIConfig.guidance_weights``, ``policy/guidance_weights.py``): with them, each chunk's
 m(s, d) is read from the same observation features before its first step; a chunk whose m is 0 for every
 sample and dimension runs the conditional branch alone (it costs what an unguided chunk costs).
+
+Noise actor (``PrefPIConfig.noise_actor``, ``policy/noise_actor.py``, DSRL): with it, each chunk sampled without an
+explicit ``noise`` starts from the actor's noise for the same observation features instead of N(0, I).
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ from torch import Tensor, nn
 from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeights
+from lerobot_prefpi.policy.noise_actor import NoiseActor
 
 CONDITION_PATHS = ("embedding", "mlp")
 
@@ -108,6 +112,8 @@ class PrefPIDiffusionModel(DiffusionModel):
             nn.init.zeros_(self.condition_mlp[-1].weight)
             nn.init.zeros_(self.condition_mlp[-1].bias)
         self.guidance_weights: GuidanceWeights | None = None  # learned where-to-guide weights m(s, d), read per chunk
+        self.noise_actor: NoiseActor | None = None  # DSRL: the initial noise per observation, read per chunk
+        self._actor_noise: Tensor | None = None  # (B, horizon, action_dim): the noise actor's draw for this chunk
         self.join_reference: Tensor | None = None  # (B, n, action_dim): the previous plan for the next chunk's first n
         self.last_sample: Tensor | None = None  # (B, horizon, action_dim): the chunk sampled last (normalised)
         bounds = None if action_bounds is None else torch.as_tensor(action_bounds, dtype=torch.float32)
@@ -132,6 +138,8 @@ class PrefPIDiffusionModel(DiffusionModel):
             return self._condition(obs, self.condition_embedding(condition.to(obs.device)))
         if self.guidance_weights is not None:  # this chunk's m(s, d), from the same observation features
             self.guidance.weigh(self.guidance_weights(obs))
+        # this chunk's initial noise (DSRL), from the same observation features
+        self._actor_noise = None if self.noise_actor is None else self.noise_actor(obs)
         emb = self.condition_embedding.weight.to(obs.dtype)  # (2, embed_dim)
         b = obs.shape[0]
         return GuidedConditioning(uncond=self._condition(obs, emb[0].expand(b, -1)),
@@ -214,7 +222,7 @@ class PrefPIDiffusionModel(DiffusionModel):
             return super().conditional_sample(batch_size, global_cond, generator, noise)
         device = get_device_from_parameters(self)
         dtype = get_dtype_from_parameters(self)
-        sample = noise
+        sample, self._actor_noise = (noise if noise is not None else self._actor_noise), None
         if sample is None:
             shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
             sample = torch.randn(size=shape, dtype=dtype, device=device, generator=generator)
