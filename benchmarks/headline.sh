@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The headline in one command: PrefPI, IFBC, DPO and DSRL from the main job's base policy, every run reading the one
+# The headline in one command: PrefPI, IFBC, DPO, DSRL and FDPP from the main job's base policy, every run reading the one
 # steering recipe (examples/configs/widowx_steer.yaml; the baselines with their --method and no guidance weights),
 # on the evaluation seeds by default. K iterations x N rollouts ranked by a scripted scorer, the final policies
 # rolled out N more times, the base on the same scenes. Parts (each preference the recipe must serve):
-#   up     higher carries preferred (height): prefpi, ifbc, dpo, dsrl
+#   up     higher carries preferred (height): prefpi, ifbc, dpo, dsrl, fdpp
 #   lower  lower carries preferred (the inverted control): prefpi
-#   time   faster completion preferred: prefpi, ifbc, dpo, dsrl
+#   time   faster completion preferred: prefpi, ifbc, dpo, dsrl, fdpp
 #   left   farther left (direction: the signed lateral displacement, goal a 4 cm shift): prefpi
 #   right  farther right (direction, lower=true): prefpi
 # Every (part, method, seed) is its own resumable run of benchmarks/steer_widowx.py under $OUT (a killed run resumes,
@@ -54,7 +54,7 @@ run_one() {  # run_one PART METHOD SEED: one resumable run, its output in a log 
 runs=()
 for part in $PARTS; do
   part_args "$part" > /dev/null
-  methods="prefpi ifbc dpo dsrl"; case $part in lower|left|right) methods=prefpi ;; esac
+  methods="prefpi ifbc dpo dsrl fdpp"; case $part in lower|left|right) methods=prefpi ;; esac
   for method in $methods; do for seed in $SEEDS; do runs+=("$part $method $seed"); done; done
 done
 mkdir -p "$OUT/logs"

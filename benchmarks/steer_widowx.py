@@ -52,9 +52,10 @@ def episode_seeds(seed_set: str, seeds, iterations: int, rollouts: int) -> set[i
 
 # what a baseline run changes in the PrefPI recipe: its method, and no guidance weights (it deploys w = 0)
 BASELINE_OVERRIDES = ("--weights.learned=false", "--train.reference_learned=false")
-# and what DSRL changes beyond that: it trains no policy weights (no reference penalty) and learns from the reward
-# model fit to the rankings
-METHOD_OVERRIDES = {"dsrl": ("--train.reference_weight=0", "--reward_model.fit=true")}
+# and what DSRL and FDPP change beyond that: no reference penalty (DSRL trains no policy weights, FDPP has its own KL
+# term toward pi_0), and both learn from the reward model fit to the rankings
+METHOD_OVERRIDES = {"dsrl": ("--train.reference_weight=0", "--reward_model.fit=true"),
+                    "fdpp": ("--train.reference_weight=0", "--reward_model.fit=true")}
 
 
 def run_command(args, method: str, seed: int, out: Path) -> list[str]:
@@ -191,6 +192,14 @@ def main() -> None:
         summary[method]["base_same_scenes_success"] = float(np.mean([x["success_rate"] for x in same]))
         print(f"{method}: the base on the final evaluation's scenes (--eval_base), {m}: " + "; ".join(parts)
               + f"; base success there {100 * summary[method]['base_same_scenes_success']:.0f}%")
+    print("environment interactions per run (training iterations; the final evaluation and the base's not counted):")
+    for method, runs in results.items():
+        counts = [interactions(run) for run in runs]
+        summary[method]["interactions"] = counts[0] if len(set(map(str, counts))) == 1 else counts
+        c = counts[0]
+        print(f"  {method:>8}: {c['labelled_rollouts']} labelled rollouts"
+              + (f" + {c['online_rollouts']} online rollouts ({c['online_steps']} steps), unlabelled"
+                 if c["online_rollouts"] else ""))
     sign = -1.0 if args.lower_is_better or args.preference == "time" else 1.0
     if "prefpi" in summary and "ifbc" in summary:
         for _, suffix, label in views:
@@ -225,6 +234,16 @@ def main() -> None:
     (args.out / tag / "headline.json").write_text(json.dumps(summary, indent=2))
     _plot({k: v for k, v in summary.items() if k != "protocol"}, m, args.out / tag / "headline.png")
     print(f"wrote {args.out / tag / 'headline.json'} and headline.png")
+
+
+def interactions(history: list[dict]) -> dict[str, int]:
+    """A run's environment interactions over its training iterations: the labelled (ranked) rollouts, and FDPP's
+    online (unlabelled) rollouts with their steps."""
+    train = [h for h in history if not h.get("evaluation")]
+    online = [h.get("fdpp") or {} for h in train]
+    return {"labelled_rollouts": int(sum(h.get("rollouts", 0) for h in train)),
+            "online_rollouts": int(sum(o.get("online_rollouts") or 0 for o in online)),
+            "online_steps": int(sum(o.get("online_steps") or 0 for o in online))}
 
 
 def signed_metric(metric: str, base_mean: float) -> bool:

@@ -221,7 +221,7 @@ def test_dsrl_config_errors(base, tmp_path):
 
     c = make_cfg(base, tmp_path / "x")
     c.method = "dsrl"
-    with pytest.raises(ValueError, match=r"`method=dsrl` needs a deterministic sampler .* DDIM, got 'DDPM'"):
+    with pytest.raises(ValueError, match=r"`method=dsrl` needs a DDIM sampler .* got 'DDPM'"):
         c.validate()
     c.policy.noise_scheduler_type = "DDIM"
     with pytest.raises(ValueError, match=r"`method=dsrl` learns from the preference reward model's rewards: set "

@@ -45,11 +45,22 @@ def base(tmp_path_factory) -> Path:
     return widowx_base_policy(tmp_path_factory.mktemp("matrix"))
 
 
-def driver(base: Path, out: Path, rankings: Path, resume: bool) -> subprocess.Popen:
+# the methods that learn from the reward model, at tiny sizes (the base's sampler made DDIM, which they need)
+REWARD_METHODS = {
+    "dsrl": ["--method=dsrl", "--dsrl.steps=30", "--dsrl.batch_size=16", "--dsrl.hidden_dim=16",
+             "--dsrl.pool_noises=2", "--dsrl.target_refresh=10"],
+    "fdpp": ["--method=fdpp", "--fdpp.online_rollouts=3", "--fdpp.epochs=1", "--fdpp.batch_size=64",
+             "--fdpp.value_steps=10"],
+}
+REWARD_ARGS = ["--policy.noise_scheduler_type=DDIM", "--reward_model.fit=true", "--reward_model.steps=20"]
+
+
+def driver(base: Path, out: Path, rankings: Path, resume: bool, extra: tuple[str, ...] = ()) -> subprocess.Popen:
     args = [f"--policy.path={base}", "--env.type=prefpi_widowx", "--env.obs_type=state", "--env.episode_length=20",
             "--preference.type=counting_file", f"--preference.path={rankings}/iter_{{iteration:03d}}.json",
             "--preference.wait_s=600", f"--iterations={K}", f"--rollouts={N}", "--n_envs=2", "--train.steps=40",
-            "--train.batch_size=4", "--progress=false", f"--output_dir={out}", f"--resume={str(resume).lower()}"]
+            "--train.batch_size=4", "--progress=false", f"--output_dir={out}", f"--resume={str(resume).lower()}",
+            *extra]
     code = ("import sys, prefpi_counting; from lerobot_prefpi.scripts.steer import main; "
             f"sys.argv = ['lerobot-prefpi-steer', *{args!r}]; main()")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(PLUGIN), os.environ.get("PYTHONPATH", "")]),
@@ -78,12 +89,13 @@ def person(rankings: Path, out: Path, waited: dict) -> None:
             os.replace(tmp, f)
 
 
-def run_to_completion(base, out, rankings, kill_times: list[float]) -> tuple[list[dict], dict]:
+def run_to_completion(base, out, rankings, kill_times: list[float], extra: tuple[str, ...] = ()
+                      ) -> tuple[list[dict], dict]:
     """Run, SIGKILL after each of ``kill_times`` [s] of that attempt, resume; returns the kills and
     the episodes on disk at the first kill (their metrics)."""
     kills, waited, attempt, before_first_kill = [], {}, 0, {}
     while True:
-        proc = driver(base, out, rankings, resume=attempt > 0)
+        proc = driver(base, out, rankings, resume=attempt > 0, extra=extra)
         t0 = time.monotonic()
         deadline = kill_times[attempt] if attempt < len(kill_times) else None
         while proc.poll() is None:
@@ -207,3 +219,28 @@ def test_sigkill_at_random_moments_then_resume(base, tmp_path):
     out_file.write_text(json.dumps(report, indent=2))
     print(json.dumps({"reference_run_s": round(duration, 1), "runs": report}))
     assert all(r["kills"] for r in report)  # every schedule killed the driver at least once
+
+
+@pytest.mark.parametrize("method", sorted(REWARD_METHODS))
+def test_the_reward_model_methods_survive_sigkill_then_resume(base, tmp_path, method):
+    """DSRL and FDPP (their reward model, the noise actor's training, FDPP's online rollouts and update): killed at
+    random moments and resumed, the run completes with every artefact sound, the rankings never asked twice, and each
+    iteration's method report written."""
+    extra = (*REWARD_ARGS, *REWARD_METHODS[method])
+    t0 = time.monotonic()
+    run_to_completion(base, tmp_path / "reference", tmp_path / "reference_rankings", [], extra)
+    duration = time.monotonic() - t0
+    rng = random.Random(7)
+    kill_times = [f * duration for f in (rng.uniform(0.45, 0.9), rng.uniform(0.2, 0.6))]
+    for retry in range(4):
+        out, rankings = tmp_path / f"run_{retry}", tmp_path / f"rankings_{retry}"
+        kills, before = run_to_completion(base, out, rankings, kill_times, extra)
+        if kills:
+            break
+        kill_times = [0.5 * t for t in kill_times]  # finished before the first kill: the machine got faster
+    assert kills, "no attempt was killed"
+    check_run(out, rankings)
+    for k in range(K):
+        d = out / f"iter_{k:03d}"
+        assert json.loads((d / f"{method}.json").read_text())
+        assert json.loads((d / "reward_model.json").read_text())["iterations"] == list(range(k + 1))

@@ -129,19 +129,27 @@ def test_the_demos_highest_is_read_from_the_demos_dataset(tmp_path, capsys):
 def test_table_only_writes_the_tables_the_summary_and_the_plot(tmp_path, monkeypatch, capsys):
     """--table-only over a finished run: the tables, headline.json with its protocol, and the plot (which reads the
     methods only, not the protocol beside them)."""
-    def row(k, h):
+    def row(k, h, **extra):
         metric = {"max_height_grasped": {"mean": h}}
-        return {"iteration": k, "success_rate": 1.0, "metrics": metric, "metrics_successful": metric}
+        return {"iteration": k, "success_rate": 1.0, "metrics": metric, "metrics_successful": metric, "rollouts": 4,
+                **extra}
 
     run = tmp_path / "out" / "height_K1_N4_eval" / "prefpi_seed0"
     run.mkdir(parents=True)
-    (run / "summary.json").write_text(json.dumps({"history": [row(0, 0.10), row(1, 0.15)]}))
-    monkeypatch.setattr(sys, "argv", ["steer_widowx.py", "--table-only", "--methods", "prefpi", "--seeds", "0",
+    (run / "summary.json").write_text(json.dumps({"history": [row(0, 0.10), row(1, 0.15, evaluation=True)]}))
+    run = tmp_path / "out" / "height_K1_N4_eval" / "fdpp_seed0"  # FDPP's online rollouts count apart
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text(json.dumps({"history": [
+        row(0, 0.10, fdpp={"online_rollouts": 50, "online_steps": 7000}), row(1, 0.11, evaluation=True)]}))
+    monkeypatch.setattr(sys, "argv", ["steer_widowx.py", "--table-only", "--methods", "prefpi", "fdpp", "--seeds", "0",
                                       "--iterations", "1", "--rollouts", "4", "--out", str(tmp_path / "out"),
                                       "--seed-set", "evaluation", "--demos", str(tmp_path / "none")])
     steer_widowx.main()
     out = capsys.readouterr().out
     assert "1.50" in out  # final / base over the iterations' own scenes
+    assert "prefpi: 4 labelled rollouts\n" in out
+    assert "fdpp: 4 labelled rollouts + 50 online rollouts (7000 steps)" in out
     summary = json.loads((tmp_path / "out" / "height_K1_N4_eval" / "headline.json").read_text())
     assert summary["protocol"]["seed_set"] == "evaluation" and summary["prefpi"]["metric_mean"] == [0.10, 0.15]
+    assert summary["fdpp"]["interactions"] == {"labelled_rollouts": 4, "online_rollouts": 50, "online_steps": 7000}
     assert (tmp_path / "out" / "height_K1_N4_eval" / "headline.png").stat().st_size > 1000

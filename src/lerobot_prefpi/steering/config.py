@@ -26,6 +26,7 @@ from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConf
 from lerobot_prefpi.steering.settings import (
     DPOSettings,
     DSRLSettings,
+    FDPPSettings,
     RewardModelSettings,
     TrainSettings,
     WeightsSettings,
@@ -34,8 +35,9 @@ from lerobot_prefpi.steering.settings import (
 # prefpi: the paper's method. ifbc: iterative filtered behaviour cloning (fine-tune on the preferred
 # buffer D+ only, unconditional, deployed without guidance: w = 0). dpo: iterative Diffusion-DPO
 # against the previous iteration (steering/dpo.py). dsrl: DSRL's noise actor over the frozen starting policy, trained on
-# the reward model's rewards (steering/dsrl.py). The baselines share everything else.
-METHODS = ("prefpi", "ifbc", "dpo", "dsrl")
+# the reward model's rewards (steering/dsrl.py). fdpp: DPPO fine-tuning on the reward model's rewards with a KL term
+# toward pi_0, from extra online rollouts (steering/fdpp.py). The baselines share everything else.
+METHODS = ("prefpi", "ifbc", "dpo", "dsrl", "fdpp")
 MIXES = ("branch", "episode")
 CONDITION_PATHS = ("embedding", "mlp")
 # SteerConfig run settings an older version had, with their defaults there (the state gate in the robot's units: a
@@ -108,6 +110,7 @@ class SteerConfig:
     # Preference source: --preference.type=height|time|direction|throw|metric|success|file|web|terminal
     preference: PreferenceConfig = field(default_factory=HeightPreference)
     # prefpi | ifbc (behaviour cloning of D+) | dpo (iterative Diffusion-DPO) | dsrl (a noise actor, the policy frozen)
+    # | fdpp (DPPO on the reward model's rewards)
     method: str = "prefpi"
 
     # ---- Algorithm 1
@@ -139,6 +142,7 @@ class SteerConfig:
     train: TrainSettings = field(default_factory=TrainSettings)  # the fine-tune per iteration (--train.*)
     dpo: DPOSettings = field(default_factory=DPOSettings)  # --method=dpo only (--dpo.*)
     dsrl: DSRLSettings = field(default_factory=DSRLSettings)  # --method=dsrl only (--dsrl.*)
+    fdpp: FDPPSettings = field(default_factory=FDPPSettings)  # --method=fdpp only (--fdpp.*)
     # diffusion: pi_{k+1} may sample this far (normalised units) beyond what any successful rollout reached, per action
     # dimension; null: the starting box
     action_margin: float | None = None
@@ -217,8 +221,8 @@ class SteerConfig:
         if self.reward_model.fit and kind in ("pi0", "pi05", "smolvla"):
             raise ValueError(f"`reward_model.fit` reads the observation features of a diffusion policy; "
                              f"--policy.path is a {kind} policy: leave it false.")
-        if self.method == "dsrl":
-            self._check_dsrl(kind)
+        if self.method in ("dsrl", "fdpp"):
+            self._check_reward_method(kind)
         if self.train.reference_learned and not self.weights.learned:
             raise ValueError("`train.reference_learned` holds frames by the learned guidance weights; set "
                              "`weights.learned=true` too, or leave it false.")
@@ -231,20 +235,29 @@ class SteerConfig:
         if self.dataset.push_to_hub and self.dataset.repo_id.startswith("local/"):
             raise ValueError("`dataset.push_to_hub=true` needs `--dataset.repo_id=<user>/<name>`.")
 
-    def _check_dsrl(self, kind: str) -> None:
+    def _check_reward_method(self, kind: str) -> None:
+        """DSRL and FDPP: a diffusion policy with a DDIM sampler, trained on the reward model's rewards."""
+        what = {"dsrl": "steers a diffusion policy's initial noise", "fdpp": "fine-tunes a diffusion policy's "
+                "denoising chain (DPPO)"}[self.method]
         if kind != "diffusion":
-            raise ValueError(f"`method=dsrl` steers a diffusion policy's initial noise; --policy.path holds a {kind} "
-                             f"policy.")
+            raise ValueError(f"`method={self.method}` {what}; --policy.path holds a {kind} policy.")
         backbone = self.policy.backbone if isinstance(self.policy, PrefPIConfig) else self.policy
         if backbone.noise_scheduler_type != "DDIM":
-            raise ValueError(f"`method=dsrl` needs a deterministic sampler (a noise names one chunk): the policy's "
-                             f"`noise_scheduler_type` must be DDIM, got {backbone.noise_scheduler_type!r}.")
+            raise ValueError(f"`method={self.method}` needs a DDIM sampler (a noise names one chunk; DPPO's chain "
+                             f"steps are DDIM's): the policy's `noise_scheduler_type` must be DDIM, got "
+                             f"{backbone.noise_scheduler_type!r}.")
+        if backbone.prediction_type != "epsilon":
+            raise ValueError(f"`method={self.method}` needs a policy that predicts the noise: `prediction_type` must "
+                             f"be epsilon, got {backbone.prediction_type!r}.")
         if not self.reward_model.fit:
-            raise ValueError("`method=dsrl` learns from the preference reward model's rewards: set "
+            raise ValueError(f"`method={self.method}` learns from the preference reward model's rewards: set "
                              "`reward_model.fit=true`.")
-        if self.train.reference_weight > 0:
+        if self.method == "dsrl" and self.train.reference_weight > 0:
             raise ValueError(f"`train.reference_weight` holds a fine-tune near pi_0; `method=dsrl` trains no policy "
                              f"weights (the policy stays frozen): set it to 0, got {self.train.reference_weight}.")
+        if self.method == "fdpp" and self.train.reference_weight > 0:
+            raise ValueError(f"`train.reference_weight` holds a fine-tune near pi_0; `method=fdpp` has its own KL term "
+                             f"toward pi_0 (`fdpp.kl_weight`): set it to 0, got {self.train.reference_weight}.")
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:

@@ -225,7 +225,7 @@ def train_noise_actor(policy, transitions: Transitions, settings: DSRLSettings, 
             y = transitions.rewards[i] + gamma_n * (1 - transitions.done[i]) * backup
         loss = (q_action(z[i], transitions.actions[i]) - y).pow(2).mean()
         _step(opt["q_action"], loss)
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         for _ in range(settings.noise_critic_steps):
             j = torch.randint(len(pool_z) + n_trans, (settings.batch_size,), generator=generator)
             from_pool = j < len(pool_z)
@@ -235,12 +235,12 @@ def train_noise_actor(policy, transitions: Transitions, settings: DSRLSettings, 
                 target = q_action(zs, torch.cat([pool_a[jp], next_a[jn]])).min(0).values
             noise_loss = (q_noise(zs, ws) - target).pow(2).mean()
             _step(opt["q_noise"], noise_loss)
-        noise_losses.append(float(noise_loss))
+        noise_losses.append(float(noise_loss.detach()))
         w, log_prob = actor.sample(states[i])
         alpha = log_alpha.exp().detach()
         actor_loss = (alpha * log_prob - q_noise(z[i], w).min(0).values).mean()
         _step(opt["actor"], actor_loss)
-        actor_losses.append(float(actor_loss))
+        actor_losses.append(float(actor_loss.detach()))
         alpha_loss = -(log_alpha * (log_prob.detach() + target_entropy)).mean()
         _step(opt["alpha"], alpha_loss)
         with torch.no_grad():

@@ -177,10 +177,12 @@ class SteeringRun:
         if reward is not None:
             keys = ("held_out_accuracy", "next_accuracy", "fit_accuracy", "pairs_fit", "pairs_held_out")
             metrics["reward_model"] = {key: reward[key] for key in keys}
-        dsrl_report = read_json(self.iter_dir(k) / "dsrl.json") if self.cfg.method == "dsrl" else None
-        if dsrl_report is not None:
-            keys = ("transitions", "reward_actor", "reward_base", "noise_critic_actor_minus_base", "alpha")
-            metrics["dsrl"] = {key: dsrl_report.get(key) for key in keys}
+        method_keys = {"dsrl": ("transitions", "reward_actor", "reward_base", "noise_critic_actor_minus_base", "alpha"),
+                       "fdpp": ("online_rollouts", "online_steps", "online_success_rate", "kl_last", "return_mean")}
+        method_report = read_json(self.iter_dir(k) / f"{self.cfg.method}.json") if self.cfg.method in method_keys \
+            else None
+        if method_report is not None:
+            metrics[self.cfg.method] = {key: method_report.get(key) for key in method_keys[self.cfg.method]}
         metrics["timing_s"] = clock.seconds  # this process's wall time per phase (a resumed phase counts 0)
         self._finish(k, "done", metrics)
         report.log_iteration(metrics)
@@ -416,6 +418,8 @@ class SteeringRun:
             result = None
         elif cfg.method == "dsrl":
             result = self._dsrl(k, policy, pre)
+        elif cfg.method == "fdpp":
+            result = self._fdpp(k, policy, pre, post)
         else:
             held = self._held_weights(policy, pre, buffers, weights)
             result = finetune_method(cfg.method, policy, pre, {it: self.iter_dir(it) / "dataset" for it in
@@ -461,6 +465,59 @@ class SteeringRun:
         atomic_write_json(self.iter_dir(k) / dsrl.REPORT_FILE, report)
         policy.set_noise_actor(actor)
         return TrainResult(steps=cfg.dsrl.steps, losses=losses)
+
+    def _fdpp(self, k: int, policy, pre, post) -> TrainResult | None:
+        """--method=fdpp: ``fdpp.online_rollouts`` unlabelled rollouts of pi_k with DPPO's stochastic chain recorded
+        (``iter_k/online_rollouts/``; rolled out again if the phase is resumed: the chains live in memory), their
+        rewards from iteration k's reward model, then DPPO with FDPP's KL to pi_0 on pi_k in place
+        (``steering/fdpp.py``).
+        ``iter_k/fdpp.json`` reports the online rollouts and the update. The main process trains alone."""
+        if not self.main:
+            return None
+        import shutil
+
+        import torch
+
+        from lerobot_prefpi.steering import fdpp
+        from lerobot_prefpi.steering.reward_model import load_reward_model, rollout_inputs
+        from lerobot_prefpi.steering.weights import EpisodeFeatures
+
+        cfg, d = self.cfg, self.iter_dir(k)
+        settings = cfg.fdpp
+        reward = load_reward_model(d)
+        online = d / fdpp.ONLINE_DIR
+        shutil.rmtree(online, ignore_errors=True)
+        policy.eval()
+        runner = PolicyRunner(policy, pre, post, self.targets[0].task)
+        with fdpp.recording_chains(policy, settings.exploration_std) as recorder:
+            def reset() -> None:
+                runner.reset()
+                recorder.new_batch()
+
+            records = rollout_episodes(self.targets, runner, settings.online_rollouts, online,
+                                       seed=cfg.seed + 100_000 * k + fdpp.ONLINE_SEED_OFFSET,
+                                       max_steps=cfg.max_steps or max_episode_steps(self.targets[0]), reset_act=reset,
+                                       progress=cfg.progress, desc=f"iter {k} fdpp online rollouts",
+                                       post_success_steps=cfg.post_success_steps)
+        features = EpisodeFeatures(policy, pre, {fdpp.ONLINE: online})
+        n, width = policy.config.backbone.n_action_steps, len(self.targets)
+        parts = []
+        for rec in records:
+            ref = EpisodeRef(fdpp.ONLINE, rec.episode)
+            with torch.no_grad():
+                rewards = reward(rollout_inputs(features, [ref])[ref].float())
+            parts.append(fdpp.episode_decisions(features(ref)[0], rewards, recorder.batches[rec.episode // width],
+                                                rec.episode % width, n, settings.discount, rec.episode))
+        base = self._load(0)[0].eval().requires_grad_(False)
+        report, losses = fdpp.fdpp_update(policy, base, fdpp.cat_decisions(parts), settings, seed=settings.seed + k,
+                                          progress=cfg.progress)
+        report.update(online_rollouts=len(records), online_steps=int(sum(r.length for r in records)),
+                      online_success_rate=float(np.mean([bool(r.success) for r in records])))
+        logger.info("iteration %d: fdpp: %d online rollouts (%d steps, %.0f%% successful), %d PPO minibatches, KL to "
+                    "pi_0 %s", k, len(records), report["online_steps"], 100 * report["online_success_rate"],
+                    report["minibatches"], report["kl_last"])
+        atomic_write_json(d / fdpp.REPORT_FILE, report)
+        return TrainResult(steps=len(losses), losses=losses)
 
     def _push(self, k: int) -> None:
         cfg, d = self.cfg, self.iter_dir(k)
@@ -544,7 +601,7 @@ class SteeringRun:
 # (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
 _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "uncond_window", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
-                 "env", "gym", "robot", "dpo", "weights", "reward_model", "dsrl")
+                 "env", "gym", "robot", "dpo", "weights", "reward_model", "dsrl", "fdpp")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
                    "seed", "ema_decay", "reference_weight", "reference", "init", "reference_cond_weight",
                    "reference_learned")

@@ -1,9 +1,10 @@
 """The steering driver's settings groups, one dataclass each (``--train.*``, ``--dpo.*``, ``--weights.*``,
-``--reward_model.*``, ``--dsrl.*``).
+``--reward_model.*``, ``--dsrl.*``, ``--fdpp.*``).
 
 Settings only: the code that uses them lives in ``train.py`` (the fine-tune), ``dpo.py`` (the DPO baseline),
 ``weights.py`` (the learned guidance weights), ``reward_model.py`` (the preference reward model), ``dsrl.py`` (the
-DSRL baseline's noise actor) and ``methods.py`` (which fine-tune a method runs).
+DSRL baseline's noise actor), ``fdpp.py`` (the FDPP baseline's DPPO update) and ``methods.py`` (which fine-tune a
+method runs).
 """
 
 from __future__ import annotations
@@ -254,3 +255,55 @@ class DSRLSettings:
             raise ValueError(f"`dsrl.target_entropy` must be a finite number or null (= -noise dimensions), got {t!r}.")
         if not isinstance(self.deterministic, bool):
             raise ValueError(f"`dsrl.deterministic` must be true or false, got {self.deterministic!r}.")
+
+
+@dataclass
+class FDPPSettings:
+    """The FDPP baseline (``--method=fdpp``, ``--fdpp.*``; ``fdpp.py`` says what each step does). Defaults follow the
+    DPPO reference (``irom-lab/dppo``) where it names one: the clip, the exploration std, the denoising discount,
+    GAE's lambda, the value learning rate.
+
+    Attributes:
+        online_rollouts: extra, unlabelled rollouts of pi_k per iteration for the online update (the paper: 50).
+        exploration_std: the std of every denoising step's Gaussian (DPPO's ``min_sampling_denoising_std``).
+        epochs / batch_size / lr / grad_clip_norm: the PPO epochs over every (decision, denoising step) sample.
+        clip: the ratio's clip (DPPO's ``clip_ploss_coef``).
+        kl_weight: FDPP's KL term toward the starting policy pi_0.
+        discount: per control step (a chunk of n discounts ``discount ** n``); gae_lambda: GAE's lambda.
+        denoising_discount: the advantage's discount per denoising step before the last (DPPO's ``gamma_denoising``).
+        value_hidden_dim / value_lr / value_steps: the value head, fit on the chunks' returns before the advantages.
+        seed: the PPO batches' and the value head's seed (iteration k: seed + k).
+    """
+
+    online_rollouts: int = 50
+    exploration_std: float = 0.1
+    epochs: int = 2
+    batch_size: int = 256
+    lr: float = 1e-5
+    grad_clip_norm: float = 1.0
+    clip: float = 0.01
+    kl_weight: float = 0.1
+    discount: float = 0.99
+    gae_lambda: float = 0.95
+    denoising_discount: float = 0.99
+    value_hidden_dim: int = 256
+    value_lr: float = 1e-3
+    value_steps: int = 300
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("online_rollouts", "epochs", "batch_size", "value_hidden_dim", "value_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"`fdpp.{name}` must be an integer >= 1, got {value!r}.")
+        for name in ("exploration_std", "lr", "grad_clip_norm", "clip", "value_lr"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"`fdpp.{name}` must be a finite number > 0, got {value!r}.")
+        value = self.kl_weight
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise ValueError(f"`fdpp.kl_weight` must be a finite number >= 0, got {value!r}.")
+        for name in ("discount", "gae_lambda", "denoising_discount"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+                raise ValueError(f"`fdpp.{name}` must be a number in [0, 1], got {value!r}.")
