@@ -123,3 +123,30 @@ def widowx_base_policy(root: Path, *, n_demo_episodes: int = 2, seed: int = 0) -
     pre.save_pretrained(ckpt)
     post.save_pretrained(ckpt)
     return ckpt
+
+
+def widowx_image_policy(root: Path, *, size: int = 32, n_demo_episodes: int = 2, seed: int = 0) -> Path:
+    """A tiny random-weight LeRobot diffusion checkpoint that sees what a real WidowX 250 gives: the two cameras
+    (``size`` x ``size``) and the joint state, no object pose (``observation.environment_state`` left out);
+    normalisation stats from a few scripted demos recorded with the cameras. Returns the checkpoint dir."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import lerobot_prefpi  # noqa: F401
+    from lerobot_prefpi.envs.widowx.demos import DemosConfig, record_demos
+
+    demos = record_demos(DemosConfig(repo_id="local/widowx_tiny_images", root=str(root / "demos"),
+                                     cameras=["agentview", "wrist"], image_height=size, image_width=size, video=False,
+                                     num_episodes=n_demo_episodes, seed=seed, max_steps=150))
+    ds = LeRobotDataset("local/widowx_tiny_images", root=demos.root)
+    inp, out = features_of(ds)
+    inp.pop("observation.environment_state")
+    cfg = tiny_diffusion_backbone(input_features=inp, output_features=out, noise_scheduler_type="DDIM")
+    policy = DiffusionPolicy(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    ckpt = root / "base"
+    policy.save_pretrained(ckpt)
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    return ckpt

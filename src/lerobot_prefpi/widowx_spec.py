@@ -34,3 +34,10 @@ GRIPPER_BINARY_THRESHOLD = 0.5
 HOME_QPOS: tuple[float, ...] = (0.0, -0.96, 1.16, 0.0, -0.3, 0.0)
 
 CONTROL_FPS = 10  # [Hz] policy / action rate
+
+# The observation contract the sim and the real arm share (a policy trained on one acts on the other): the task
+# string, the camera names (LeRobot features observation.images.<name>, (H, W, 3) uint8 at the configured size),
+# the joint state in JOINT_NAMES order and units (observation.state), and the episode length.
+TASK = "Pick up the red cube and place it on the plate."
+CAMERAS: tuple[str, ...] = ("agentview", "wrist")  # the policy's cameras: a front view and the wrist camera
+EPISODE_STEPS = 150  # [control steps] per episode: 15 s at 10 Hz

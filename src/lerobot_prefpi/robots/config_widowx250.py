@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
 
+from lerobot_prefpi import widowx_spec as spec
+
 WIDOWX250_BAUDRATE = 1_000_000
 
 
@@ -34,7 +36,11 @@ class WidowX250Config(RobotConfig):
     binary_gripper: bool = False
     # Let the shadow servos follow their masters via Dynamixel's Secondary_ID (as Interbotix does).
     use_secondary_id_for_shadows: bool = True
+    # LeRobot camera configs by name; a policy trained in the sim reads the sim's names (widowx_spec.CAMERAS:
+    # agentview, wrist) at the size it was trained on (the sim's --env.observation_height / _width)
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
+    task: str = spec.TASK  # the language task the policy is prompted with (the sim's)
+    max_steps: int = spec.EPISODE_STEPS  # control steps per episode (the steering driver's rollouts end there)
 
     def __post_init__(self):
         super().__post_init__()
@@ -44,5 +50,9 @@ class WidowX250Config(RobotConfig):
             )
         if self.max_relative_target is not None and self.max_relative_target <= 0:
             raise ValueError(f"max_relative_target must be > 0 rad or None, got {self.max_relative_target}")
+        if not isinstance(self.task, str) or not self.task.strip():
+            raise ValueError(f"task must be a non-empty language task, got {self.task!r}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if not 0 < self.gripper_pwm_limit <= 885:
             raise ValueError(f"gripper_pwm_limit must be in (0, 885], got {self.gripper_pwm_limit}")

@@ -91,6 +91,7 @@ class WidowX250(Robot):
         }
         self.bus = DynamixelMotorsBus(port=config.port, motors=motors, calibration=self.calibration)
         self.cameras = make_cameras_from_configs(config.cameras)
+        self.task, self.fps = config.task, spec.CONTROL_FPS  # what the steering driver's target needs
 
     # --- features ------------------------------------------------------------------------------
     @cached_property

@@ -19,17 +19,19 @@ from lerobot_prefpi.widowx_spec import (  # noqa: E402, F401
     ACTION_DIM,
     ARM_JOINT_LIMITS,
     ARM_JOINTS,
+    CAMERAS,
     CONTROL_FPS,
+    EPISODE_STEPS,
     FINGER_CLOSED,
     FINGER_OPEN,
     GRIPPER,
     GRIPPER_BINARY_THRESHOLD,
     HOME_QPOS,
     JOINT_NAMES,
+    TASK,
 )
 
-# --- task ---------------------------------------------------------------------------------------
-TASK = "Pick up the red cube and place it on the plate."
+# --- task (its string, the cameras and the episode length: widowx_spec, the observation contract) ---------------
 PHYSICS_TIMESTEP = 0.002  # [s] MuJoCo timestep -> 50 substeps per control step at 10 Hz
 
 CUBE_SIZE = 0.04  # [m] edge length
@@ -49,7 +51,6 @@ SUCCESS_Z_TOL = 0.012  # [m] cube bottom within this of the plate top
 SUCCESS_MAX_SPEED = 0.05  # [m/s] cube linear speed
 FALLEN_Z = -0.05  # [m] cube centre below this: it left the table -> failure
 
-EPISODE_STEPS = 150  # [control steps] per episode: 15 s at 10 Hz
 CONTROL_MODES: tuple[str, ...] = ("joint", "ee_delta")  # 7 absolute joint targets | 5-D [dx, dy, dz, dyaw, g]
 
 # obs_type -> the observation keys it has (LeRobot's gym convention)
@@ -60,7 +61,6 @@ OBS_KEYS: dict[str, tuple[str, ...]] = {
     "pixels_agent_pos_state": ("pixels", "agent_pos", "environment_state"),
 }
 OBS_TYPES: tuple[str, ...] = tuple(OBS_KEYS)
-CAMERAS: tuple[str, ...] = ("agentview", "wrist")  # the policy's cameras (observation.images.*)
 # Views for people (render(), the ranking page, eval videos): "side" looks across the transport path
 # at table height, so carry height reads directly; "agentview" is the elevated front view.
 VIEWS: tuple[str, ...] = ("side", "agentview", "wrist")

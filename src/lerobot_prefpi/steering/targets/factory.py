@@ -81,9 +81,15 @@ def _make_robot_target(robot: Any, **kwargs) -> RobotTarget:
         kwargs.setdefault("metrics_fn", episode_metrics)
         kwargs.setdefault("info_fn", lambda r: r.sim_info)
         kwargs.setdefault("realtime", False)
+    for name in ("task", "fps"):  # a robot that states them (the WidowX 250 arm does)
+        if getattr(robot, name, None) is not None:
+            kwargs.setdefault(name, getattr(robot, name))
+    if getattr(getattr(robot, "config", None), "max_steps", None) is not None:
+        kwargs.setdefault("max_steps", robot.config.max_steps)
     missing = [k for k in ("task", "fps") if k not in kwargs]
     if missing:
-        raise ValueError(f"make_target(robot=...) needs {missing} (the language task and the control rate [Hz])")
+        raise ValueError(f"make_target(robot=...) needs {missing} (the language task and the control rate [Hz]): "
+                         f"give them, or a robot with `task` and `fps` attributes")
     target = RobotTarget(robot, **kwargs)
     if isinstance(robot, WidowXSimRobot):  # its infos are the sim's
         from lerobot_prefpi.envs.widowx.metrics import METRIC_LABELS
