@@ -10,8 +10,15 @@
 # Sizes from the environment, e.g. DEMOS=20 BASE_STEPS=2000 ITERATIONS=2 ROLLOUTS=10 FT_STEPS=100 bash examples/widowx_height.sh
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-OUT="${OUT:-outputs/widowx_height}"
+# VARIANT=pixels (examples/widowx_height_pixels.sh): what a real arm gives, a camera and the joints, no object pose
+VARIANT="${VARIANT:-state}"
 CONFIGS=examples/configs
+case $VARIANT in
+  state) RECIPE=widowx; ENV_FLAGS=(); OUT="${OUT:-outputs/widowx_height}" ;;
+  pixels) RECIPE=widowx_pixels; OUT="${OUT:-outputs/widowx_height_pixels}"
+    ENV_FLAGS=(--env.obs_type=pixels_agent_pos --env.observation_height=48 --env.observation_width=48) ;;
+  *) echo "widowx_height.sh: VARIANT is '$VARIANT'; expected state or pixels" >&2; exit 2 ;;
+esac
 export MENAGERIE_ROOT="${MENAGERIE_ROOT:-$(cd .. && pwd)/shared/menagerie}"
 [ -d "$MENAGERIE_ROOT/trossen_wx250s" ] || unset MENAGERIE_ROOT   # then mujoco_menagerie downloads it once
 export MUJOCO_GL="${MUJOCO_GL:-egl}" WANDB_MODE=disabled HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
@@ -41,7 +48,7 @@ without_config_dump() {
 demos() {
   if [ -f "$OUT/demos/meta/info.json" ]; then echo "already there"; return; fi
   # shellcheck disable=SC2046
-  $BIN/lerobot-prefpi-demos --config_path=$CONFIGS/widowx_demos.yaml --root="$OUT/demos" $(sizes DEMOS=--num_episodes)
+  $BIN/lerobot-prefpi-demos --config_path=$CONFIGS/${RECIPE}_demos.yaml --root="$OUT/demos" $(sizes DEMOS=--num_episodes)
 }
 base() {
   if [ -f "$BASE/model.safetensors" ]; then echo "already there"; return; fi
@@ -52,7 +59,7 @@ base() {
   # torn down at exit ("leaked semaphore objects"): harmless, and only that warning is silenced.
   # shellcheck disable=SC2046
   PYTHONWARNINGS="${PYTHONWARNINGS:+$PYTHONWARNINGS,}ignore:resource_tracker:UserWarning" \
-    $BIN/lerobot-prefpi-train --config_path=$CONFIGS/widowx_base.yaml --dataset.root="$OUT/demos" --output_dir="$OUT/base" \
+    $BIN/lerobot-prefpi-train --config_path=$CONFIGS/${RECIPE}_base.yaml --dataset.root="$OUT/demos" --output_dir="$OUT/base" \
     $(sizes BASE_STEPS=--steps BASE_STEPS=--save_freq) 2>&1 | without_config_dump "$OUT/base_train.log"
   echo "the trainer's full log (its configuration included): $OUT/base_train.log"
 }
@@ -60,12 +67,12 @@ steer() {
   local resume=false; [ -f "$OUT/steer/state.json" ] && resume=true
   # shellcheck disable=SC2046
   $BIN/lerobot-prefpi-steer --config_path=$CONFIGS/widowx_steer.yaml --policy.path="$BASE" --output_dir="$OUT/steer" \
-    --resume=$resume $(sizes ITERATIONS=--iterations ROLLOUTS=--rollouts ROLLOUTS=--eval_rollouts FT_STEPS=--train.steps)
+    "${ENV_FLAGS[@]}" --resume=$resume $(sizes ITERATIONS=--iterations ROLLOUTS=--rollouts ROLLOUTS=--eval_rollouts FT_STEPS=--train.steps)
 }
 
-step "1/3 scripted demonstrations ($CONFIGS/widowx_demos.yaml) -> $OUT/demos"
+step "1/3 scripted demonstrations ($CONFIGS/${RECIPE}_demos.yaml) -> $OUT/demos"
 timed "1 demonstrations" demos
-step "2/3 base diffusion policy with lerobot-prefpi-train ($CONFIGS/widowx_base.yaml) -> $OUT/base"
+step "2/3 base diffusion policy with lerobot-prefpi-train ($CONFIGS/${RECIPE}_base.yaml) -> $OUT/base"
 timed "2 base policy (lerobot-prefpi-train)" base
 step "3/3 PrefPI, higher carries preferred ($CONFIGS/widowx_steer.yaml) -> $OUT/steer"
 timed "3 PrefPI steering" steer

@@ -80,3 +80,22 @@ def test_lerobot_train_stage_silences_only_the_resource_tracker_warning(tmp_path
     assert "leaked semaphore" in run(None)  # the warning this guards against is real
     out = run(match.group(1))
     assert "leaked semaphore" not in out and "another warning" in out, out
+
+
+@pytest.mark.slow
+def test_the_image_job_at_its_shortest_steers_a_policy_that_sees_no_object_pose(tmp_path):
+    """examples/widowx_height_pixels.sh: demos with the cameras, a base with LeRobot's vision encoder on the front
+    camera and the joints, the state job's steering recipe on the image env; nothing the policy reads is a pose."""
+    env = {**os.environ, "OUT": str(tmp_path / "job"), "DEMOS": "2", "BASE_STEPS": "4", "ITERATIONS": "1",
+           "ROLLOUTS": "2", "FT_STEPS": "2"}
+    proc = subprocess.run(["bash", str(ROOT / "examples" / "widowx_height_pixels.sh")], capture_output=True,
+                          text=True, env=env, timeout=900)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-3000:]
+    assert "widowx_pixels_demos.yaml" in out and "widowx_pixels_base.yaml" in out and "time per stage" in out
+    job = tmp_path / "job"
+    base = json.loads((job / "base" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert set(base["input_features"]) == {"observation.state", "observation.images.agentview"}
+    ran = json.loads((job / "steer" / "config.json").read_text())
+    assert ran["env"]["obs_type"] == "pixels_agent_pos" and ran["env"]["observation_height"] == 48
+    assert ran["weights"]["learned"] is True  # the state job's recipe
