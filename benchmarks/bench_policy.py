@@ -4,7 +4,8 @@ Side by side in one run, same weights, same inputs, same thread count:
   1. `select_action` chunk latency with guidance w=5 (one batched 2B UNet call per step) vs
      w=1 (one branch, B) vs plain LeRobot `DiffusionPolicy` -> ratios.
   2. one training step (forward+backward+AdamW) of PrefPI vs plain LeRobot diffusion on the
-     same batch -> ratio.
+     same batch -> ratio; and the steering driver's fine-tune step (PrefPI with the reference penalty's
+     extra pass of the frozen starting policy and the EMA update), as the main job's recipe runs it.
   3. with ``--policy CKPT --rollouts DIR``: a steered checkpoint's chunk latency at its deployed (learned)
      guidance weights, on the observations of real rollouts (a chunk wherever one starts), against the same
      checkpoint unguided (w = 1) and guided everywhere (its weights removed), and the share of chunks whose
@@ -12,6 +13,8 @@ Side by side in one run, same weights, same inputs, same thread count:
 
     .venv/bin/python benchmarks/bench_policy.py                       # CPU, 2 cameras at 96 px
     .venv/bin/python benchmarks/bench_policy.py --image-size 0        # state-only
+    .venv/bin/python benchmarks/bench_policy.py --image-size 48 --cameras 1 --obs-steps 1 --no-env-state \
+        --down-dims 32 64 128 --spatial-keypoints 32                  # the image job's policy (no object pose)
     .venv/bin/python benchmarks/bench_policy.py --device cuda --repeats 50
     .venv/bin/python benchmarks/bench_policy.py --policy outputs/widowx_height/steer/iter_003/pretrained_model \
         --rollouts outputs/widowx_height/steer/iter_004/rollouts
@@ -34,11 +37,13 @@ import lerobot_prefpi  # noqa: F401
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 from lerobot_prefpi.policy.guidance import CFGConfig
 from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+from lerobot_prefpi.steering.train import ReferencePenalty, WeightEMA
 
 
-def features(image_size: int, cameras: int):
-    inp = {"observation.state": PolicyFeature(FeatureType.STATE, (7,)),
-           "observation.environment_state": PolicyFeature(FeatureType.ENV, (10,))}
+def features(image_size: int, cameras: int, env_state: bool = True):
+    inp = {"observation.state": PolicyFeature(FeatureType.STATE, (7,))}
+    if env_state:
+        inp["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (10,))
     for i in range(cameras if image_size else 0):
         inp[f"observation.images.cam{i}"] = PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size))
     return inp, {"action": PolicyFeature(FeatureType.ACTION, (7,))}
@@ -46,10 +51,10 @@ def features(image_size: int, cameras: int):
 
 def backbone(args, inp, out) -> DiffusionConfig:
     return DiffusionConfig(
-        input_features=inp, output_features=out, device=args.device, horizon=16, n_action_steps=8,
-        n_obs_steps=2, down_dims=tuple(args.down_dims), num_inference_steps=args.inference_steps,
+        input_features=inp, output_features=out, device=args.device, horizon=16, n_action_steps=args.action_steps,
+        n_obs_steps=args.obs_steps, down_dims=tuple(args.down_dims), num_inference_steps=args.inference_steps,
         noise_scheduler_type="DDIM", pretrained_backbone_weights=None, use_group_norm=True,
-        crop_shape=None, spatial_softmax_num_keypoints=32,
+        crop_shape=None, spatial_softmax_num_keypoints=args.spatial_keypoints,
     )
 
 
@@ -135,6 +140,11 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--image-size", type=int, default=96)
     p.add_argument("--cameras", type=int, default=2)
+    p.add_argument("--env-state", action=argparse.BooleanOptionalAction, default=True,
+                   help="observation.environment_state among the inputs (--no-env-state: cameras and joints only)")
+    p.add_argument("--obs-steps", type=int, default=2)
+    p.add_argument("--action-steps", type=int, default=8)
+    p.add_argument("--spatial-keypoints", type=int, default=32)
     p.add_argument("--down-dims", type=int, nargs="+", default=[64, 128, 256])
     p.add_argument("--inference-steps", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=32)
@@ -150,7 +160,7 @@ def main() -> None:
         steered(args)
         return
     torch.manual_seed(0)
-    inp, out = features(args.image_size, args.cameras)
+    inp, out = features(args.image_size, args.cameras, args.env_state)
 
     plain = DiffusionPolicy(backbone(args, inp, out)).to(args.device).eval()
     cfg = PrefPIConfig(backbone=backbone(args, inp, out), input_features=inp, output_features=out,
@@ -171,7 +181,7 @@ def main() -> None:
 
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}, "
           f"image {args.image_size}px x{args.cameras if args.image_size else 0}, down_dims {args.down_dims}, "
-          f"{args.inference_steps} DDIM steps")
+          f"{args.inference_steps} DDIM steps, inputs {sorted(inp)}, {args.obs_steps} observation step(s)")
     t = timed({"plain": chunk(plain), "single": chunk(ours, 1.0), "guided": chunk(ours, 5.0)}, args.repeats)
     t_plain, t_single, t_guided = t["plain"], t["single"], t["guided"]
     print("\n== action chunk latency (select_action on a fresh queue, median) ==")
@@ -182,7 +192,7 @@ def main() -> None:
 
     # --- training step on the same batch --------------------------------------------------
     b = args.batch_size
-    batch = {k: torch.randn(b, 2, *f.shape, device=args.device) for k, f in inp.items()}
+    batch = {k: torch.randn(b, args.obs_steps, *f.shape, device=args.device) for k, f in inp.items()}
     batch["action"] = torch.randn(b, 16, 7, device=args.device)
     batch["action_is_pad"] = torch.zeros(b, 16, dtype=torch.bool, device=args.device)
     batch["task"] = ["[cfg] pick the cube" if i % 3 else "pick the cube" for i in range(b)]
@@ -200,11 +210,35 @@ def main() -> None:
             opt.zero_grad()
         return run
 
-    s = timed({"plain": step_fn(plain), "ours": step_fn(ours)}, args.repeats)
-    s_plain, s_ours = s["plain"], s["ours"]
+    def driver_step_fn(policy, reference):
+        """The steering driver's step as the main job's recipe runs it: the loss, the reference penalty (one pass
+        of the frozen starting policy, weight 10), AdamW, the EMA of the weights."""
+        policy.train()
+        params = [p for p in policy.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=1e-5)
+        penalty, ema = ReferencePenalty(policy, reference), WeightEMA(params, 0.995)
+
+        def run():
+            torch.manual_seed(1)
+            loss, _ = policy.forward(dict(batch))
+            loss = loss + 10.0 * penalty(batch)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            opt.zero_grad()
+            ema.update()
+        return run
+
+    reference = PrefPIPolicy(cfg).to(args.device).eval().requires_grad_(False)
+    driver = PrefPIPolicy(cfg).to(args.device)
+    s = timed({"plain": step_fn(plain), "ours": step_fn(ours), "driver": driver_step_fn(driver, reference)},
+              args.repeats)
+    s_plain, s_ours, s_driver = s["plain"], s["ours"], s["driver"]
     print(f"\n== training step, batch {b} (forward+backward+AdamW, median) ==")
     print(f"plain LeRobot diffusion      {s_plain * 1e3:8.1f} ms")
     print(f"prefpi (two branches)        {s_ours * 1e3:8.1f} ms   x{s_ours / s_plain:.3f} vs plain (goal <= 1.05)")
+    print(f"driver fine-tune step        {s_driver * 1e3:8.1f} ms   x{s_driver / s_plain:.3f} vs plain "
+          f"(+ the reference penalty's pass of pi_0, the EMA)")
     n_plain = sum(p.numel() for p in plain.parameters())
     n_ours = sum(p.numel() for p in ours.parameters())
     print(f"\nparameters: plain {n_plain:,}  prefpi {n_ours:,}  (+{n_ours - n_plain:,})")
