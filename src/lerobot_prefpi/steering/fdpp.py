@@ -18,8 +18,9 @@ Each iteration:
 1. **Online rollouts** (``online_rollouts``, the paper's 50 per iteration): pi_k sampled with that stochastic chain,
    every chunk's chain recorded. These rollouts are never ranked. They live in ``iter_k/online_rollouts/`` and are
    counted apart from the labelled ones (``fdpp.json``: episodes and environment steps).
-2. **Rewards and advantages**: the reward model's per-frame reward, scaled by the labelled frames' spread (as DSRL's)
-   and summed over each executed chunk with the per-step discount. A value head ``V(s)`` is fit on the chunks'
+2. **Rewards and advantages**: the reward model's per-frame reward, scaled to unit spread over the online frames
+   (only the scale: the value head fits returns of a known size) and summed over each executed chunk with the
+   per-step discount. A value head ``V(s)`` is fit on the chunks'
    Monte-Carlo returns. GAE runs over the chunk decisions (``gamma ** n``, ``gae_lambda``), and advantages are
    normalised over the batch (DPPO's ``norm_adv``). Every denoising step of a decision shares its advantage,
    discounted by ``denoising_discount ** (steps before the last)`` (DPPO's ``gamma_denoising``).
@@ -304,7 +305,7 @@ def fdpp_update(policy, base, decisions: Decisions, settings: FDPPSettings, seed
     policy.eval()
     tail = infos[-max(1, len(infos) // 10):]
     report = {"decisions": len(decisions), "samples": len(batch.timesteps), "minibatches": len(losses),
-              "return_mean": round(float(returns.mean()), 4), "value_loss": round(float(value_loss), 5),
+              "return_mean": round(float(returns.mean()), 4), "value_loss": round(float(value_loss.detach()), 5),
               "first_ratio": round(first["ratio"], 6), "kl_last": round(sum(t["kl"] for t in tail) / len(tail), 6),
               "clipped_last": round(sum(t["clipped"] for t in tail) / len(tail), 4)}
     return report, losses

@@ -501,17 +501,18 @@ class SteeringRun:
                                        post_success_steps=cfg.post_success_steps)
         features = EpisodeFeatures(policy, pre, {fdpp.ONLINE: online})
         n, width = policy.config.backbone.n_action_steps, len(self.targets)
-        parts = []
-        for rec in records:
-            ref = EpisodeRef(fdpp.ONLINE, rec.episode)
-            with torch.no_grad():
-                rewards = reward(rollout_inputs(features, [ref])[ref].float())
-            parts.append(fdpp.episode_decisions(features(ref)[0], rewards, recorder.batches[rec.episode // width],
-                                                rec.episode % width, n, settings.discount, rec.episode))
+        refs = [EpisodeRef(fdpp.ONLINE, rec.episode) for rec in records]
+        inputs = rollout_inputs(features, refs)
+        with torch.no_grad():
+            rewards = {ref: reward(inputs[ref].float()) for ref in refs}
+        scale = float(torch.cat(list(rewards.values())).std(unbiased=False).clamp_min(1e-6))  # unit spread, as DSRL's
+        parts = [fdpp.episode_decisions(features(ref)[0], rewards[ref] / scale, recorder.batches[ref.episode // width],
+                                        ref.episode % width, n, settings.discount, ref.episode) for ref in refs]
         base = self._load(0)[0].eval().requires_grad_(False)
         report, losses = fdpp.fdpp_update(policy, base, fdpp.cat_decisions(parts), settings, seed=settings.seed + k,
                                           progress=cfg.progress)
         report.update(online_rollouts=len(records), online_steps=int(sum(r.length for r in records)),
+                      reward_scale=round(scale, 6),
                       online_success_rate=float(np.mean([bool(r.success) for r in records])))
         logger.info("iteration %d: fdpp: %d online rollouts (%d steps, %.0f%% successful), %d PPO minibatches, KL to "
                     "pi_0 %s", k, len(records), report["online_steps"], 100 * report["online_success_rate"],
