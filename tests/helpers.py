@@ -103,8 +103,6 @@ def run_cli(args: list[str], *, cwd: Path | None = None, timeout: int = 600, env
 def widowx_base_policy(root: Path, *, n_demo_episodes: int = 2, seed: int = 0) -> Path:
     """A tiny random-weight LeRobot diffusion checkpoint (with processors) for the WidowX sim,
     state observations; normalisation stats from a few scripted demos. Returns the checkpoint dir."""
-    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-    from lerobot.policies.factory import make_pre_post_processors
 
     import lerobot_prefpi  # noqa: F401
     from lerobot_prefpi.envs.widowx.demos import DemosConfig, record_demos
@@ -115,11 +113,16 @@ def widowx_base_policy(root: Path, *, n_demo_episodes: int = 2, seed: int = 0) -
 
     ds = LeRobotDataset("local/widowx_tiny", root=demos.root)
     inp, out = features_of(ds)
-    cfg = tiny_diffusion_backbone(input_features=inp, output_features=out)
-    policy = DiffusionPolicy(cfg)
+    return _save_random_policy(tiny_diffusion_backbone(input_features=inp, output_features=out), ds, root / "base")
+
+
+def _save_random_policy(cfg, ds, ckpt: Path) -> Path:
+    """A random-weight LeRobot diffusion policy of ``cfg`` with its processors (``ds``'s stats) saved at ``ckpt``."""
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
-    ckpt = root / "base"
-    policy.save_pretrained(ckpt)
+    DiffusionPolicy(cfg).save_pretrained(ckpt)
     pre.save_pretrained(ckpt)
     post.save_pretrained(ckpt)
     return ckpt
@@ -130,8 +133,6 @@ def widowx_image_policy(root: Path, *, size: int = 32, n_demo_episodes: int = 2,
     (``size`` x ``size``) and the joint state, no object pose (``observation.environment_state`` left out);
     normalisation stats from a few scripted demos recorded with the cameras. Returns the checkpoint dir."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-    from lerobot.policies.factory import make_pre_post_processors
 
     import lerobot_prefpi  # noqa: F401
     from lerobot_prefpi.envs.widowx.demos import DemosConfig, record_demos
@@ -143,10 +144,4 @@ def widowx_image_policy(root: Path, *, size: int = 32, n_demo_episodes: int = 2,
     inp, out = features_of(ds)
     inp.pop("observation.environment_state")
     cfg = tiny_diffusion_backbone(input_features=inp, output_features=out, noise_scheduler_type="DDIM")
-    policy = DiffusionPolicy(cfg)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
-    ckpt = root / "base"
-    policy.save_pretrained(ckpt)
-    pre.save_pretrained(ckpt)
-    post.save_pretrained(ckpt)
-    return ckpt
+    return _save_random_policy(cfg, ds, root / "base")

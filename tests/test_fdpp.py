@@ -130,7 +130,7 @@ def test_fdpp_settings_errors_name_the_field():
         FDPPSettings(clip=0)
     with pytest.raises(ValueError, match=r"`fdpp.online_rollouts` must be an integer >= 1, got 0"):
         FDPPSettings(online_rollouts=0)
-    with pytest.raises(ValueError, match=r"`fdpp.gae_lambda` must be a number in \[0, 1\], got 1.5"):
+    with pytest.raises(ValueError, match=r"`fdpp.gae_lambda` must be a finite number in \[0, 1\], got 1.5"):
         FDPPSettings(gae_lambda=1.5)
 
 

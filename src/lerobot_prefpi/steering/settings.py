@@ -25,6 +25,30 @@ REMOVED_TRAIN_SETTINGS = {"anchor_dataset": None, "branch_difference_weight": 0.
                           "reference_state_above": None, "reference_state_dim": -1, "reference_hold_before_s": 0.0}
 
 
+def require_ints(group: str, obj, names: tuple[str, ...], low: int = 1) -> None:
+    """Each of ``obj``'s fields ``names`` an integer >= ``low``, or a one-line error naming ``group.name``."""
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"`{group}.{name}` must be an integer >= {low}, got {value!r}.")
+
+
+def require_numbers(group: str, obj, names: tuple[str, ...], low: float, high: float = math.inf, *,
+                    low_open: bool = True, high_open: bool = False) -> None:
+    """Each of ``obj``'s fields ``names`` a finite number in the interval (``low``, ``high``] (open or closed ends as
+    asked; ``high`` infinite: "> low" / ">= low"), or a one-line error naming ``group.name``."""
+    if math.isinf(high):
+        bound = f"> {low:g}" if low_open else f">= {low:g}"
+    else:
+        bound = f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    for name in names:
+        value = getattr(obj, name)
+        ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+        ok = ok and (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
+        if not ok:
+            raise ValueError(f"`{group}.{name}` must be a finite number {bound}, got {value!r}.")
+
+
 @dataclass
 class TrainSettings:
     """Fine-tune settings per iteration (defaults: the paper's)."""
@@ -238,18 +262,11 @@ class DSRLSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "hidden_dim", "layers", "noise_critic_steps", "pool_noises",
-                     "target_refresh"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"`dsrl.{name}` must be an integer >= 1, got {value!r}.")
-        for name, low, high in (("lr", 0.0, math.inf), ("magnitude", 0.0, math.inf), ("discount", 0.0, 1.0),
-                                ("tau", 0.0, 1.0)):
-            value = getattr(self, name)
-            ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
-            if not ok or not (low < value <= high if name != "discount" else low <= value < high):
-                bound = "in [0, 1)" if name == "discount" else "in (0, 1]" if name == "tau" else "> 0"
-                raise ValueError(f"`dsrl.{name}` must be a finite number {bound}, got {value!r}.")
+        require_ints("dsrl", self, ("steps", "batch_size", "hidden_dim", "layers", "noise_critic_steps", "pool_noises",
+                                    "target_refresh"))
+        require_numbers("dsrl", self, ("lr", "magnitude"), 0.0)
+        require_numbers("dsrl", self, ("discount",), 0.0, 1.0, low_open=False, high_open=True)
+        require_numbers("dsrl", self, ("tau",), 0.0, 1.0)
         t = self.target_entropy
         if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t)):
             raise ValueError(f"`dsrl.target_entropy` must be a finite number or null (= -noise dimensions), got {t!r}.")
@@ -292,18 +309,7 @@ class FDPPSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("online_rollouts", "epochs", "batch_size", "value_hidden_dim", "value_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"`fdpp.{name}` must be an integer >= 1, got {value!r}.")
-        for name in ("exploration_std", "lr", "grad_clip_norm", "clip", "value_lr"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"`fdpp.{name}` must be a finite number > 0, got {value!r}.")
-        value = self.kl_weight
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-            raise ValueError(f"`fdpp.kl_weight` must be a finite number >= 0, got {value!r}.")
-        for name in ("discount", "gae_lambda", "denoising_discount"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
-                raise ValueError(f"`fdpp.{name}` must be a number in [0, 1], got {value!r}.")
+        require_ints("fdpp", self, ("online_rollouts", "epochs", "batch_size", "value_hidden_dim", "value_steps"))
+        require_numbers("fdpp", self, ("exploration_std", "lr", "grad_clip_norm", "clip", "value_lr"), 0.0)
+        require_numbers("fdpp", self, ("kl_weight",), 0.0, low_open=False)
+        require_numbers("fdpp", self, ("discount", "gae_lambda", "denoising_discount"), 0.0, 1.0, low_open=False)
