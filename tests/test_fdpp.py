@@ -202,3 +202,20 @@ def test_fdpp_config_errors(base, tmp_path):
     c.reward_model.fit, c.train.reference_weight = True, 0.1
     with pytest.raises(ValueError, match=r"`method=fdpp` has its own KL term toward pi_0 \(`fdpp.kl_weight`\)"):
         c.validate()
+
+
+def test_the_value_head_fits_returns_of_any_size():
+    """Returns in the tens (the reward model's chunk sums over an episode) that the features decide: the value head,
+    fit in standardised units, explains most of their variance, and one PPO epoch runs on the advantages."""
+    policy = tiny_policy()
+    base = copy.deepcopy(policy).eval().requires_grad_(False)
+    n, steps = 60, policy.config.backbone.num_inference_steps
+    feats = features(policy, obs_batch(b=n, seed=4))
+    done = torch.zeros(n)
+    done[4::5] = 1.0  # 12 episodes of 5 decisions
+    rewards = 20.0 + 10.0 * torch.tanh(feats[:, 0])
+    decisions = fdpp.Decisions(features=feats, chains=torch.randn(n, steps + 1, 8, 2), rewards=rewards, done=done,
+                               episode=torch.arange(n) // 5)
+    report, losses = fdpp.fdpp_update(policy, base, decisions, FDPPSettings(epochs=1, batch_size=64), seed=0)
+    assert report["return_mean"] > 20 and report["value_explained_variance"] > 0.5, report
+    assert report["samples"] == n * steps and len(losses) == -(-n * steps // 64)

@@ -19,13 +19,13 @@ Each iteration:
    every chunk's chain recorded. These rollouts are never ranked. They live in ``iter_k/online_rollouts/`` and are
    counted apart from the labelled ones (``fdpp.json``: episodes and environment steps).
 2. **Rewards and advantages**: the reward model's per-frame reward, scaled to unit spread over the online frames
-   (only the scale: the value head fits returns of a known size) and summed over each executed chunk with the
-   per-step discount. A value head ``V(s)`` is fit on the chunks'
-   Monte-Carlo returns. GAE runs over the chunk decisions (``gamma ** n``, ``gae_lambda``), and advantages are
+   (only the scale, never the sign) and summed over each executed chunk with the per-step discount. A value head
+   ``V(s)`` is fit on the chunks' Monte-Carlo returns, standardised (the report gives the share of the returns'
+   variance it explains). GAE runs over the chunk decisions (``gamma ** n``, ``gae_lambda``), and advantages are
    normalised over the batch (DPPO's ``norm_adv``). Every denoising step of a decision shares its advantage,
    discounted by ``denoising_discount ** (steps before the last)`` (DPPO's ``gamma_denoising``).
 3. **PPO** over (decision, denoising step) samples: the clipped ratio loss (``clip``: DPPO's small
-   ``clip_ploss_coef``), the value loss, and FDPP's KL to the base,
+   ``clip_ploss_coef``) and FDPP's KL to the base (the value head is fit before the epochs, not in them),
    ``KL(N(mu_theta, sigma^2) || N(mu_base, sigma^2)) = |mu_theta - mu_base|^2 / (2 sigma^2)`` (mean over the
    chunk's entries). Its weight is ``kl_weight``, and the base is the starting policy pi_0.
 
@@ -267,14 +267,17 @@ def fdpp_update(policy, base, decisions: Decisions, settings: FDPPSettings, seed
     returns = discounted_returns(decisions.rewards, decisions.done, gamma_n)
     value = ValueHead(z.shape[1], settings.value_hidden_dim, 2)
     value_opt = torch.optim.Adam(value.parameters(), lr=settings.value_lr)
+    r_mean, r_std = returns.mean(), returns.std(unbiased=False).clamp_min(1e-6)
+    targets = (returns - r_mean) / r_std  # V fit in standardised units (the returns run to tens)
     for _ in range(settings.value_steps):  # V fit on the Monte-Carlo returns before the advantages
         i = torch.randint(len(z), (min(256, len(z)),), generator=generator)
-        value_loss = (value(z[i]) - returns[i]).pow(2).mean()
+        value_loss = (value(z[i]) - targets[i]).pow(2).mean()
         value_opt.zero_grad()
         value_loss.backward()
         value_opt.step()
     with torch.no_grad():
-        values = value(z)
+        values = value(z) * r_std + r_mean
+        explained = 1.0 - float((returns - values).var() / returns.var().clamp_min(1e-12))
     adv = gae(decisions.rewards, values, decisions.done, gamma_n, settings.gae_lambda)
     adv = (adv - adv.mean()) / adv.std(unbiased=False).clamp_min(1e-6)
     policy.train()
@@ -306,6 +309,7 @@ def fdpp_update(policy, base, decisions: Decisions, settings: FDPPSettings, seed
     tail = infos[-max(1, len(infos) // 10):]
     report = {"decisions": len(decisions), "samples": len(batch.timesteps), "minibatches": len(losses),
               "return_mean": round(float(returns.mean()), 4), "value_loss": round(float(value_loss.detach()), 5),
+              "value_explained_variance": round(explained, 4),
               "first_ratio": round(first["ratio"], 6), "kl_last": round(sum(t["kl"] for t in tail) / len(tail), 6),
               "clipped_last": round(sum(t["clipped"] for t in tail) / len(tail), 4)}
     return report, losses
