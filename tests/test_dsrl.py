@@ -147,6 +147,14 @@ def test_dsrl_raises_the_reward_of_the_decoded_chunks_on_a_toy_target():
     assert report["reward_actor"] > report["reward_base"] + 0.5, report
     assert report["noise_critic_actor_minus_base"] > 0, report
     assert not any(p.requires_grad for p in actor.parameters())
+    # warm-started on other states, the actor keeps its standardisation (its function) and the given one is untouched
+    before = {k: v.clone() for k, v in actor.state_dict().items()}
+    shifted = dsrl.Transitions(states=states + 3.0, actions=chunks, rewards=rewards, next_states=states + 3.0,
+                               done=torch.ones(200))
+    again, _, _ = dsrl.train_noise_actor(policy, shifted, DSRLSettings(steps=5, batch_size=16, hidden_dim=64,
+                                                                       target_refresh=5), seed=1, actor=actor)
+    torch.testing.assert_close(again.feature_mean, before["feature_mean"])
+    assert all(torch.equal(actor.state_dict()[k], v) for k, v in before.items())
 
 
 def test_dsrl_settings_and_config_errors_name_the_field(tmp_path):

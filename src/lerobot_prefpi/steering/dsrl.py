@@ -180,12 +180,15 @@ def train_noise_actor(policy, transitions: Transitions, settings: DSRLSettings, 
     torch.manual_seed(seed)
     states, next_states = transitions.states.float(), transitions.next_states.float()
     n_trans, feature_dim = states.shape
-    actor = copy.deepcopy(actor) if actor is not None else new_actor(policy, feature_dim, settings)
-    actor.requires_grad_(True).train()
-    if actor.config.feature_dim != feature_dim:
+    if actor is not None and actor.config.feature_dim != feature_dim:
         raise ValueError(f"dsrl: the deployed noise actor reads {actor.config.feature_dim} features, the rollouts "
                          f"give {feature_dim}.")
-    actor.set_standardisation(torch.cat([states, next_states]))
+    if actor is None:  # a new actor standardises by these states; a warm-started one keeps its own (its function)
+        actor = new_actor(policy, feature_dim, settings)
+        actor.set_standardisation(torch.cat([states, next_states]))
+    else:
+        actor = copy.deepcopy(actor)
+    actor.requires_grad_(True).train()
     mean, scale = actor.feature_mean, actor.feature_scale
     z, z_next = (states - mean) / scale, (next_states - mean) / scale
     noise_dim = actor.config.noise_dim
