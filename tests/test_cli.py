@@ -45,7 +45,7 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
 @pytest.mark.parametrize("args, message", [
     (["--env.type=prefpi_widowz"], r"--env\.type='prefpi_widowz' is not one of: .*prefpi_widowx"),
     (["--env.type=prefpi_widowx", "--preference.type=hight"], r"--preference\.type='hight' is not one of: .*height"),
-    (["--env.type=prefpi_widowx", "--method=ifcb"], r"--method='ifcb' is not one of: dpo, dsrl, ifbc, prefpi"),
+    (["--env.type=prefpi_widowx", "--method=ifcb"], r"--method='ifcb' is not one of: dpo, dsrl, fdpp, ifbc, prefpi"),
     (["--env.type=prefpi_widowx", "--guidance.type=apq"],
      r"--guidance\.type='apq' is not one of: apg, cfg, cfg_zero_star"),
     (["--env.type=prefpi_widowx", "--top_fraction=1.5"], r"`top_fraction` must be in \(0, 1\], got 1\.5"),
