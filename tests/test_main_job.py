@@ -93,6 +93,7 @@ def test_the_image_job_at_its_shortest_steers_a_policy_that_sees_no_object_pose(
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-3000:]
     assert "widowx_pixels_demos.yaml" in out and "widowx_pixels_base.yaml" in out and "time per stage" in out
+    assert "Svt[info]" not in out  # the camera videos' encoder is quiet (the steering CLI sets SVT_LOG)
     job = tmp_path / "job"
     base = json.loads((job / "base" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert set(base["input_features"]) == {"observation.state", "observation.images.agentview"}

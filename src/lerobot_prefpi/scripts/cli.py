@@ -2,7 +2,7 @@
 
 - LeRobot warns on a CPU machine that no accelerator was found and that it switches a config's
   device ``None`` to ``cpu``, and logs that it imported this plugin: expected, and dropped from our
-  CLIs' output.
+  CLIs' output. The SVT-AV1 encoder's info lines (camera videos) are silenced (``SVT_LOG=1``).
 - A bad ``--x.type=`` value, a ``--policy.path`` that is no checkpoint, or any configuration error
   ends in one line on stderr (``<prog>: error: ...``) and exit code 2, not a traceback;
   ``PREFPI_DEBUG=1`` shows the traceback.
@@ -34,6 +34,9 @@ def init_quiet_logging() -> None:
     from lerobot.utils.utils import init_logging
 
     init_logging()
+    # LeRobot encodes camera frames with SVT-AV1, whose library prints ~40 "Svt[info]" lines per video it writes (a
+    # camera dataset's every episode); errors only, unless the user set SVT_LOG
+    os.environ.setdefault("SVT_LOG", "1")
     datasets.disable_progress_bars()  # LeRobot's dataset writes: one "Map" bar per episode otherwise
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL: "No OpenGL_accelerate module loaded"
     for handler in logging.getLogger().handlers:
