@@ -312,7 +312,8 @@ def goals(summary: dict, args) -> None:
           "and larger than dpo's ==")
     for suffix, label in (("", "all rollouts"), ("_successful", "successful rollouts")):
         base, final = pre[f"metric_mean{suffix}"][0], pre[f"metric_mean{suffix}"][-1]
-        parts = [f"ratio {final / base:.2f} (goal 2.0: {'met' if final >= 2 * base else 'missed'})"]
+        parts = [f"ratio {final / base:.2f} (goal 2.0: {'met' if final >= 2 * base else 'missed'})" if base else
+                 f"no ratio: the base's mean is 0 (shift {final - base:+.4f}; goal 2.0: missed)"]
         if f"ratio_same_scenes{suffix}" in pre:
             same = pre[f"ratio_same_scenes{suffix}"]
             parts.append(f"on the same scenes {same:.2f} (goal 2.0: {'met' if same >= 2 else 'missed'})")

@@ -153,3 +153,12 @@ def test_table_only_writes_the_tables_the_summary_and_the_plot(tmp_path, monkeyp
     assert summary["protocol"]["seed_set"] == "evaluation" and summary["prefpi"]["metric_mean"] == [0.10, 0.15]
     assert summary["fdpp"]["interactions"] == {"labelled_rollouts": 4, "online_rollouts": 50, "online_steps": 7000}
     assert (tmp_path / "out" / "height_K1_N4_eval" / "headline.png").stat().st_size > 1000
+
+
+def test_the_goal_check_of_a_base_that_never_carries_says_so(capsys):
+    """A base whose carry is 0 (it never grasps) has no ratio: the goal check says so instead of dividing by 0."""
+    pre = {"metric_mean": [0.0, 0.01], "metric_mean_successful": [float("nan"), 0.01], "success": [0.0, 0.5],
+           "success_std": [0.0, 0.0], "seeds": 1}
+    steer_widowx.goals({"prefpi": pre}, SimpleNamespace())
+    out = capsys.readouterr().out
+    assert "no ratio: the base's mean is 0 (shift +0.0100; goal 2.0: missed)" in out and "final success 50%" in out
