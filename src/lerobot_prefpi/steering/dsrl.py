@@ -52,6 +52,7 @@ from torch import Tensor, nn
 
 from lerobot_prefpi.policy.noise_actor import NoiseActor, NoiseActorConfig, mlp
 from lerobot_prefpi.steering.buffers import EpisodeRef
+from lerobot_prefpi.steering.reward_model import chunk_rewards, frame_rewards
 from lerobot_prefpi.steering.settings import DSRLSettings
 
 logger = logging.getLogger(__name__)
@@ -87,13 +88,10 @@ def chunk_transitions(features: Tensor, actions: Tensor, rewards: Tensor, n: int
     length = features.shape[0]
     starts = torch.arange(0, length, n)
     steps = (starts[:, None] + torch.arange(n)[None]).clamp(max=length - 1)  # (C, n)
-    inside = (starts[:, None] + torch.arange(n)[None]) < length
-    weights = discount ** torch.arange(n, dtype=rewards.dtype)
-    chunk_rewards = (rewards[steps] * weights * inside).sum(1)
     following = (starts + n).clamp(max=length - 1)
     done = (starts + n >= length).float()
-    return Transitions(states=features[starts], actions=actions[steps].flatten(1), rewards=chunk_rewards,
-                       next_states=features[following], done=done)
+    return Transitions(states=features[starts], actions=actions[steps].flatten(1),
+                       rewards=chunk_rewards(rewards, n, discount), next_states=features[following], done=done)
 
 
 @torch.no_grad()
@@ -154,14 +152,9 @@ def episode_transitions(policy, features, reward_model, refs: Sequence[EpisodeRe
                         settings: DSRLSettings) -> tuple[Transitions, float]:
     """Every rollout's chunk transitions, rewards from ``reward_model`` scaled to unit spread over the frames (the
     scale is returned). ``features``: a ``steering/weights.py`` :class:`EpisodeFeatures` of ``policy``."""
-    from lerobot_prefpi.steering.reward_model import rollout_inputs
-
-    inputs = rollout_inputs(features, refs)
-    with torch.no_grad():
-        rewards = {ref: reward_model(inputs[ref].float()) for ref in refs}
-    scale = float(torch.cat(list(rewards.values())).std(unbiased=False).clamp_min(1e-6))
+    rewards, scale = frame_rewards(reward_model, features, refs)
     n = policy.config.backbone.n_action_steps
-    parts = [chunk_transitions(features(ref)[0], features.actions(ref), rewards[ref] / scale, n, settings.discount)
+    parts = [chunk_transitions(features(ref)[0], features.actions(ref), rewards[ref], n, settings.discount)
              for ref in refs]
     return Transitions.cat(parts), scale
 

@@ -45,6 +45,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_prefpi.policy.noise_actor import mlp
+from lerobot_prefpi.steering.reward_model import chunk_rewards
 from lerobot_prefpi.steering.settings import FDPPSettings
 
 logger = logging.getLogger(__name__)
@@ -159,14 +160,11 @@ def episode_decisions(features: Tensor, rewards: Tensor, chains: Sequence[Tensor
     if len(chains) < len(starts):
         raise ValueError(f"fdpp: online rollout {episode} has {length} frames ({len(starts)} chunks) but "
                          f"{len(chains)} recorded chains.")
-    steps = starts[:, None] + torch.arange(n)[None]
-    inside = steps < length
-    weights = discount ** torch.arange(n, dtype=rewards.dtype)
-    chunk_rewards = (rewards[steps.clamp(max=length - 1)] * weights * inside).sum(1)
     done = torch.zeros(len(starts))
     done[-1] = 1.0
     return Decisions(features=features[starts], chains=torch.stack([chains[m][row] for m in range(len(starts))]),
-                     rewards=chunk_rewards, done=done, episode=torch.full((len(starts),), episode))
+                     rewards=chunk_rewards(rewards, n, discount), done=done,
+                     episode=torch.full((len(starts),), episode))
 
 
 def cat_decisions(parts: Sequence[Decisions]) -> Decisions:

@@ -476,10 +476,8 @@ class SteeringRun:
             return None
         import shutil
 
-        import torch
-
         from lerobot_prefpi.steering import fdpp
-        from lerobot_prefpi.steering.reward_model import load_reward_model, rollout_inputs
+        from lerobot_prefpi.steering.reward_model import frame_rewards, load_reward_model
         from lerobot_prefpi.steering.weights import EpisodeFeatures
 
         cfg, d = self.cfg, self.iter_dir(k)
@@ -502,11 +500,8 @@ class SteeringRun:
         features = EpisodeFeatures(policy, pre, {fdpp.ONLINE: online})
         n, width = policy.config.backbone.n_action_steps, len(self.targets)
         refs = [EpisodeRef(fdpp.ONLINE, rec.episode) for rec in records]
-        inputs = rollout_inputs(features, refs)
-        with torch.no_grad():
-            rewards = {ref: reward(inputs[ref].float()) for ref in refs}
-        scale = float(torch.cat(list(rewards.values())).std(unbiased=False).clamp_min(1e-6))  # unit spread, as DSRL's
-        parts = [fdpp.episode_decisions(features(ref)[0], rewards[ref] / scale, recorder.batches[ref.episode // width],
+        rewards, scale = frame_rewards(reward, features, refs)  # unit spread, as DSRL's
+        parts = [fdpp.episode_decisions(features(ref)[0], rewards[ref], recorder.batches[ref.episode // width],
                                         ref.episode % width, n, settings.discount, ref.episode) for ref in refs]
         base = self._load(0)[0].eval().requires_grad_(False)
         report, losses = fdpp.fdpp_update(policy, base, fdpp.cat_decisions(parts), settings, seed=settings.seed + k,

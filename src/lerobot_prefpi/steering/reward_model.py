@@ -105,6 +105,26 @@ def rollout_inputs(features, refs: Sequence[EpisodeRef]) -> dict[EpisodeRef, Ten
     return out
 
 
+def frame_rewards(model: PreferenceRewardModel, features, refs: Sequence[EpisodeRef]) -> tuple[dict[EpisodeRef, Tensor],
+                                                                                                float]:
+    """The model's per-frame rewards of each rollout, (L,) each, scaled to unit spread over all their frames (only the
+    scale: a shift would reward or punish episode length), and the scale. ``features`` as for :func:`rollout_inputs`."""
+    inputs = rollout_inputs(features, refs)
+    with torch.no_grad():
+        rewards = {ref: model(inputs[ref].float()) for ref in refs}
+    scale = float(torch.cat(list(rewards.values())).std(unbiased=False).clamp_min(1e-6))
+    return {ref: r / scale for ref, r in rewards.items()}, scale
+
+
+def chunk_rewards(rewards: Tensor, n: int, discount: float) -> Tensor:
+    """Per-frame rewards (L,) summed over the chunks a policy executes (frames 0, n, 2n, ...) with the per-step
+    discount, (ceil(L / n),); a last chunk shorter than n sums its own frames."""
+    length = rewards.shape[0]
+    steps = torch.arange(0, length, n)[:, None] + torch.arange(n)[None]  # (C, n)
+    weights = discount ** torch.arange(n, dtype=rewards.dtype)
+    return (rewards[steps.clamp(max=length - 1)] * weights * (steps < length)).sum(1)
+
+
 def ranking_pairs(order: Sequence[int], successful: set[int] | Sequence[int], iteration: int) -> list[Pair]:
     """Every (preferred, other) pair of one iteration's ranking: the successful rollouts in the ranking's order above
     every failed one, the failed ones in the ranking's order."""
