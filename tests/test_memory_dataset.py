@@ -33,6 +33,7 @@ def test_every_item_is_lerobots_own(tmp_path):
     tiny_dataset(tmp_path / "ds", n_episodes=3, episode_len=9, cond_episodes=(1,))
     plain = _lerobot(tmp_path / "ds", delta_timestamps=WINDOWS)
     served = InMemoryDataset(plain)
+    assert served.read == "columns"  # one pass over the table, checked against __getitem__
     assert len(served) == len(plain) == 27
     for i in range(len(plain)):
         _assert_same_item(served[i], plain[i])
@@ -43,6 +44,46 @@ def test_every_item_is_lerobots_own(tmp_path):
     item = served[0]
     item["task"] = "changed"
     assert served[0]["task"] != "changed"
+
+
+def test_an_episode_subset_is_read_in_one_pass_bit_for_bit(tmp_path):
+    """A dataset loaded with some of its episodes (absolute frame indices no longer the rows): the same items."""
+    tiny_dataset(tmp_path / "ds", n_episodes=4, episode_len=6, cond_episodes=(2,))
+    plain = _lerobot(tmp_path / "ds", delta_timestamps=WINDOWS, episodes=[1, 2])
+    served = InMemoryDataset(plain)
+    assert served.read == "columns" and len(served) == len(plain) == 12
+    for i in range(len(plain)):
+        _assert_same_item(served[i], plain[i])
+
+
+def test_a_one_pass_read_that_differs_falls_back_to_lerobots_items(tmp_path, monkeypatch, caplog):
+    """Where the one-pass read disagrees with __getitem__ (a LeRobot whose reader changed), every item is read
+    with __getitem__: what is served is still LeRobot's own."""
+    import logging
+
+    from lerobot_prefpi import memory_dataset
+
+    tiny_dataset(tmp_path / "ds", n_episodes=2, episode_len=5)
+    plain = _lerobot(tmp_path / "ds", delta_timestamps=WINDOWS)
+    real = memory_dataset.read_columns
+
+    def shifted(dataset):
+        columns = real(dataset)
+        columns["action"] = columns["action"] + 1.0
+        return columns
+
+    monkeypatch.setattr(memory_dataset, "read_columns", shifted)
+    with caplog.at_level(logging.INFO, logger="lerobot_prefpi.memory_dataset"):
+        served = InMemoryDataset(plain)
+    assert served.read == "items" and "differs from LeRobot's item 0" in caplog.text
+    for i in range(len(plain)):
+        _assert_same_item(served[i], plain[i])
+
+    def broken(dataset):
+        raise AttributeError("'LeRobotDataset' object has no attribute '_ensure_reader'")
+
+    monkeypatch.setattr(memory_dataset, "read_columns", broken)
+    assert InMemoryDataset(plain).read == "items"
 
 
 def test_a_dataset_with_cameras_stays_as_lerobot_built_it(tmp_path):

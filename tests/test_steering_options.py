@@ -182,6 +182,30 @@ def test_item_cache_returns_the_same_items_with_each_draws_prompt(tmp_path):
     assert not tight._cache  # over the budget: read every time
 
 
+def test_a_served_dataset_gives_the_fine_tune_the_same_items(tmp_path):
+    """The fine-tune's iteration datasets served from memory (read in one pass): every draw's item equals the one
+    LeRobot's own __getitem__ gives, with each draw's prompt; nothing is cached twice."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_prefpi.memory_dataset import serve_from_memory
+
+    tiny_dataset(tmp_path / "ds", n_episodes=3, episode_len=5, cond_episodes=(1,))
+    ds = LeRobotDataset("local/tiny", root=tmp_path / "ds", delta_timestamps={"action": [-0.1, 0.0, 0.1, 0.2]})
+    plain, served = BranchedEpisodes({0: ds}, "[cfg]"), BranchedEpisodes({0: serve_from_memory(ds)}, "[cfg]",
+                                                                           cache_mb=1)
+    assert served.datasets[0].read == "columns"
+    for episode in range(3):
+        for frame in range(5):
+            for cond in (False, True):
+                draw = Draw(EpisodeRef(0, episode), frame, cond)
+                a, b = plain[draw], served[draw]
+                assert a.keys() == b.keys() and a["task"] == b["task"]
+                for k, v in a.items():
+                    if isinstance(v, torch.Tensor):
+                        assert v.dtype == b[k].dtype and torch.equal(v, b[k]), (draw, k)
+    assert not served._cache
+
+
 class SaysSolved(SucceedsAt):
     def step(self, action):
         obs, r, term, trunc, info = super().step(action)

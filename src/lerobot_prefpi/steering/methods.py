@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from lerobot_prefpi.memory_dataset import serve_from_memory
 from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
 from lerobot_prefpi.steering.train import (
     BranchedEpisodes,
@@ -42,7 +43,10 @@ def finetune_method(method: str, policy, preprocessor, dataset_roots: dict[int, 
     for it, meta in metas.items():
         check_dataset_features(policy.config, meta.features, dataset_roots[it])
     delta = resolve_delta_timestamps(policy.config, metas[min(dataset_roots)])
-    datasets = {it: LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta)
+    # camera-free iteration datasets are read in one pass and served from memory (the fine-tune draws ~2600 of
+    # their items, ~6 ms each through LeRobot's __getitem__); with cameras, item by item, kept by BranchedEpisodes
+    datasets = {it: serve_from_memory(LeRobotDataset(cfg.dataset.repo_id, root=root, delta_timestamps=delta),
+                                      max_bytes=cfg.train.cache_mb * 2**20)
                 for it, root in dataset_roots.items()}
     prefpi = method == "prefpi"
     episodes = BranchedEpisodes(datasets, policy.config.condition_token, cache_mb=cfg.train.cache_mb,

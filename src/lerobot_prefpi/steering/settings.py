@@ -82,7 +82,7 @@ class TrainSettings:
     # drift does not)
     init: str = "previous"
     num_workers: int = 0  # DataLoader worker processes
-    # items read from the datasets kept in memory up to this many MiB (frames are drawn many times; 0 = none)
+    # MiB in memory: a camera-free iteration dataset up to this size is read whole in one pass; else items once read
     cache_mb: int = 2048
     seed: int = 0  # sampling and training seed
     log_freq: int = 50  # progress-bar loss update every this many steps

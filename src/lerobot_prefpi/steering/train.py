@@ -24,6 +24,7 @@ from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 from lerobot.utils.random_utils import set_seed
 from tqdm import tqdm
 
+from lerobot_prefpi.memory_dataset import InMemoryDataset
 from lerobot_prefpi.policy.condition import add_condition, strip_condition
 from lerobot_prefpi.steering.buffers import BranchMixSampler, Draw, EpisodeRef
 from lerobot_prefpi.steering.settings import TrainSettings
@@ -60,9 +61,12 @@ class BranchedEpisodes(torch.utils.data.Dataset):
     def __getitem__(self, draw: Draw) -> dict:
         it = draw.episode.iteration
         key = (it, self._starts[it][draw.episode.episode] + draw.frame)
+        dataset = self.datasets[it]
         item = self._cache.get(key)
-        if item is None:
-            item = self.datasets[it][key[1]]
+        if item is None and isinstance(dataset, InMemoryDataset):  # already in memory
+            item = dataset[key[1]]
+        elif item is None:
+            item = dataset[key[1]]
             size = sum(v.nbytes for v in item.values() if isinstance(v, torch.Tensor))
             if size <= self._cache_left:
                 self._cache[key], self._cache_left = item, self._cache_left - size
