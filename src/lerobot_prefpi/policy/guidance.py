@@ -184,21 +184,30 @@ class CFGZeroStarConfig(CFGConfig):
 class EntryWeights:
     """One chunk's where-to-guide weights: m (B, D) in [0, 1] per sample and action dimension, or None (every
     entry at the full w); ``guided_any`` / ``guided_all``: whether some entry has m > 0 / every entry m = 1 (read
-    once per chunk, so the steps do not synchronise with the device to ask)."""
+    once per chunk, so the steps do not synchronise with the device to ask); ``left_out_uncond``: an entry with
+    m = 0 samples the unconditional branch (w(s, d) = w m) instead of the conditional one (1 + (w - 1) m)."""
 
     m: Tensor | None = None
     guided_any: bool = True
     guided_all: bool = True
+    left_out_uncond: bool = False
 
     @classmethod
-    def of(cls, weights: Tensor | None) -> EntryWeights:
-        """``weights`` (B, D), clamped to [0, 1]; None: no weights."""
+    def of(cls, weights: Tensor | None, left_out: str = "cond") -> EntryWeights:
+        """``weights`` (B, D), clamped to [0, 1]; None: no weights. ``left_out``: "cond" or "uncond", the branch
+        where m = 0."""
+        if left_out not in ("cond", "uncond"):
+            raise ValueError(f"the guidance weights' left-out branch must be 'cond' or 'uncond', got {left_out!r}.")
         if weights is None:
             return cls()
         if weights.ndim != 2:
             raise ValueError(f"guidance weights must be (batch, action_dim), got shape {tuple(weights.shape)}.")
         m = weights.clamp(0.0, 1.0)
-        return cls(m, bool((m > 0).any()), bool((m == 1).all()))
+        return cls(m, bool((m > 0).any()), bool((m == 1).all()), left_out == "uncond")
+
+    def left_out_scale(self) -> float:
+        """The w of an entry with m = 0: 0 (the unconditional branch) or 1 (the conditional one)."""
+        return 0.0 if self.left_out_uncond else 1.0
 
     def apply(self, guided: Tensor, left_out: Tensor) -> Tensor:
         """``left_out + m (guided - left_out)`` over the prediction (B, ..., D); ``guided`` itself without weights."""
@@ -255,11 +264,12 @@ class ClassifierFreeGuidance(abc.ABC):
         chunk's), as ``weigh(None)``."""
         self.weigh(None)
 
-    def weigh(self, weights: Tensor | None) -> None:
+    def weigh(self, weights: Tensor | None, left_out: str = "cond") -> None:
         """This chunk's where-to-guide weights m, (B, D) in [0, 1] per sample and action dimension (the learned
         guidance weights, ``policy/guidance_weights.py``): each entry is sampled with ``w(s, d) = 1 + (w - 1) m``
-        (m = 0: the conditional branch alone). None: no weights (every entry at w)."""
-        self.weights = EntryWeights.of(weights)
+        (m = 0: the conditional branch alone), or with ``left_out="uncond"`` ``w(s, d) = w m`` (m = 0: the
+        unconditional branch alone). None: no weights (every entry at w)."""
+        self.weights = EntryWeights.of(weights, left_out)
 
     def effective_scale(self, step: int, num_steps: int) -> float:
         """w at this step: the scale on its schedule inside [start, stop), else 1."""
@@ -279,13 +289,13 @@ class ClassifierFreeGuidance(abc.ABC):
 
     def branches(self, step: int, num_steps: int) -> tuple[bool, bool]:
         """Which branches this step needs: (uncond, cond)."""
-        if self.zero_step(step):  # the guided entries predict zero, the others (m < 1) take the conditional branch
-            return False, True
-        scale = self.effective_scale(step, num_steps)
         weights = self.weights
+        if self.zero_step(step):  # the guided entries predict zero, the others (m < 1) take the left-out branch
+            return weights.left_out_uncond, not weights.left_out_uncond
+        scale = self.effective_scale(step, num_steps)
         scales = [scale] if weights.guided_any else []  # the w of each group of entries in the batch
         if not weights.guided_all:
-            scales.append(1.0)  # the entries weighted below 1 mix in the conditional branch (w = 1)
+            scales.append(weights.left_out_scale())  # the entries weighted below 1 mix in the left-out branch
         if self.needs_both and weights.guided_any and scale != 1.0:
             return True, True
         return any(s != 1.0 for s in scales), any(s != 0.0 for s in scales)
@@ -299,13 +309,15 @@ class ClassifierFreeGuidance(abc.ABC):
         """The guided prediction, (B, ...), from the two branches' (B, ...) predictions.
 
         A branch that :meth:`branches` said is not needed may be None (it is not read). With guidance weights
-        (:meth:`weigh`), each entry is ``pred_cond + m (guided - pred_cond)``.
+        (:meth:`weigh`), each entry is ``left + m (guided - left)``, ``left`` the left-out branch's prediction
+        (``pred_cond``, or ``pred_uncond`` with ``left_out="uncond"``).
         """
         if step == 0:
             self.restart()
+        left = pred_uncond if self.weights.left_out_uncond else pred_cond
         if not self.weights.guided_any:
-            return pred_cond  # nobody guided: the conditional branch alone (branches() asked for it only)
-        return self.weights.apply(self._guided(pred_uncond, pred_cond, step, num_steps), pred_cond)
+            return left  # nobody guided: the left-out branch alone (branches() asked for it only)
+        return self.weights.apply(self._guided(pred_uncond, pred_cond, step, num_steps), left)
 
     def combine_batched(self, pred: Tensor, step: int, num_steps: int) -> Tensor:
         """``pred`` is ``[uncond; cond]`` stacked on dim 0, shape (2B, ...); returns (B, ...)."""
