@@ -105,6 +105,10 @@ class CFGConfig(GuidanceConfig):
             every denoising step (inpainting, as in real-time chunking); so guidance cannot make consecutive
             chunks jump where they meet. 0 = off (LeRobot's sampling). Not a combination of the branches: it
             applies whatever the type and w.
+        term_sigma: where guidance applies (w != 1), the branches' difference ``pred_cond - pred_uncond`` is
+            low-passed over the chunk's time axis by a Gaussian of this standard deviation (in chunk entries)
+            before the rule reads it: w multiplies the difference's slow part, not the entry-to-entry noise
+            that makes a guided chunk shake. 0 = off.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -113,6 +117,7 @@ class CFGConfig(GuidanceConfig):
     schedule: str = "constant"  # w over [start, stop): constant | linear_decay | cosine_decay | linear_rise
     enabled: bool = True  # false: the conditional branch alone (= scale 1)
     join_hold: int = 0  # diffusion: hold a new chunk's first join_hold entries to the previous chunk's plan; 0 = off
+    term_sigma: float = 0.0  # low-pass the branches' difference over the chunk's time (Gaussian std, entries); 0 = off
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -128,6 +133,10 @@ class CFGConfig(GuidanceConfig):
             raise ValueError(f"`guidance.stop` must be in (guidance.start={self.start}, 1], got {self.stop}.")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"`guidance.schedule` must be one of {SCHEDULES}, got {self.schedule!r}.")
+        sigma = self.term_sigma
+        if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
+            raise ValueError(f"`guidance.term_sigma` must be a finite number of chunk entries >= 0 (0 = off), "
+                             f"got {sigma!r}.")
         hold = self.join_hold
         if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
             raise ValueError(f"`guidance.join_hold` must be a number of chunk entries >= 0 (0 = off; 1 = the join "
@@ -333,7 +342,24 @@ class ClassifierFreeGuidance(abc.ABC):
             return pred_cond
         if scale == 0.0 and not self.needs_both:
             return pred_uncond
+        if self.config.term_sigma > 0:
+            pred_cond = pred_uncond + smooth_over_time(pred_cond - pred_uncond, self.config.term_sigma)
         return self._rule(pred_uncond, pred_cond, scale)
+
+
+def smooth_over_time(x: Tensor, sigma: float) -> Tensor:
+    """``x`` (B, T, D) low-passed over T by a normalised Gaussian of std ``sigma`` (entries), truncated at 3 sigma,
+    the ends padded by their own values (a constant stays constant); other shapes are returned as they are."""
+    if x.ndim != 3 or x.shape[1] < 2:
+        return x
+    radius = max(1, math.ceil(3.0 * sigma))
+    offsets = torch.arange(-radius, radius + 1, device=x.device, dtype=x.dtype)
+    kernel = torch.exp(-0.5 * (offsets / sigma) ** 2)
+    kernel = (kernel / kernel.sum()).view(1, 1, -1)
+    b, t, d = x.shape
+    rows = x.transpose(1, 2).reshape(b * d, 1, t)
+    rows = torch.nn.functional.pad(rows, (radius, radius), mode="replicate")
+    return torch.nn.functional.conv1d(rows, kernel).view(b, d, t).transpose(1, 2)
 
 
 # The guider of each guidance config type (exactly that type), filled by @guides; make_guider reads it.
