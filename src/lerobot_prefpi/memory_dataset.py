@@ -9,9 +9,10 @@ UNet's own step is a small part of the time (``benchmarks/bench_base_train.py``)
 :class:`InMemoryDataset` reads every item once, stores one tensor per key, and then serves each item as views
 into those: the same windows, padding flags and task strings as the wrapped dataset's own ``__getitem__``, bit
 for bit. It reads the table in one pass (:func:`read_columns`: LeRobot's window and padding rule over whole
-columns, ~0.2 s for the demos against ~20 s item by item) and checks that pass against ``__getitem__`` on a
-spread of items (every episode's first and last frame, and a random draw); where they differ, or the pass
-cannot run on this LeRobot, it reads item by item with ``__getitem__`` (logged). Everything
+columns; about 1 s for the demos, the check included, against 20-30 s item by item) and checks that pass
+against ``__getitem__`` on a spread of items (every episode's first and last frame, and a random draw); where
+they differ, or the pass cannot run on this LeRobot, it reads item by item with ``__getitem__`` (logged).
+Everything
 else (``meta``, ``episodes``, ``num_frames``, ``hf_dataset`` ...) is the wrapped dataset's, so LeRobot's
 sampler, collate and training loop see the dataset they expect. Only datasets without cameras qualify
 (their items are small and do not change between reads; images would be decoded and transformed afresh on
