@@ -12,9 +12,8 @@ for bit. It reads the table in one pass (:func:`read_columns`: LeRobot's window 
 columns; about 1 s for the demos, the check included, against 20-30 s item by item) and checks that pass
 against ``__getitem__`` on a spread of items (every episode's first and last frame, and a random draw); where
 they differ, or the pass cannot run on this LeRobot, it reads item by item with ``__getitem__`` (logged).
-Everything
-else (``meta``, ``episodes``, ``num_frames``, ``hf_dataset`` ...) is the wrapped dataset's, so LeRobot's
-sampler, collate and training loop see the dataset they expect. Only datasets without cameras qualify
+Everything else (``meta``, ``episodes``, ``num_frames``, ``hf_dataset`` ...) is the wrapped dataset's, so
+LeRobot's sampler, collate and training loop see the dataset they expect. Only datasets without cameras qualify
 (their items are small and do not change between reads; images would be decoded and transformed afresh on
 each read); :func:`serve_from_memory` says in one line why a dataset stays as it is.
 """
