@@ -63,12 +63,10 @@ class BranchedEpisodes(torch.utils.data.Dataset):
         key = (it, self._starts[it][draw.episode.episode] + draw.frame)
         dataset = self.datasets[it]
         item = self._cache.get(key)
-        if item is None and isinstance(dataset, InMemoryDataset):  # already in memory
-            item = dataset[key[1]]
-        elif item is None:
+        if item is None:
             item = dataset[key[1]]
             size = sum(v.nbytes for v in item.values() if isinstance(v, torch.Tensor))
-            if size <= self._cache_left:
+            if not isinstance(dataset, InMemoryDataset) and size <= self._cache_left:  # (served ones: in memory)
                 self._cache[key], self._cache_left = item, self._cache_left - size
         task = strip_condition(item["task"], self.token)
         out = {**item, "task": add_condition(task, self.token) if draw.conditioned else task}
