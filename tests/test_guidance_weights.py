@@ -83,6 +83,26 @@ def test_the_weighted_combination_is_w_per_entry():
     torch.testing.assert_close(g.combine(u, c, 0, 10), u + 5 * (c - u), rtol=0, atol=0)
 
 
+def test_left_out_uncond_is_w_times_m_per_entry():
+    """weights.left_out=uncond: w(s, d) = w m, so an entry with m = 0 samples the unconditional branch alone."""
+    u, c = torch.randn(2, 5, 3), torch.randn(2, 5, 3)
+    g = make_guider(CFGConfig(scale=5.0, stop=0.5))
+    m = torch.tensor([[0.0, 0.5, 1.0], [1.0, 1.0, 1.0]])
+    g.observe()
+    g.weigh(m, left_out="uncond")
+    assert g.branches(0, 10) == (True, True)
+    torch.testing.assert_close(g.combine(u, c, 0, 10), u + 5 * m[:, None, :] * (c - u))
+    # past the window the guided entries take the conditional branch (w = 1), the left-out ones still the uncond
+    torch.testing.assert_close(g.combine(u, c, 6, 10), u + m[:, None, :] * (c - u))
+    g.weigh(torch.zeros(2, 3), left_out="uncond")
+    assert g.branches(0, 10) == (True, False) and g.branches(6, 10) == (True, False)
+    assert g.combine(u, None, 0, 10) is u
+    g.weigh(torch.ones(2, 3), left_out="uncond")
+    torch.testing.assert_close(g.combine(u, c, 0, 10), u + 5 * (c - u), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="left-out branch must be 'cond' or 'uncond', got 'both'"):
+        g.weigh(m, left_out="both")
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     return tiny_dataset(tmp_path_factory.mktemp("ds") / "tiny")
@@ -155,6 +175,28 @@ def test_zero_weights_sample_one_branch_bit_identical_to_the_unguided_chunk(data
         hook.remove()
 
 
+def test_zero_weights_left_out_uncond_sample_the_unconditional_chunk_bit_for_bit(dataset):
+    """GuidanceWeightsConfig(left_out="uncond"): where m = 0 for the whole batch the chunk is the w = 0 chunk (the
+    unconditional branch alone, one network pass per step); m = 1 the fully guided one."""
+    policy = make_policy(dataset)
+    sizes = []
+    hook = policy.backbone.diffusion.unet.register_forward_hook(lambda m, i, o: sizes.append(i[0].shape[0]))
+    try:
+        guided = chunk(policy)
+        policy.config.guidance.scale = 0.0
+        uncond = chunk(policy)
+        policy.config.guidance.scale = 5.0
+        cfg = GuidanceWeightsConfig(feature_dim=14, action_dim=2, left_out="uncond")
+        policy.set_guidance_weights(FixedWeights(cfg, torch.zeros(3, 2)))
+        sizes.clear()
+        torch.testing.assert_close(chunk(policy), uncond, rtol=0, atol=0)
+        assert sizes == [3] * policy.backbone.diffusion.num_inference_steps
+        policy.set_guidance_weights(FixedWeights(cfg, torch.ones(3, 2)))
+        torch.testing.assert_close(chunk(policy), guided, rtol=0, atol=1e-6)
+    finally:
+        hook.remove()
+
+
 def test_fitted_weights_travel_with_the_checkpoint(dataset, tmp_path):
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
@@ -183,6 +225,7 @@ def test_fitted_weights_travel_with_the_checkpoint(dataset, tmp_path):
     (dict(feature_dim=0, action_dim=2), "guidance_weights.feature_dim"),
     (dict(feature_dim=3, action_dim=2, regions=0), "guidance_weights.regions"),
     (dict(feature_dim=3, action_dim=True), "guidance_weights.action_dim"),
+    (dict(feature_dim=3, action_dim=2, left_out="none"), "guidance_weights.left_out"),
 ])
 def test_bad_weights_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):

@@ -52,6 +52,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+LEFT_OUT = ("cond", "uncond")  # the branch an entry with m = 0 samples
+
 
 @dataclass
 class GuidanceWeightsConfig:
@@ -62,17 +64,24 @@ class GuidanceWeightsConfig:
             the preference condition).
         action_dim: action dimensions (one weight each).
         regions: k-means centres over the observation features.
+        left_out: the branch an entry samples where m = 0: ``"cond"``, w(s, d) = 1 + (w - 1) m (the preferred
+            branch where the preference does not live), or ``"uncond"``, w(s, d) = w m (the unconditional
+            branch there: trained on every accepted rollout, it keeps the behaviour the ranking did not ask to
+            change).
     """
 
     feature_dim: int
     action_dim: int
     regions: int = 12
+    left_out: str = "cond"
 
     def __post_init__(self) -> None:
         for name in ("feature_dim", "action_dim", "regions"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"`guidance_weights.{name}` must be an integer >= 1, got {value!r}.")
+        if self.left_out not in LEFT_OUT:
+            raise ValueError(f"`guidance_weights.left_out` must be one of {LEFT_OUT}, got {self.left_out!r}.")
 
 
 class GuidanceWeights(nn.Module):

@@ -157,6 +157,7 @@ class WeightsSettings:
         t_floor / t_span / null_quantile: m = 0 up to t_low = max(t_floor, the null draws' null_quantile of
             |t|), 1 from t_low + t_span on.
         min_episodes: a region counts only where at least this many episodes of D+ and of the others visit it.
+        left_out: the branch deployed where m = 0: ``cond`` (w(s, d) = 1 + (w - 1) m) or ``uncond`` (w m).
         seed: the null draws' and the regions' seed (iteration k uses seed + k).
     """
 
@@ -168,8 +169,12 @@ class WeightsSettings:
     null_quantile: float = 0.99
     min_episodes: int = 4  # a region counts where at least this many episodes of each side visit it
     seed: int = 0  # null draws and regions (iteration k: seed + k)
+    left_out: str = "cond"  # where m = 0: cond (w(s, d) = 1 + (w - 1) m) or uncond (w(s, d) = w m)
 
     def __post_init__(self) -> None:
+        if self.left_out not in ("cond", "uncond"):
+            raise ValueError(f"`weights.left_out` must be cond or uncond (the branch deployed where the learned "
+                             f"weights are 0), got {self.left_out!r}.")
         if not isinstance(self.learned, bool):
             raise ValueError(f"`weights.learned` must be true or false, got {self.learned!r}.")
         for name, low in (("regions", 1), ("null_draws", 2), ("min_episodes", 2)):

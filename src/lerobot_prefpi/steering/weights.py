@@ -128,7 +128,8 @@ def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeR
     successful = [r for r in episodes if r not in set(failed)]
     draws = [mask(d) for d in null_draws(ranked, successful, settings.null_draws, rng)]
     strata = torch.tensor([r.iteration for r in episodes])
-    config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, regions=settings.regions)
+    config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, regions=settings.regions,
+                                   left_out=settings.left_out)
     module, fit = fit_guidance_weights(config, x, y, episode, mask(preferred), mask(accepted), draws, strata=strata,
                                        ranked=mask(ranked), failed=mask(failed) if failed else None,
                                        regions_from=regions_from,

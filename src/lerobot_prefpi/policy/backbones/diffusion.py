@@ -137,7 +137,7 @@ class PrefPIDiffusionModel(DiffusionModel):
         if condition is not None:
             return self._condition(obs, self.condition_embedding(condition.to(obs.device)))
         if self.guidance_weights is not None:  # this chunk's m(s, d), from the same observation features
-            self.guidance.weigh(self.guidance_weights(obs))
+            self.guidance.weigh(self.guidance_weights(obs), left_out=self.guidance_weights.config.left_out)
         # this chunk's initial noise (DSRL), from the same observation features
         self._actor_noise = None if self.noise_actor is None else self.noise_actor(obs)
         emb = self.condition_embedding.weight.to(obs.dtype)  # (2, embed_dim)
