@@ -249,8 +249,9 @@ def test_the_region_box_is_each_regions_successful_chunks_widened_by_the_margin(
     failed = torch.arange(20) == 19
     cfg = GuidanceWeightsConfig(feature_dim=2, action_dim=3, regions=2, box_horizon=4)
     draws = [torch.randperm(20, generator=g) < 6 for _ in range(4)]
-    module, _ = fit_guidance_weights(cfg, x, chunks.mean(1), episode, torch.arange(20) < 6, torch.ones(20, dtype=torch.bool),
-                                     draws, failed=failed, chunks=chunks, box_margin=0.25)
+    everyone = torch.ones(20, dtype=torch.bool)
+    module, _ = fit_guidance_weights(cfg, x, chunks.mean(1), episode, torch.arange(20) < 6, everyone, draws,
+                                     failed=failed, chunks=chunks, box_margin=0.25)
     queries = torch.tensor([[-5.0, -5.0], [5.0, 5.0]])
     low, high = module.box(queries)
     left, right = (x[:, 0] < 0) & (episode != 19), (x[:, 0] > 0) & (episode != 19)

@@ -173,7 +173,7 @@ class WeightsSettings:
     min_episodes: int = 4  # a region counts where at least this many episodes of each side visit it
     seed: int = 0  # null draws and regions (iteration k: seed + k)
     left_out: str = "cond"  # where m = 0: cond (w(s, d) = 1 + (w - 1) m) or uncond (w(s, d) = w m)
-    box_margin: float | None = None  # guidance no further than the successful actions from like states + this; null = off
+    box_margin: float | None = None  # guidance no further than the successful actions from like states + this
 
     def __post_init__(self) -> None:
         if self.left_out not in ("cond", "uncond"):
