@@ -289,6 +289,7 @@ def test_learned_guidance_weights_through_the_driver_and_resume(base, tmp_path, 
         c.weights.learned, c.weights.regions, c.weights.min_episodes = True, 3, 2
         c.weights.left_out = "uncond"  # deployed where m = 0: the unconditional branch
         c.weights.box_margin = 0.1  # the region box: guidance no further than the successful actions + 0.1
+        c.weights.target = "motion"  # the evidence: where each chunk goes from the action just executed
         c.train.reference_weight, c.train.reference_learned = 1.0, True
         return c
 

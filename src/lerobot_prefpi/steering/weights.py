@@ -37,6 +37,7 @@ from lerobot_prefpi.steering.rollout import load_episode
 from lerobot_prefpi.steering.settings import WeightsSettings
 
 WEIGHTS_FILE = "guidance_weights.safetensors"
+TARGETS = ("action", "motion")  # a frame's target: its chunk's mean action, or that less the action just executed
 
 
 class EpisodeFeatures:
@@ -46,10 +47,15 @@ class EpisodeFeatures:
         policy: a ``PrefPIPolicy`` with the diffusion backbone (its ``guidance_features``).
         preprocessor: its LeRobot preprocessor (the normalisation stats).
         rollout_dirs: iteration -> ``iter_KKK/rollouts``.
+        target: what a frame's target is: ``"action"``, its action chunk averaged over the chunk's time; or
+            ``"motion"``, the same less the action executed just before the frame (where the chunk goes from
+            here: on a position-controlled arm, episodes that only pass the same region higher agree on it).
     """
 
-    def __init__(self, policy, preprocessor, rollout_dirs: dict[int, Path]):
-        self.policy, self.rollout_dirs = policy, rollout_dirs
+    def __init__(self, policy, preprocessor, rollout_dirs: dict[int, Path], target: str = "action"):
+        if target not in TARGETS:
+            raise ValueError(f"`weights.target` must be one of {TARGETS}, got {target!r}.")
+        self.policy, self.rollout_dirs, self.target = policy, rollout_dirs, target
         self.norm = normalizer(preprocessor)
         cfg = policy.config
         self.obs_offsets = np.asarray(cfg.observation_delta_indices or [0])
@@ -97,6 +103,8 @@ class EpisodeFeatures:
         chunk = torch.from_numpy(np.clip(t[:, None] + self.action_offsets[None], 0, length - 1))  # (L, horizon)
         chunks = action[chunk].float()  # (L, horizon, A)
         targets = chunks.mean(1)  # (L, A)
+        if self.target == "motion":  # less the action executed just before each frame
+            targets = targets - action[torch.from_numpy(np.clip(t - 1, 0, length - 1))].float()
         device = next(iter(self.policy.parameters())).device
         features = []
         for start in range(0, length, 256):
