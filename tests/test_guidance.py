@@ -281,26 +281,3 @@ def test_entry_weights_hold_one_chunks_m():
         EntryWeights.of(torch.ones(2, 3, 1))
     with pytest.raises(ValueError, match="one weight per sample and action dimension"):
         w.apply(torch.zeros(2, 4, 5), torch.zeros(2, 4, 5))
-
-
-def test_term_sigma_guides_the_low_passed_difference_of_the_branches():
-    """guidance.term_sigma: w multiplies the branches' difference low-passed over the chunk's time axis; a
-    difference constant over time passes unchanged, an entry-to-entry alternation is damped; w = 1 and w = 0
-    still return one branch as it is."""
-    from lerobot_prefpi.policy.guidance import smooth_over_time
-
-    t = torch.arange(16.0)
-    const = torch.full((2, 16, 3), 0.7)
-    torch.testing.assert_close(smooth_over_time(const, 1.5), const)
-    ramp = t.view(1, 16, 1).expand(2, 16, 3)
-    torch.testing.assert_close(smooth_over_time(ramp, 1.0)[:, 4:12], ramp[:, 4:12])  # linear inside: kept
-    zigzag = ((-1.0) ** t).view(1, 16, 1).expand(2, 16, 3)
-    assert smooth_over_time(zigzag, 1.5)[:, 4:12].abs().max() < 0.01
-    u, c = torch.randn(2, 16, 3), torch.randn(2, 16, 3)
-    g = make_guider(CFGConfig(scale=5.0, stop=0.5, term_sigma=1.5))
-    torch.testing.assert_close(g.combine(u, c, 0, 10), u + 5 * smooth_over_time(c - u, 1.5))
-    assert g.combine(u, c, 6, 10) is c  # past the window: the conditional branch as it is
-    g.config.scale = 0.0
-    assert g.combine(u, c, 0, 10) is u
-    with pytest.raises(ValueError, match=r"`guidance.term_sigma` must be a finite number .* got -1"):
-        CFGConfig(term_sigma=-1)

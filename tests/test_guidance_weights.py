@@ -83,26 +83,6 @@ def test_the_weighted_combination_is_w_per_entry():
     torch.testing.assert_close(g.combine(u, c, 0, 10), u + 5 * (c - u), rtol=0, atol=0)
 
 
-def test_left_out_uncond_is_w_times_m_per_entry():
-    """weights.left_out=uncond: w(s, d) = w m, so an entry with m = 0 samples the unconditional branch alone."""
-    u, c = torch.randn(2, 5, 3), torch.randn(2, 5, 3)
-    g = make_guider(CFGConfig(scale=5.0, stop=0.5))
-    m = torch.tensor([[0.0, 0.5, 1.0], [1.0, 1.0, 1.0]])
-    g.observe()
-    g.weigh(m, left_out="uncond")
-    assert g.branches(0, 10) == (True, True)
-    torch.testing.assert_close(g.combine(u, c, 0, 10), u + 5 * m[:, None, :] * (c - u))
-    # past the window the guided entries take the conditional branch (w = 1), the left-out ones still the uncond
-    torch.testing.assert_close(g.combine(u, c, 6, 10), u + m[:, None, :] * (c - u))
-    g.weigh(torch.zeros(2, 3), left_out="uncond")
-    assert g.branches(0, 10) == (True, False) and g.branches(6, 10) == (True, False)
-    assert g.combine(u, None, 0, 10) is u
-    g.weigh(torch.ones(2, 3), left_out="uncond")
-    torch.testing.assert_close(g.combine(u, c, 0, 10), u + 5 * (c - u), rtol=0, atol=0)
-    with pytest.raises(ValueError, match="left-out branch must be 'cond' or 'uncond', got 'both'"):
-        g.weigh(m, left_out="both")
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     return tiny_dataset(tmp_path_factory.mktemp("ds") / "tiny")
@@ -175,28 +155,6 @@ def test_zero_weights_sample_one_branch_bit_identical_to_the_unguided_chunk(data
         hook.remove()
 
 
-def test_zero_weights_left_out_uncond_sample_the_unconditional_chunk_bit_for_bit(dataset):
-    """GuidanceWeightsConfig(left_out="uncond"): where m = 0 for the whole batch the chunk is the w = 0 chunk (the
-    unconditional branch alone, one network pass per step); m = 1 the fully guided one."""
-    policy = make_policy(dataset)
-    sizes = []
-    hook = policy.backbone.diffusion.unet.register_forward_hook(lambda m, i, o: sizes.append(i[0].shape[0]))
-    try:
-        guided = chunk(policy)
-        policy.config.guidance.scale = 0.0
-        uncond = chunk(policy)
-        policy.config.guidance.scale = 5.0
-        cfg = GuidanceWeightsConfig(feature_dim=14, action_dim=2, left_out="uncond")
-        policy.set_guidance_weights(FixedWeights(cfg, torch.zeros(3, 2)))
-        sizes.clear()
-        torch.testing.assert_close(chunk(policy), uncond, rtol=0, atol=0)
-        assert sizes == [3] * policy.backbone.diffusion.num_inference_steps
-        policy.set_guidance_weights(FixedWeights(cfg, torch.ones(3, 2)))
-        torch.testing.assert_close(chunk(policy), guided, rtol=0, atol=1e-6)
-    finally:
-        hook.remove()
-
-
 def test_fitted_weights_travel_with_the_checkpoint(dataset, tmp_path):
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
@@ -225,7 +183,6 @@ def test_fitted_weights_travel_with_the_checkpoint(dataset, tmp_path):
     (dict(feature_dim=0, action_dim=2), "guidance_weights.feature_dim"),
     (dict(feature_dim=3, action_dim=2, regions=0), "guidance_weights.regions"),
     (dict(feature_dim=3, action_dim=True), "guidance_weights.action_dim"),
-    (dict(feature_dim=3, action_dim=2, left_out="none"), "guidance_weights.left_out"),
 ])
 def test_bad_weights_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -236,80 +193,3 @@ def test_weights_of_another_feature_layout_are_refused():
     module = GuidanceWeights(GuidanceWeightsConfig(feature_dim=5, action_dim=2))
     with pytest.raises(ValueError, match=r"\(batch, 5\) observation features, got shape \(3, 4\)"):
         module(torch.zeros(3, 4))
-
-
-def test_the_region_box_is_each_regions_successful_chunks_widened_by_the_margin():
-    """box_horizon > 0: per region the lowest / highest chunk entry of the successful episodes' frames there, +- the
-    margin; a failed episode's frames widen nothing."""
-    g = torch.Generator().manual_seed(0)
-    x = torch.cat([torch.randn(100, 2, generator=g) - 5, torch.randn(100, 2, generator=g) + 5])  # two far regions
-    episode = torch.arange(20).repeat_interleave(10)
-    chunks = torch.randn(200, 4, 3, generator=g)
-    chunks[episode == 19] += 100.0  # a failed episode far outside
-    failed = torch.arange(20) == 19
-    cfg = GuidanceWeightsConfig(feature_dim=2, action_dim=3, regions=2, box_horizon=4)
-    draws = [torch.randperm(20, generator=g) < 6 for _ in range(4)]
-    everyone = torch.ones(20, dtype=torch.bool)
-    module, _ = fit_guidance_weights(cfg, x, chunks.mean(1), episode, torch.arange(20) < 6, everyone, draws,
-                                     failed=failed, chunks=chunks, box_margin=0.25)
-    queries = torch.tensor([[-5.0, -5.0], [5.0, 5.0]])
-    low, high = module.box(queries)
-    left, right = (x[:, 0] < 0) & (episode != 19), (x[:, 0] > 0) & (episode != 19)
-    lows = torch.stack([chunks[left].amin(0), chunks[right].amin(0)]) - 0.25  # per region (2, 4, 3)
-    highs = torch.stack([chunks[left].amax(0), chunks[right].amax(0)]) + 0.25
-    a = module.assignment(queries)  # the boxes mix as the weights do, by the soft assignment
-    order = [0, 1] if float(module.centres[0, 0]) < 0 else [1, 0]
-    torch.testing.assert_close(low, torch.einsum("bk,khd->bhd", a, lows[order]), atol=1e-4, rtol=0)
-    torch.testing.assert_close(high, torch.einsum("bk,khd->bhd", a, highs[order]), atol=1e-4, rtol=0)
-    assert float(a.max()) > 0.8 and float(high.max()) < 50  # the failed episode's +100 is in no box
-    assert GuidanceWeights(GuidanceWeightsConfig(feature_dim=2, action_dim=3)).box(x) is None
-    with pytest.raises(ValueError, match="region box needs chunks"):
-        fit_guidance_weights(cfg, x, chunks.mean(1), episode, torch.arange(20) < 6, torch.ones(20, dtype=torch.bool),
-                             draws)
-
-
-def test_the_region_box_bounds_guidance_and_never_the_left_out_branch(dataset, tmp_path):
-    """A box around the left-out branch's own chunk: the guided chunk is held to it (entries inside keep their
-    value bit for bit); a wide box changes nothing; m = 0 is still the unguided chunk; the box travels with the
-    checkpoint."""
-    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
-
-    policy = make_policy(dataset)
-    horizon = policy.backbone.config.horizon
-    guided = chunk(policy)
-    cfg = GuidanceWeightsConfig(feature_dim=14, action_dim=2, regions=1, box_horizon=horizon)
-    module = GuidanceWeights(cfg)
-    with torch.no_grad():
-        module.region_weights.fill_(1.0)
-    policy.set_guidance_weights(module)
-    torch.testing.assert_close(chunk(policy), guided, rtol=0, atol=0)  # the box at +-1e6: nothing moves
-    with torch.no_grad():
-        module.box_low.fill_(0.0)
-        module.box_high.fill_(0.0)  # a box of one point: guidance may not leave the conditional prediction's range
-    boxed = chunk(policy)
-    assert not torch.allclose(boxed, guided, atol=1e-3)
-    # one step: the guided clean chunk is clamped to [min(box, left), max(box, left)], the rest kept bit for bit
-    model = policy.backbone.diffusion
-    g = torch.Generator().manual_seed(3)
-    sample, left, guided_eps = (torch.randn(3, horizon, 2, generator=g) for _ in range(3))
-    t = model.noise_scheduler.timesteps[0] if len(model.noise_scheduler.timesteps) else torch.tensor(50)
-    a, s = model._signal_noise(t, sample)
-    model._chunk_box = (torch.full((3, horizon, 2), -0.5), torch.full((3, horizon, 2), 0.5))
-    out = model.box_guided(guided_eps, left, sample, t)
-    x0, x0_left, x0_guided = ((sample - s * e) / a for e in (out, left, guided_eps))
-    lo, hi = torch.minimum(x0_left, torch.tensor(-0.5)), torch.maximum(x0_left, torch.tensor(0.5))
-    assert bool((x0 >= lo - 1e-4).all() and (x0 <= hi + 1e-4).all())
-    inside = (x0_guided >= lo) & (x0_guided <= hi)
-    assert bool(inside.any() and (~inside).any())
-    assert torch.equal(out[inside], guided_eps[inside])
-    model._chunk_box = None
-    policy.save_pretrained(tmp_path / "ckpt")
-    loaded = PrefPIPolicy.from_pretrained(tmp_path / "ckpt").eval()
-    assert loaded.config.guidance_weights.box_horizon == horizon
-    torch.testing.assert_close(chunk(loaded), boxed, rtol=0, atol=0)
-    with torch.no_grad():
-        module.region_weights.zero_()
-    policy.config.guidance.enabled = False
-    unguided = chunk(policy)
-    policy.config.guidance.enabled = True
-    torch.testing.assert_close(chunk(policy), unguided, rtol=0, atol=0)

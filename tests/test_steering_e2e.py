@@ -287,9 +287,6 @@ def test_learned_guidance_weights_through_the_driver_and_resume(base, tmp_path, 
     def cfg(resume=False):
         c = make_cfg(base, out, resume=resume)
         c.weights.learned, c.weights.regions, c.weights.min_episodes = True, 3, 2
-        c.weights.left_out = "uncond"  # deployed where m = 0: the unconditional branch
-        c.weights.box_margin = 0.1  # the region box: guidance no further than the successful actions + 0.1
-        c.weights.target = "motion"  # the evidence: where each chunk goes from the action just executed
         c.train.reference_weight, c.train.reference_learned = 1.0, True
         return c
 
@@ -304,8 +301,6 @@ def test_learned_guidance_weights_through_the_driver_and_resume(base, tmp_path, 
     for k in range(K):
         saved = json.loads((out / f"iter_{k:03d}" / "weights.json").read_text())
         assert saved["config"]["regions"] == 3 and len(saved["report"]["t"]) == 3
-        assert saved["config"]["left_out"] == "uncond"
-        assert saved["config"]["box_horizon"] == 8  # the tiny policy's horizon
         ckpt = json.loads((out / f"iter_{k:03d}" / "pretrained_model" / "config.json").read_text())
         assert ckpt["guidance_weights"] == saved["config"]
     # the later fit kept the first fit's regions
@@ -323,10 +318,6 @@ def test_learned_guidance_weights_through_the_driver_and_resume(base, tmp_path, 
     c.train.reference_weight, c.train.reference_learned = 1.0, True
     with pytest.raises(ValueError, match="`train.reference_learned` holds frames by the learned guidance weights"):
         c.validate()
-    from lerobot_prefpi.steering.settings import WeightsSettings
-
-    with pytest.raises(ValueError, match=r"`weights.left_out` must be cond or uncond .*, got 'both'"):
-        WeightsSettings(left_out="both")
 
 
 def test_cli_smoke(base, tmp_path):

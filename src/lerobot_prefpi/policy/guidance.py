@@ -105,10 +105,6 @@ class CFGConfig(GuidanceConfig):
             every denoising step (inpainting, as in real-time chunking); so guidance cannot make consecutive
             chunks jump where they meet. 0 = off (LeRobot's sampling). Not a combination of the branches: it
             applies whatever the type and w.
-        term_sigma: where guidance applies (w != 1), the branches' difference ``pred_cond - pred_uncond`` is
-            low-passed over the chunk's time axis by a Gaussian of this standard deviation (in chunk entries)
-            before the rule reads it: w multiplies the difference's slow part, not the entry-to-entry noise
-            that makes a guided chunk shake. 0 = off.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -117,7 +113,6 @@ class CFGConfig(GuidanceConfig):
     schedule: str = "constant"  # w over [start, stop): constant | linear_decay | cosine_decay | linear_rise
     enabled: bool = True  # false: the conditional branch alone (= scale 1)
     join_hold: int = 0  # diffusion: hold a new chunk's first join_hold entries to the previous chunk's plan; 0 = off
-    term_sigma: float = 0.0  # low-pass the branches' difference over the chunk's time (Gaussian std, entries); 0 = off
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -133,10 +128,6 @@ class CFGConfig(GuidanceConfig):
             raise ValueError(f"`guidance.stop` must be in (guidance.start={self.start}, 1], got {self.stop}.")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"`guidance.schedule` must be one of {SCHEDULES}, got {self.schedule!r}.")
-        sigma = self.term_sigma
-        if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
-            raise ValueError(f"`guidance.term_sigma` must be a finite number of chunk entries >= 0 (0 = off), "
-                             f"got {sigma!r}.")
         hold = self.join_hold
         if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
             raise ValueError(f"`guidance.join_hold` must be a number of chunk entries >= 0 (0 = off; 1 = the join "
@@ -193,30 +184,21 @@ class CFGZeroStarConfig(CFGConfig):
 class EntryWeights:
     """One chunk's where-to-guide weights: m (B, D) in [0, 1] per sample and action dimension, or None (every
     entry at the full w); ``guided_any`` / ``guided_all``: whether some entry has m > 0 / every entry m = 1 (read
-    once per chunk, so the steps do not synchronise with the device to ask); ``left_out_uncond``: an entry with
-    m = 0 samples the unconditional branch (w(s, d) = w m) instead of the conditional one (1 + (w - 1) m)."""
+    once per chunk, so the steps do not synchronise with the device to ask)."""
 
     m: Tensor | None = None
     guided_any: bool = True
     guided_all: bool = True
-    left_out_uncond: bool = False
 
     @classmethod
-    def of(cls, weights: Tensor | None, left_out: str = "cond") -> EntryWeights:
-        """``weights`` (B, D), clamped to [0, 1]; None: no weights. ``left_out``: "cond" or "uncond", the branch
-        where m = 0."""
-        if left_out not in ("cond", "uncond"):
-            raise ValueError(f"the guidance weights' left-out branch must be 'cond' or 'uncond', got {left_out!r}.")
+    def of(cls, weights: Tensor | None) -> EntryWeights:
+        """``weights`` (B, D), clamped to [0, 1]; None: no weights."""
         if weights is None:
             return cls()
         if weights.ndim != 2:
             raise ValueError(f"guidance weights must be (batch, action_dim), got shape {tuple(weights.shape)}.")
         m = weights.clamp(0.0, 1.0)
-        return cls(m, bool((m > 0).any()), bool((m == 1).all()), left_out == "uncond")
-
-    def left_out_scale(self) -> float:
-        """The w of an entry with m = 0: 0 (the unconditional branch) or 1 (the conditional one)."""
-        return 0.0 if self.left_out_uncond else 1.0
+        return cls(m, bool((m > 0).any()), bool((m == 1).all()))
 
     def apply(self, guided: Tensor, left_out: Tensor) -> Tensor:
         """``left_out + m (guided - left_out)`` over the prediction (B, ..., D); ``guided`` itself without weights."""
@@ -273,12 +255,11 @@ class ClassifierFreeGuidance(abc.ABC):
         chunk's), as ``weigh(None)``."""
         self.weigh(None)
 
-    def weigh(self, weights: Tensor | None, left_out: str = "cond") -> None:
+    def weigh(self, weights: Tensor | None) -> None:
         """This chunk's where-to-guide weights m, (B, D) in [0, 1] per sample and action dimension (the learned
         guidance weights, ``policy/guidance_weights.py``): each entry is sampled with ``w(s, d) = 1 + (w - 1) m``
-        (m = 0: the conditional branch alone), or with ``left_out="uncond"`` ``w(s, d) = w m`` (m = 0: the
-        unconditional branch alone). None: no weights (every entry at w)."""
-        self.weights = EntryWeights.of(weights, left_out)
+        (m = 0: the conditional branch alone). None: no weights (every entry at w)."""
+        self.weights = EntryWeights.of(weights)
 
     def effective_scale(self, step: int, num_steps: int) -> float:
         """w at this step: the scale on its schedule inside [start, stop), else 1."""
@@ -298,13 +279,13 @@ class ClassifierFreeGuidance(abc.ABC):
 
     def branches(self, step: int, num_steps: int) -> tuple[bool, bool]:
         """Which branches this step needs: (uncond, cond)."""
-        weights = self.weights
-        if self.zero_step(step):  # the guided entries predict zero, the others (m < 1) take the left-out branch
-            return weights.left_out_uncond, not weights.left_out_uncond
+        if self.zero_step(step):  # the guided entries predict zero, the others (m < 1) take the conditional branch
+            return False, True
         scale = self.effective_scale(step, num_steps)
+        weights = self.weights
         scales = [scale] if weights.guided_any else []  # the w of each group of entries in the batch
         if not weights.guided_all:
-            scales.append(weights.left_out_scale())  # the entries weighted below 1 mix in the left-out branch
+            scales.append(1.0)  # the entries weighted below 1 mix in the conditional branch (w = 1)
         if self.needs_both and weights.guided_any and scale != 1.0:
             return True, True
         return any(s != 1.0 for s in scales), any(s != 0.0 for s in scales)
@@ -318,15 +299,13 @@ class ClassifierFreeGuidance(abc.ABC):
         """The guided prediction, (B, ...), from the two branches' (B, ...) predictions.
 
         A branch that :meth:`branches` said is not needed may be None (it is not read). With guidance weights
-        (:meth:`weigh`), each entry is ``left + m (guided - left)``, ``left`` the left-out branch's prediction
-        (``pred_cond``, or ``pred_uncond`` with ``left_out="uncond"``).
+        (:meth:`weigh`), each entry is ``pred_cond + m (guided - pred_cond)``.
         """
         if step == 0:
             self.restart()
-        left = pred_uncond if self.weights.left_out_uncond else pred_cond
         if not self.weights.guided_any:
-            return left  # nobody guided: the left-out branch alone (branches() asked for it only)
-        return self.weights.apply(self._guided(pred_uncond, pred_cond, step, num_steps), left)
+            return pred_cond  # nobody guided: the conditional branch alone (branches() asked for it only)
+        return self.weights.apply(self._guided(pred_uncond, pred_cond, step, num_steps), pred_cond)
 
     def combine_batched(self, pred: Tensor, step: int, num_steps: int) -> Tensor:
         """``pred`` is ``[uncond; cond]`` stacked on dim 0, shape (2B, ...); returns (B, ...)."""
@@ -342,24 +321,7 @@ class ClassifierFreeGuidance(abc.ABC):
             return pred_cond
         if scale == 0.0 and not self.needs_both:
             return pred_uncond
-        if self.config.term_sigma > 0:
-            pred_cond = pred_uncond + smooth_over_time(pred_cond - pred_uncond, self.config.term_sigma)
         return self._rule(pred_uncond, pred_cond, scale)
-
-
-def smooth_over_time(x: Tensor, sigma: float) -> Tensor:
-    """``x`` (B, T, D) low-passed over T by a normalised Gaussian of std ``sigma`` (entries), truncated at 3 sigma,
-    the ends padded by their own values (a constant stays constant); other shapes are returned as they are."""
-    if x.ndim != 3 or x.shape[1] < 2:
-        return x
-    radius = max(1, math.ceil(3.0 * sigma))
-    offsets = torch.arange(-radius, radius + 1, device=x.device, dtype=x.dtype)
-    kernel = torch.exp(-0.5 * (offsets / sigma) ** 2)
-    kernel = (kernel / kernel.sum()).view(1, 1, -1)
-    b, t, d = x.shape
-    rows = x.transpose(1, 2).reshape(b * d, 1, t)
-    rows = torch.nn.functional.pad(rows, (radius, radius), mode="replicate")
-    return torch.nn.functional.conv1d(rows, kernel).view(b, d, t).transpose(1, 2)
 
 
 # The guider of each guidance config type (exactly that type), filled by @guides; make_guider reads it.

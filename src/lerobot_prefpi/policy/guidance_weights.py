@@ -52,8 +52,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-LEFT_OUT = ("cond", "uncond")  # the branch an entry with m = 0 samples
-
 
 @dataclass
 class GuidanceWeightsConfig:
@@ -64,32 +62,17 @@ class GuidanceWeightsConfig:
             the preference condition).
         action_dim: action dimensions (one weight each).
         regions: k-means centres over the observation features.
-        left_out: the branch an entry samples where m = 0: ``"cond"``, w(s, d) = 1 + (w - 1) m (the preferred
-            branch where the preference does not live), or ``"uncond"``, w(s, d) = w m (the unconditional
-            branch there: trained on every accepted rollout, it keeps the behaviour the ranking did not ask to
-            change).
-        box_horizon: with > 0, the weights also hold a **region box**: per region, chunk entry (of
-            ``box_horizon``) and action dimension, the lowest and highest action the successful rollouts took
-            from that region's states, widened by the fit's margin; guidance may move a chunk's entry no further
-            than the box (nor than the left-out branch's own prediction). 0 = no box.
     """
 
     feature_dim: int
     action_dim: int
     regions: int = 12
-    left_out: str = "cond"
-    box_horizon: int = 0
 
     def __post_init__(self) -> None:
         for name in ("feature_dim", "action_dim", "regions"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"`guidance_weights.{name}` must be an integer >= 1, got {value!r}.")
-        if self.left_out not in LEFT_OUT:
-            raise ValueError(f"`guidance_weights.left_out` must be one of {LEFT_OUT}, got {self.left_out!r}.")
-        h = self.box_horizon
-        if isinstance(h, bool) or not isinstance(h, int) or h < 0:
-            raise ValueError(f"`guidance_weights.box_horizon` must be an integer >= 0 (0 = no box), got {h!r}.")
 
 
 class GuidanceWeights(nn.Module):
@@ -104,9 +87,6 @@ class GuidanceWeights(nn.Module):
         self.register_buffer("centres", torch.zeros(k, f))  # in standardised units
         self.register_buffer("tau2", torch.ones(()))  # the soft assignment's squared width
         self.register_buffer("region_weights", torch.zeros(k, d))  # m of each region and action dimension
-        if config.box_horizon:  # the region box: (K, H, D) lowest / highest successful action, widened
-            self.register_buffer("box_low", torch.full((k, config.box_horizon, d), -1e6))
-            self.register_buffer("box_high", torch.full((k, config.box_horizon, d), 1e6))
 
     def standardise(self, features: Tensor) -> Tensor:
         if features.ndim != 2 or features.shape[1] != self.config.feature_dim:
@@ -127,17 +107,6 @@ class GuidanceWeights(nn.Module):
         """m (B, D) in [0, 1]; exactly 0 below ``FLOOR`` (the soft assignment is never exactly 0 by itself)."""
         m = self.assignment(features) @ self.region_weights
         return m * (m >= self.FLOOR)
-
-    def box(self, features: Tensor) -> tuple[Tensor, Tensor] | None:
-        """The region box of each sample, (low, high) each (B, box_horizon, D): the regions' boxes averaged by the
-        soft assignment; None without a box."""
-        if not self.config.box_horizon:
-            return None
-        a = self.assignment(features)  # (B, K)
-        k, h, d = self.box_low.shape
-        low = (a @ self.box_low.reshape(k, h * d)).reshape(-1, h, d)
-        high = (a @ self.box_high.reshape(k, h * d)).reshape(-1, h, d)
-        return low, high
 
 
 @dataclass
@@ -218,7 +187,6 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
                          strata: Tensor | None = None, ranked: Tensor | None = None, failed: Tensor | None = None,
                          regions_from: GuidanceWeights | None = None, t_floor: float = 3.0,
                          t_span: float = 2.0, null_quantile: float = 0.99, min_episodes: int = 4,
-                         chunks: Tensor | None = None, box_margin: float = 0.0,
                          seed: int = 0) -> tuple[GuidanceWeights, FitReport]:
     """Fit the regions and their weights.
 
@@ -237,9 +205,6 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
             preferred / other comparison); None = none.
         regions_from: weights fit before (an earlier iteration's): their regions are kept (standardisation,
             centres, width), so a region's evidence keeps adding up as the policy moves; None = new regions.
-        chunks: (N, box_horizon, D) each frame's whole action chunk (normalised), for the region box
-            (``config.box_horizon`` > 0): per region the successful episodes' lowest and highest entries, widened
-            by ``box_margin`` on each side (a region no successful frame falls in: over every successful frame).
     """
     n, f = features.shape
     if targets.shape != (n, config.action_dim) or episode.shape != (n,) or f != config.feature_dim:
@@ -296,21 +261,6 @@ def fit_guidance_weights(config: GuidanceWeightsConfig, features: Tensor, target
         overshoot = (t_fail * torch.sign(t)).clamp_min(0.0)  # how far past the successful ones, the preferred way
         m = m * (1.0 - ((overshoot - t_low) / (t_high - t_low)).clamp(0.0, 1.0))
     module = GuidanceWeights(config)
-    if config.box_horizon:
-        if chunks is None or chunks.shape != (n, config.box_horizon, d):
-            raise ValueError(f"fit_guidance_weights: the region box needs chunks ({n}, {config.box_horizon}, {d}), got "
-                             f"{None if chunks is None else tuple(chunks.shape)}.")
-        if not math.isfinite(box_margin) or box_margin < 0:
-            raise ValueError(f"fit_guidance_weights: box_margin must be a finite number >= 0, got {box_margin}.")
-        good = torch.ones(n, dtype=torch.bool) if failed is None else ~failed[episode]
-        if not bool(good.any()):
-            raise ValueError("fit_guidance_weights: the region box needs frames of successful episodes, got none.")
-        with torch.no_grad():
-            for c in range(kk):  # a region no successful frame falls in: the box of every successful frame
-                inside = good & (labels == c)
-                inside = inside if bool(inside.any()) else good
-                module.box_low[c] = chunks[inside].float().amin(0) - box_margin
-                module.box_high[c] = chunks[inside].float().amax(0) + box_margin
     with torch.no_grad():
         module.feature_mean.copy_(mean)
         module.feature_scale.copy_(scale)

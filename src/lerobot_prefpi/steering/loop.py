@@ -397,8 +397,7 @@ class SteeringRun:
     def _episode_features(self, policy, pre, buffers: Buffers):
         from lerobot_prefpi.steering.weights import EpisodeFeatures
 
-        return EpisodeFeatures(policy, pre, {it: self.iter_dir(it) / "rollouts" for it in buffers.iterations()},
-                               target=self.cfg.weights.target)
+        return EpisodeFeatures(policy, pre, {it: self.iter_dir(it) / "rollouts" for it in buffers.iterations()})
 
     def _held_weights(self, policy, pre, buffers: Buffers, weights):
         """--train.reference_learned: each training frame's reference-penalty weight, 1 - max_d m(s, d)."""

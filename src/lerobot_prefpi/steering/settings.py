@@ -157,12 +157,6 @@ class WeightsSettings:
         t_floor / t_span / null_quantile: m = 0 up to t_low = max(t_floor, the null draws' null_quantile of
             |t|), 1 from t_low + t_span on.
         min_episodes: a region counts only where at least this many episodes of D+ and of the others visit it.
-        left_out: the branch deployed where m = 0: ``cond`` (w(s, d) = 1 + (w - 1) m) or ``uncond`` (w m).
-        target: each frame's evidence: ``action`` (its chunk's mean action) or ``motion`` (that less the action
-            executed just before it: where the chunk goes from there).
-        box_margin: with a number, the weights also hold the region box (``policy/guidance_weights.py``): guidance
-            moves an action chunk's entries no further than the successful rollouts' actions from like states,
-            widened by this margin (normalised action units); null = no box.
         seed: the null draws' and the regions' seed (iteration k uses seed + k).
     """
 
@@ -174,20 +168,8 @@ class WeightsSettings:
     null_quantile: float = 0.99
     min_episodes: int = 4  # a region counts where at least this many episodes of each side visit it
     seed: int = 0  # null draws and regions (iteration k: seed + k)
-    left_out: str = "cond"  # where m = 0: cond (w(s, d) = 1 + (w - 1) m) or uncond (w(s, d) = w m)
-    box_margin: float | None = None  # guidance no further than the successful actions from like states + this
-    target: str = "action"  # a frame's evidence: its chunk's mean action, or "motion" (less the action just executed)
 
     def __post_init__(self) -> None:
-        if self.left_out not in ("cond", "uncond"):
-            raise ValueError(f"`weights.left_out` must be cond or uncond (the branch deployed where the learned "
-                             f"weights are 0), got {self.left_out!r}.")
-        if self.target not in ("action", "motion"):
-            raise ValueError(f"`weights.target` must be action or motion, got {self.target!r}.")
-        if self.box_margin is not None and (isinstance(self.box_margin, bool) or not math.isfinite(self.box_margin)
-                                            or self.box_margin < 0):
-            raise ValueError(f"`weights.box_margin` must be a number >= 0 (normalised action units) or null, got "
-                             f"{self.box_margin!r}.")
         if not isinstance(self.learned, bool):
             raise ValueError(f"`weights.learned` must be true or false, got {self.learned!r}.")
         for name, low in (("regions", 1), ("null_draws", 2), ("min_episodes", 2)):

@@ -37,7 +37,6 @@ from lerobot_prefpi.steering.rollout import load_episode
 from lerobot_prefpi.steering.settings import WeightsSettings
 
 WEIGHTS_FILE = "guidance_weights.safetensors"
-TARGETS = ("action", "motion")  # a frame's target: its chunk's mean action, or that less the action just executed
 
 
 class EpisodeFeatures:
@@ -47,21 +46,16 @@ class EpisodeFeatures:
         policy: a ``PrefPIPolicy`` with the diffusion backbone (its ``guidance_features``).
         preprocessor: its LeRobot preprocessor (the normalisation stats).
         rollout_dirs: iteration -> ``iter_KKK/rollouts``.
-        target: what a frame's target is: ``"action"``, its action chunk averaged over the chunk's time; or
-            ``"motion"``, the same less the action executed just before the frame (where the chunk goes from
-            here: on a position-controlled arm, episodes that only pass the same region higher agree on it).
     """
 
-    def __init__(self, policy, preprocessor, rollout_dirs: dict[int, Path], target: str = "action"):
-        if target not in TARGETS:
-            raise ValueError(f"`weights.target` must be one of {TARGETS}, got {target!r}.")
-        self.policy, self.rollout_dirs, self.target = policy, rollout_dirs, target
+    def __init__(self, policy, preprocessor, rollout_dirs: dict[int, Path]):
+        self.policy, self.rollout_dirs = policy, rollout_dirs
         self.norm = normalizer(preprocessor)
         cfg = policy.config
         self.obs_offsets = np.asarray(cfg.observation_delta_indices or [0])
         self.action_offsets = np.asarray(cfg.action_delta_indices)
         self.keys = [k for k in (cfg.input_features or {}) if k.startswith("observation.")]
-        self._cache: dict[EpisodeRef, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+        self._cache: dict[EpisodeRef, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
     def __call__(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor]:
         """(features (L, F), targets (L, A)) of one episode's frames."""
@@ -71,17 +65,13 @@ class EpisodeFeatures:
         """The actions one episode executed, normalised as the policy's outputs, (L, A)."""
         return self._cached(ref)[2]
 
-    def chunks(self, ref: EpisodeRef) -> torch.Tensor:
-        """Each frame's whole action chunk as the policy predicts it (normalised), (L, horizon, A)."""
-        return self._cached(ref)[3]
-
-    def _cached(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _cached(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if ref not in self._cache:
             self._cache[ref] = self._compute(ref)
         return self._cache[ref]
 
     @torch.no_grad()
-    def _compute(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _compute(self, ref: EpisodeRef) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         from lerobot.processor import TransitionKey, create_transition
 
         frames = load_episode(self.rollout_dirs[ref.iteration], ref.episode).frames
@@ -101,17 +91,14 @@ class EpisodeFeatures:
         t = np.arange(length)
         hist = torch.from_numpy(np.clip(t[:, None] + self.obs_offsets[None], 0, length - 1))  # (L, n_obs)
         chunk = torch.from_numpy(np.clip(t[:, None] + self.action_offsets[None], 0, length - 1))  # (L, horizon)
-        chunks = action[chunk].float()  # (L, horizon, A)
-        targets = chunks.mean(1)  # (L, A)
-        if self.target == "motion":  # less the action executed just before each frame
-            targets = targets - action[torch.from_numpy(np.clip(t - 1, 0, length - 1))].float()
+        targets = action[chunk].mean(1)  # (L, A)
         device = next(iter(self.policy.parameters())).device
         features = []
         for start in range(0, length, 256):
             rows = hist[start:start + 256]
             batch = {k: v[rows].to(device) for k, v in obs.items()}
             features.append(self.policy.guidance_features(batch).float().cpu())
-        return torch.cat(features), targets.float(), action.float(), chunks
+        return torch.cat(features), targets.float(), action.float()
 
 
 def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeRef], preferred: Sequence[EpisodeRef],
@@ -141,16 +128,13 @@ def fit_iteration_weights(features: EpisodeFeatures, accepted: Sequence[EpisodeR
     successful = [r for r in episodes if r not in set(failed)]
     draws = [mask(d) for d in null_draws(ranked, successful, settings.null_draws, rng)]
     strata = torch.tensor([r.iteration for r in episodes])
-    boxed = settings.box_margin is not None
-    chunks = torch.cat([features.chunks(r) for r in episodes]) if boxed else None
-    config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, regions=settings.regions,
-                                   left_out=settings.left_out, box_horizon=int(chunks.shape[1]) if boxed else 0)
+    config = GuidanceWeightsConfig(feature_dim=int(x.shape[1]), action_dim=action_dim, regions=settings.regions)
     module, fit = fit_guidance_weights(config, x, y, episode, mask(preferred), mask(accepted), draws, strata=strata,
                                        ranked=mask(ranked), failed=mask(failed) if failed else None,
                                        regions_from=regions_from,
                                        t_floor=settings.t_floor, t_span=settings.t_span,
                                        null_quantile=settings.null_quantile, min_episodes=settings.min_episodes,
-                                       chunks=chunks, box_margin=settings.box_margin or 0.0, seed=seed)
+                                       seed=seed)
     with torch.no_grad():
         m = module(x)
     is_pref = mask(preferred)[episode]

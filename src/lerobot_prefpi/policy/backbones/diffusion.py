@@ -116,7 +116,6 @@ class PrefPIDiffusionModel(DiffusionModel):
         self._actor_noise: Tensor | None = None  # (B, horizon, action_dim): the noise actor's draw for this chunk
         self.join_reference: Tensor | None = None  # (B, n, action_dim): the previous plan for the next chunk's first n
         self.last_sample: Tensor | None = None  # (B, horizon, action_dim): the chunk sampled last (normalised)
-        self._chunk_box: tuple[Tensor, Tensor] | None = None  # this chunk's region box (guidance weights), or None
         bounds = None if action_bounds is None else torch.as_tensor(action_bounds, dtype=torch.float32)
         self.register_buffer("action_bounds", bounds, persistent=False)  # (action_dim, 2) or None
         if bounds is not None:  # the bounds replace the scheduler's scalar clip
@@ -137,10 +136,8 @@ class PrefPIDiffusionModel(DiffusionModel):
         condition = batch.get(CONDITION_KEY)
         if condition is not None:
             return self._condition(obs, self.condition_embedding(condition.to(obs.device)))
-        self._chunk_box = None
         if self.guidance_weights is not None:  # this chunk's m(s, d), from the same observation features
-            self.guidance.weigh(self.guidance_weights(obs), left_out=self.guidance_weights.config.left_out)
-            self._chunk_box = self.guidance_weights.box(obs)  # (low, high) (B, horizon, D) or None
+            self.guidance.weigh(self.guidance_weights(obs))
         # this chunk's initial noise (DSRL), from the same observation features
         self._actor_noise = None if self.noise_actor is None else self.noise_actor(obs)
         emb = self.condition_embedding.weight.to(obs.dtype)  # (2, embed_dim)
@@ -164,11 +161,7 @@ class PrefPIDiffusionModel(DiffusionModel):
                 torch.cat([timestep, timestep]),
                 global_cond=torch.cat([global_cond.uncond, global_cond.cond]),
             )
-            guided = self.guidance.combine_batched(out, step, num_steps)
-            if self._chunk_box is None:
-                return guided
-            left = out.chunk(2, dim=0)[0 if self.guidance.weights.left_out_uncond else 1]
-            return self.box_guided(guided, left, sample, t)
+            return self.guidance.combine_batched(out, step, num_steps)
         out = self.unet(sample, timestep, global_cond=global_cond.cond if need_cond else global_cond.uncond)
         return self.guidance.combine(None if need_cond else out, out if need_cond else None, step, num_steps)
 
@@ -192,27 +185,6 @@ class PrefPIDiffusionModel(DiffusionModel):
         """``model_output`` whose implied clean sample lies within ``action_bounds`` (per dimension)."""
         low, high = self.action_bounds.to(sample.dtype).unbind(-1)  # (action_dim,) each
         return self.edit_clean(model_output, sample, t, lambda x0: torch.maximum(torch.minimum(x0, high), low))
-
-    def box_guided(self, guided: Tensor, left: Tensor, sample: Tensor, t: Tensor) -> Tensor:
-        """``guided`` whose implied clean chunk lies within this chunk's region box, widened to include what the
-        left-out branch's prediction ``left`` implies: guidance moves no entry past the box (the actions the
-        successful rollouts took from like states, plus a margin), and the left-out branch itself is never cut."""
-        low, high = (b.to(sample.dtype) for b in self._chunk_box)  # (B, horizon, D) each
-        if self.config.prediction_type == "sample":
-            x0_left = left
-        else:
-            a, s = self._signal_noise(t, sample)
-            x0_left = (sample - s * left) / a
-        low, high = torch.minimum(low, x0_left), torch.maximum(high, x0_left)
-        moved = []
-
-        def clamp(x0: Tensor) -> Tensor:
-            out = torch.maximum(torch.minimum(x0, high), low)
-            moved.append(out != x0)
-            return out
-
-        edited = self.edit_clean(guided, sample, t, clamp)
-        return torch.where(moved[0], edited, guided)  # the entries inside the box keep their prediction bit for bit
 
     def hold(self, model_output: Tensor, sample: Tensor, t: Tensor, reference: Tensor) -> Tensor:
         """``model_output`` whose implied clean chunk's first n entries are pulled to ``reference`` (B, n, D)
