@@ -172,3 +172,17 @@ def test_summary_reports_a_shift_not_a_ratio_for_a_signed_metric_or_a_base_near_
     low, high = metrics(0, [-0.00014, 0.1, 0.12]), metrics(1, [0.14, 0.15, 0.16], evaluation=True)
     rounding = summary_table([low, high], "d", base_same_scenes=low).splitlines()[-1]
     assert "successful 2.05x, all 2.05x" in rounding, rounding
+
+
+def test_the_iteration_line_names_the_loss_only_where_a_fine_tune_ran(caplog):
+    import logging
+
+    from lerobot_prefpi.steering.report import log_iteration
+
+    line = {"iteration": 3, "success_rate": 0.97, "buffers": {"accumulated": 117, "preferred": 12}}
+    with caplog.at_level(logging.INFO, logger="lerobot_prefpi.steering.report"):
+        log_iteration(line | {"train": {"final_loss": 0.0512}})
+        log_iteration(line | {"iteration": 4, "train": None})
+    first, final = (r.getMessage() for r in caplog.records)
+    assert first == "iteration 3: success 97%, D_acc 117, D+ 12, loss 0.0512"
+    assert final == "iteration 4: success 97%, D_acc 117, D+ 12 (no fine-tune)" and "nan" not in final
