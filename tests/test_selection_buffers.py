@@ -183,6 +183,8 @@ def test_the_iteration_line_names_the_loss_only_where_a_fine_tune_ran(caplog):
     with caplog.at_level(logging.INFO, logger="lerobot_prefpi.steering.report"):
         log_iteration(line | {"train": {"final_loss": 0.0512}})
         log_iteration(line | {"iteration": 4, "train": None})
-    first, final = (r.getMessage() for r in caplog.records)
+        log_iteration(line | {"train": {"final_loss": float("nan")}})  # a fine-tune that diverged still says so
+    first, final, diverged = (r.getMessage() for r in caplog.records)
     assert first == "iteration 3: success 97%, D_acc 117, D+ 12, loss 0.0512"
+    assert diverged.endswith("loss nan")
     assert final == "iteration 4: success 97%, D_acc 117, D+ 12 (no fine-tune)" and "nan" not in final

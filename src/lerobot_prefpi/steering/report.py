@@ -42,8 +42,7 @@ def iteration_metrics(k, records, success, ranking, preferred, buffers, train) -
 
 def log_iteration(m: dict[str, Any]) -> None:
     """One line per iteration; the fine-tune's loss where it trained (the final evaluation trains nothing)."""
-    loss = m["train"]["final_loss"] if m.get("train") else None
-    trained = f", loss {loss:.4f}" if loss is not None and math.isfinite(loss) else " (no fine-tune)"
+    trained = f", loss {m['train']['final_loss']:.4f}" if m.get("train") else " (no fine-tune)"  # a nan loss shows
     logger.info("iteration %d: success %.0f%%, D_acc %d, D+ %d%s", m["iteration"],
                 100 * m["success_rate"], m["buffers"]["accumulated"], m["buffers"]["preferred"], trained)
 
