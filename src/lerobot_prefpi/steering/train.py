@@ -65,9 +65,10 @@ class BranchedEpisodes(torch.utils.data.Dataset):
         item = self._cache.get(key)
         if item is None:
             item = dataset[key[1]]
-            size = sum(v.nbytes for v in item.values() if isinstance(v, torch.Tensor))
-            if not isinstance(dataset, InMemoryDataset) and size <= self._cache_left:  # (served ones: in memory)
-                self._cache[key], self._cache_left = item, self._cache_left - size
+            if not isinstance(dataset, InMemoryDataset):  # a served dataset's items are in memory already
+                size = sum(v.nbytes for v in item.values() if isinstance(v, torch.Tensor))
+                if size <= self._cache_left:
+                    self._cache[key], self._cache_left = item, self._cache_left - size
         task = strip_condition(item["task"], self.token)
         out = {**item, "task": add_condition(task, self.token) if draw.conditioned else task}
         if self.held_weights is not None:
