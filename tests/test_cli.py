@@ -49,8 +49,8 @@ def run_main(monkeypatch, capsys, module: str, argv: list[str]) -> tuple[int, st
     (["--env.type=prefpi_widowx", "--guidance.type=apq"],
      r"--guidance\.type='apq' is not one of: apg, cfg, cfg_zero_star"),
     (["--env.type=prefpi_widowx", "--top_fraction=1.5"], r"`top_fraction` must be in \(0, 1\], got 1\.5"),
-    (["--env.type=prefpi_widowx", "--guidance.join_hold=-1"],
-     r"`guidance\.join_hold` must be a number of chunk entries"),
+    (["--env.type=prefpi_widowx", "--sampler.join_hold=-1"],
+     r"`sampler\.join_hold` must be a number of chunk entries"),
     (["--env.type=prefpi_widowx", "--train.reference_cond_weight=0.3"],
      r"`train.reference_cond_weight` .* needs `train.reference_weight` > 0"),
 ])

@@ -96,7 +96,7 @@ def test_a_run_started_before_an_upgrade_resumes_while_the_new_settings_keep_the
     run(one_iteration(base, out), src)
     state = read_json(out / "state.json")
     del state["settings"]["train.reference_cond_weight"]  # as an older version wrote it
-    del state["settings"]["guidance"]["join_hold"]
+    del state["settings"]["sampler"]
     atomic_write_json(out / "state.json", state)
     run(one_iteration(base, out, resume=True), src)
     newer = one_iteration(base, out, resume=True)
@@ -105,12 +105,20 @@ def test_a_run_started_before_an_upgrade_resumes_while_the_new_settings_keep_the
                                          r"\(its default\), now 0.3\)"):
         run(newer, src)
     state = read_json(out / "state.json")
-    state["settings"]["guidance"].pop("join_hold", None)
+    state["settings"].pop("sampler", None)
     atomic_write_json(out / "state.json", state)
     held = one_iteration(base, out, resume=True)
-    held.guidance.join_hold = 4
-    with pytest.raises(ValueError, match=r"other settings \(guidance: was .*now .*\"join_hold\": 4"):
+    held.sampler.join_hold = 4
+    with pytest.raises(ValueError, match=r"other settings \(sampler: was not recorded \(its default\), "
+                                         r"now \{\"join_hold\": 4\}\)"):
         run(held, src)
+    # an older version recorded join_hold with the guidance: it resumes as the sampler's
+    state["settings"]["guidance"]["join_hold"] = 4
+    atomic_write_json(out / "state.json", state)
+    run(held, src)
+    with pytest.raises(ValueError, match=r"other settings \(sampler: was \{\"join_hold\": 4\}, now "
+                                         r"\{\"join_hold\": 0\}\)"):
+        run(one_iteration(base, out, resume=True), src)
     # another guidance type at its defaults is still a change, though its extra fields are new to the state
     from lerobot_prefpi.policy.guidance import APGConfig
     other = one_iteration(base, out, resume=True)

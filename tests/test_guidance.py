@@ -22,6 +22,7 @@ from lerobot_prefpi.policy.guidance import (
     guides,
     make_guider,
 )
+from lerobot_prefpi.policy.sampler import SamplerConfig
 
 N = 10
 
@@ -126,9 +127,9 @@ def test_cfg_zero_star_rescales_uncond_and_zero_inits():
     (lambda: APGConfig(eta=-0.1), "guidance.eta"),
     (lambda: APGConfig(momentum=1.5), "guidance.momentum"),
     (lambda: CFGZeroStarConfig(zero_init_steps=-1), "guidance.zero_init_steps"),
-    (lambda: CFGConfig(join_hold=-1), "guidance.join_hold"),
-    (lambda: CFGConfig(join_hold=1.5), "guidance.join_hold"),
-    (lambda: APGConfig(join_hold=True), "guidance.join_hold"),
+    (lambda: SamplerConfig(join_hold=-1), "sampler.join_hold"),
+    (lambda: SamplerConfig(join_hold=1.5), "sampler.join_hold"),
+    (lambda: SamplerConfig(join_hold=True), "sampler.join_hold"),
 ])
 def test_bad_values_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -199,6 +200,29 @@ def test_a_config_saved_with_removed_guidance_fields_at_their_defaults_loads_wit
                                          r"near_units=.*\(gate_dim=null, gate_below=null, gate_off_scale=1\.0"):
         read_config(tmp_path)
     assert not set(HAND_SET_DEFAULTS) & {f.name for f in dataclasses.fields(APGConfig)}  # gone from the config
+
+
+def test_a_config_saved_with_join_hold_in_guidance_loads_it_as_the_samplers(tmp_path):
+    """join_hold moved from policy.guidance to policy.sampler: a config.json an older version saved with
+    guidance.join_hold loads (read_config: the driver's, the sweep's and PrefPIPolicy.from_pretrained's loader) with
+    the hold on the sampler; a --sampler.join_hold given on the command line wins; saved again, it is the sampler's."""
+    import json
+
+    from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
+
+    PrefPIConfig(guidance=CFGConfig(scale=20.0, stop=0.85))._save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["sampler"] == {"join_hold": 0} and "join_hold" not in saved["guidance"]
+    del saved["sampler"]
+    saved["guidance"]["join_hold"] = 4  # as an older version saved it
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    cfg = read_config(tmp_path)
+    assert cfg.sampler == SamplerConfig(join_hold=4) and cfg.guidance == CFGConfig(scale=20.0, stop=0.85)
+    cfg = read_config(tmp_path, cli_overrides=["--sampler.join_hold=2"])
+    assert cfg.sampler.join_hold == 2
+    cfg._save_pretrained(tmp_path)
+    again = json.loads((tmp_path / "config.json").read_text())
+    assert again["sampler"] == {"join_hold": 2} and "join_hold" not in again["guidance"]
 
 
 def test_a_new_chunk_forgets_the_last_chunks_weights():

@@ -15,6 +15,7 @@ from helpers import TASK, features_of, tiny_dataset, tiny_diffusion_backbone
 from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
 from lerobot_prefpi.policy.guidance import CFGConfig, make_guider
+from lerobot_prefpi.policy.sampler import SamplerConfig
 
 
 @dataclass
@@ -378,7 +379,7 @@ def _two_chunks(policy, noise):
 
 
 def test_join_hold_starts_each_chunk_where_the_previous_plan_was(plain_checkpoint):
-    """guidance.join_hold: the second chunk's entry 0 is what the first planned for that step (its entry
+    """sampler.join_hold: the second chunk's entry 0 is what the first planned for that step (its entry
     n_action_steps); the overlap moves towards that plan; the first chunk, and a chunk after reset(), are
     sampled as without the hold, bit for bit."""
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
@@ -387,8 +388,8 @@ def test_join_hold_starts_each_chunk_where_the_previous_plan_was(plain_checkpoin
     noise = torch.randn(3, 8, 2)
     chunks = {}
     for hold in (0, 1, 4):
-        policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu",
-                                                      guidance=CFGConfig(scale=3.0, join_hold=hold)).eval()
+        policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", guidance=CFGConfig(scale=3.0),
+                                                      sampler=SamplerConfig(join_hold=hold)).eval()
         chunks[hold] = _two_chunks(policy, noise)
         assert len(chunks[hold]) == 2
         after_reset = _two_chunks(policy, noise)[0]
@@ -402,15 +403,40 @@ def test_join_hold_starts_each_chunk_where_the_previous_plan_was(plain_checkpoin
         assert gap[hold][:, 0].max() < 1e-3 * max(1.0, chunks[hold][0].abs().max().item())
     assert gap[4][:, 1:].mean() < gap[0][:, 1:].mean()  # the held entries after the join move to the plan too
     assert not torch.equal(chunks[1][1][:, 1:], chunks[0][0][:, k + 1:k + 8])  # but the chunk is sampled anew
+    # set on a built policy (as the steering driver deploys it), the hold acts from the next chunk on, the same
+    policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", guidance=CFGConfig(scale=3.0)).eval()
+    policy.set_sampler(SamplerConfig(join_hold=4))
+    assert policy.config.sampler.join_hold == 4
+    torch.testing.assert_close(_two_chunks(policy, noise)[1], chunks[4][1], atol=0, rtol=0)
+
+
+def test_a_checkpoint_saved_with_join_hold_in_guidance_loads_with_the_hold_on_the_sampler(plain_checkpoint, tmp_path):
+    """PrefPIPolicy.from_pretrained reads a checkpoint an older version saved (join_hold among the guidance
+    fields) with the hold on the sampler, and samples as a policy built with it."""
+    import json
+
+    from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
+
+    _, ckpt = plain_checkpoint
+    policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", guidance=CFGConfig(scale=3.0),
+                                                  sampler=SamplerConfig(join_hold=4)).eval()
+    policy.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    saved["guidance"]["join_hold"] = saved.pop("sampler")["join_hold"]  # as an older version saved it
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    loaded = PrefPIPolicy.from_pretrained(tmp_path).eval()
+    assert loaded.config.sampler == SamplerConfig(join_hold=4) and loaded.backbone.sampler.join_hold == 4
+    noise = torch.randn(3, 8, 2)
+    torch.testing.assert_close(_two_chunks(loaded, noise)[1], _two_chunks(policy, noise)[1], atol=0, rtol=0)
 
 
 def test_join_hold_refuses_a_plan_of_another_batch(plain_checkpoint):
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
 
     _, ckpt = plain_checkpoint
-    policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", guidance=CFGConfig(join_hold=2)).eval()
+    policy = PrefPIPolicy.from_backbone_pretrained(ckpt, device="cpu", sampler=SamplerConfig(join_hold=2)).eval()
     policy.backbone.diffusion.join_reference = torch.zeros(5, 2, 2)
-    with pytest.raises(ValueError, match=r"guidance\.join_hold.*\(5, 2, 2\).*\(3, 8, 2\).*reset"):
+    with pytest.raises(ValueError, match=r"sampler\.join_hold.*\(5, 2, 2\).*\(3, 8, 2\).*reset"):
         policy.predict_action_chunk(obs_batch())
 
 

@@ -149,10 +149,10 @@ def test_cli_parse_flow_backbone_and_tiny_size():
         PrefPIConfig(vlm_size=VLMSizeConfig())
     with pytest.raises(ValueError, match="positive integer"):
         VLMSizeConfig(depth=0)
-    from lerobot_prefpi.policy.guidance import CFGConfig
+    from lerobot_prefpi.policy.sampler import SamplerConfig
 
-    with pytest.raises(ValueError, match=r"policy\.guidance\.join_hold.*diffusion backbone.*'pi05'"):
-        PrefPIConfig(backbone=cfg.backbone, guidance=CFGConfig(join_hold=2))
+    with pytest.raises(ValueError, match=r"policy\.sampler\.join_hold.*diffusion backbone.*'pi05'"):
+        PrefPIConfig(backbone=cfg.backbone, sampler=SamplerConfig(join_hold=2))
 
 
 @pytest.mark.parametrize("kind", KINDS)

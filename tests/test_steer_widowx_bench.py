@@ -24,13 +24,13 @@ def test_prefpi_extra_options_reach_the_prefpi_runs_only(tmp_path, monkeypatch):
     monkeypatch.setattr(steer_widowx.subprocess, "run", fake_run)
     args = SimpleNamespace(policy="base", scene=0.2, mirror=False, preference="height", iterations=4, rollouts=50,
                            n_envs=10, ft_steps=300, batch_size=64, lr=3e-5, w=8.0, eval_rollouts=0, env={},
-                           extra=["--train.ema_decay=0.995"], prefpi_extra=["--guidance.join_hold=4"],
+                           extra=["--train.ema_decay=0.995"], prefpi_extra=["--sampler.join_hold=4"],
                            lower_is_better=False, seed_set="tuning", recipe="recipe.yaml")
     for method in ("prefpi", "ifbc", "dpo", "dsrl"):
         assert steer_widowx.run_method(args, method, 1, tmp_path / method) == [{"iteration": 0}]
-    assert "--guidance.join_hold=4" in seen["--method=prefpi"]
+    assert "--sampler.join_hold=4" in seen["--method=prefpi"]
     for method in ("--method=ifbc", "--method=dpo"):
-        assert "--guidance.join_hold=4" not in seen[method] and "--train.ema_decay=0.995" in seen[method]
+        assert "--sampler.join_hold=4" not in seen[method] and "--train.ema_decay=0.995" in seen[method]
     assert "--seed=8919" in seen["--method=prefpi"] and "--iterations=4" in seen["--method=dpo"]
     # every run reads the recipe; the baselines leave its guidance weights off, PrefPI keeps them
     assert all("--config_path=recipe.yaml" in cmd for cmd in seen.values())

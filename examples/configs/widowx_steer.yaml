@@ -15,11 +15,13 @@ n_envs: 6
 eval_rollouts: 30
 eval_base: true
 # the deployed guidance: w = 20 over the first 85% of the denoising steps, per state and action dimension
-# w(s, d) = 1 + (w - 1) m(s, d) with m learned from the rankings; each chunk starts on the previous one's plan
+# w(s, d) = 1 + (w - 1) m(s, d) with m learned from the rankings
 guidance:
   type: cfg
   scale: 20
   stop: 0.85
+# each chunk starts on the previous one's plan: its first 4 entries held to it
+sampler:
   join_hold: 4
 weights:
   learned: true

@@ -34,9 +34,16 @@ from lerobot.optim import AdamWConfig, LRSchedulerConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig
 
 from lerobot_prefpi.policy import condition_prompt as _condition_prompt  # noqa: F401  (registers its processor step)
-from lerobot_prefpi.policy.guidance import REMOVED_GUIDANCE_FIELDS, CFGConfig, GuidanceConfig
+from lerobot_prefpi.policy.guidance import (
+    MOVED_GUIDANCE_FIELDS,
+    REMOVED_GUIDANCE_FIELDS,
+    CFGConfig,
+    GuidanceConfig,
+    move_guidance_fields,
+)
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeightsConfig
 from lerobot_prefpi.policy.noise_actor import NoiseActorConfig
+from lerobot_prefpi.policy.sampler import SamplerConfig
 from lerobot_prefpi.policy.vlm_size import VLMSizeConfig
 
 logger = logging.getLogger(__name__)
@@ -140,6 +147,8 @@ class PrefPIConfig(PreTrainedConfig):
         guidance: classifier-free guidance at inference: ``--policy.guidance.type=cfg`` (the
             paper's, w = scale, default 5), ``apg`` or ``cfg_zero_star``, each with an interval
             and a schedule of w over the denoising steps (``policy/guidance.py``).
+        sampler: diffusion backbone: how its chunks are sampled apart from the guidance (``policy/sampler.py``):
+            ``join_hold`` holds each new chunk's first entries to the previous chunk's plan.
         guidance_weights: diffusion backbone: the learned where-to-guide weights' shape (``policy/guidance_weights.py``;
             their values are buffers in the weights file): w(s, d) = 1 + (w - 1) m(s, d) per chunk; None = w
             everywhere. The steering driver fits and sets them (``--weights.learned=true``).
@@ -166,6 +175,7 @@ class PrefPIConfig(PreTrainedConfig):
 
     # Inference
     guidance: GuidanceConfig = field(default_factory=CFGConfig)  # type: ignore[assignment]
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
     guidance_weights: GuidanceWeightsConfig | None = None
     noise_actor: NoiseActorConfig | None = None
     action_bounds: list[list[float]] | None = None
@@ -219,8 +229,10 @@ class PrefPIConfig(PreTrainedConfig):
                 f"`policy.tokenizer_name` / `policy.vlm_size` apply to the flow backbones (pi0, pi05, smolvla); "
                 f"the backbone is {self.backbone_type!r}."
             )
-        if self.guidance.join_hold != 0 and self.is_flow:
-            raise ValueError(f"`policy.guidance.join_hold` applies to the diffusion backbone; the backbone is "
+        if not isinstance(self.sampler, SamplerConfig):
+            raise ValueError(f"`policy.sampler` must be a SamplerConfig, got {type(self.sampler).__name__}.")
+        if self.sampler.join_hold != 0 and self.is_flow:
+            raise ValueError(f"`policy.sampler.join_hold` applies to the diffusion backbone; the backbone is "
                              f"{self.backbone_type!r}: leave it 0.")
         if self.guidance_weights is not None and self.is_flow:
             raise ValueError(f"`policy.guidance_weights` (learned where-to-guide weights) apply to the diffusion "
@@ -320,26 +332,46 @@ class PrefPIConfig(PreTrainedConfig):
             json.dump(draccus.encode(saved, PreTrainedConfig), f, indent=4)
 
 
-def read_config(path: str | Path, cli_overrides: list[str] | None = None) -> PreTrainedConfig:
-    """``PreTrainedConfig.from_pretrained(path, cli_overrides=...)``, where a local prefpi ``config.json`` saved by
-    an older version with guidance fields this one removed (``REMOVED_GUIDANCE_FIELDS``) reads as without them
-    when they hold their old defaults; set otherwise it is refused, named."""
-    file = Path(path) / CONFIG_NAME
-    saved = json.loads(file.read_text()) if file.is_file() else None
-    guidance = saved.get("guidance") if isinstance(saved, dict) and saved.get("type") == "prefpi" else None
-    stale = [k for k in REMOVED_GUIDANCE_FIELDS if k in guidance] if isinstance(guidance, dict) else []
-    if not stale:
-        return PreTrainedConfig.from_pretrained(path, cli_overrides=list(cli_overrides or []))
-    used = {k: guidance[k] for k in stale if guidance[k] != REMOVED_GUIDANCE_FIELDS[k]}
+def migrate_saved_config(raw: Any) -> Any:
+    """A prefpi config as an older version saved it (a dict), in this version's fields: a guidance field that moved
+    (``MOVED_GUIDANCE_FIELDS``: ``join_hold`` is the sampler's now) read in its new section, where that section
+    does not set it itself; removed guidance fields (``REMOVED_GUIDANCE_FIELDS``) dropped where they hold their old
+    defaults, refused, named, where they do not. Anything else is returned as it came."""
+    guidance = raw.get("guidance") if isinstance(raw, dict) else None
+    old_fields = set(MOVED_GUIDANCE_FIELDS) | set(REMOVED_GUIDANCE_FIELDS)
+    if not isinstance(guidance, dict) or not set(guidance) & old_fields:
+        return raw
+    used = {k: v for k, v in guidance.items() if k in REMOVED_GUIDANCE_FIELDS and v != REMOVED_GUIDANCE_FIELDS[k]}
     if used:
-        raise ValueError(f"{file} sets policy.guidance options this version removed: "
+        raise ValueError("the policy config sets policy.guidance options this version removed: "
                          + ", ".join(f"{k}={json.dumps(v)}" for k, v in used.items())
                          + "; set them back to their defaults there ("
                          + ", ".join(f"{k}={json.dumps(REMOVED_GUIDANCE_FIELDS[k])}" for k in used)
                          + ") to load it without them.")
-    saved["guidance"] = {k: v for k, v in guidance.items() if k not in stale}
+    out = dict(move_guidance_fields(raw))  # a new dict, whether or not a field moved
+    out["guidance"] = {k: v for k, v in out["guidance"].items() if k not in REMOVED_GUIDANCE_FIELDS}
+    return out
+
+
+def read_config(path: str | Path, cli_overrides: list[str] | None = None) -> PreTrainedConfig:
+    """``PreTrainedConfig.from_pretrained(path, cli_overrides=...)``, where a local prefpi ``config.json`` an older
+    version saved reads through :func:`migrate_saved_config` (guidance fields that moved, in their new section;
+    removed ones at their old defaults dropped, otherwise refused, named). LeRobot's own loader reads the file as
+    it is (draccus refuses a custom decoder on a policy config class: it would break the CLI's
+    ``--policy.*`` flags), so the project's loaders (the driver, the sweep, ``PrefPIPolicy.from_pretrained``)
+    read through this one."""
+    file = Path(path) / CONFIG_NAME
+    saved = json.loads(file.read_text()) if file.is_file() else None
+    if not (isinstance(saved, dict) and saved.get("type") == "prefpi"):
+        return PreTrainedConfig.from_pretrained(path, cli_overrides=list(cli_overrides or []))
+    try:
+        migrated = migrate_saved_config(saved)
+    except ValueError as e:
+        raise ValueError(f"{file}: {e}") from None
+    if migrated is saved:
+        return PreTrainedConfig.from_pretrained(path, cli_overrides=list(cli_overrides or []))
     with tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / CONFIG_NAME).write_text(json.dumps(saved))
+        (Path(tmp) / CONFIG_NAME).write_text(json.dumps(migrated))
         return PreTrainedConfig.from_pretrained(tmp, cli_overrides=list(cli_overrides or []))
 
 

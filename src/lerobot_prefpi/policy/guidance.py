@@ -22,9 +22,8 @@ progress ``p = i / n``, 0 = the first, pure-noise step):
 And one over the state and the action's dimensions, per sample of the batch: the learned **guidance weights**
 m(s, d) in [0, 1] (``PrefPIConfig.guidance_weights``, ``policy/guidance_weights.py``, diffusion backbone), handed to
 :meth:`ClassifierFreeGuidance.weigh` once per chunk: each entry is sampled with ``w(s, d) = 1 + (w - 1) m``.
-And one across action chunks, the **join hold** (``join_hold``, diffusion backbone): each new chunk's first entries
-are held to the previous chunk's plan for the same time steps (inpainting in the predicted clean chunk, at every
-denoising step), so whatever guidance does to one chunk, the next one starts where it left off.
+How a chunk is sampled apart from the combination (the join hold across chunks) is the sampler's
+(``policy/sampler.py``), not a guider's.
 
 Variants (``--policy.guidance.type=``), one guider each, the combination formulas taken from diffusers'
 ``diffusers.guiders`` (pinned in pyproject: its API is marked experimental), not re-derived:
@@ -73,6 +72,23 @@ REMOVED_GUIDANCE_FIELDS = {"smooth_degree": None, "smooth_from": 0.0, "carry_aft
                            "gate_dim": None, "gate_below": None, "gate_off_scale": 1.0, "unguided_dims": None,
                            "near_feature": "observation.environment_state", "near_dims": None, "near_within": None,
                            "near_units": None}
+# CFGConfig fields an older version had that moved, same name, to another section of the policy config (and of the
+# driver's settings): a saved config or a resumed run's settings that hold one in guidance read as holding it there
+MOVED_GUIDANCE_FIELDS = {"join_hold": "sampler"}
+
+
+def move_guidance_fields(saved: dict) -> dict:
+    """``saved`` (a policy config, or the driver's settings, as a dict) with the guidance fields that moved
+    (``MOVED_GUIDANCE_FIELDS``) in their new section, where that section does not set them itself."""
+    guidance = saved.get("guidance")
+    if not isinstance(guidance, dict) or not set(guidance) & set(MOVED_GUIDANCE_FIELDS):
+        return saved
+    out = dict(saved)
+    out["guidance"] = {k: v for k, v in guidance.items() if k not in MOVED_GUIDANCE_FIELDS}
+    for name, section in MOVED_GUIDANCE_FIELDS.items():
+        if name in guidance:
+            out[section] = {name: guidance[name], **(out.get(section) or {})}
+    return out
 
 
 class GuidanceConfig(draccus.ChoiceRegistry):
@@ -99,12 +115,6 @@ class CFGConfig(GuidanceConfig):
             branch alone is used.
         schedule: how w varies over [start, stop): one of ``SCHEDULES`` (module docstring).
         enabled: False samples the conditional branch alone at every step (same as scale = 1).
-        join_hold: diffusion backbone, ``select_action``: the first this many entries of each new action chunk
-            are held to what the previous chunk planned for the same time steps, with weights falling linearly
-            from 1 (entry 0: the action just executed) to ``1 / join_hold``, in the predicted clean chunk at
-            every denoising step (inpainting, as in real-time chunking); so guidance cannot make consecutive
-            chunks jump where they meet. 0 = off (LeRobot's sampling). Not a combination of the branches: it
-            applies whatever the type and w.
     """
 
     scale: float = 5.0  # w >= 0: 0 = unconditional, 1 = conditional, > 1 extrapolates (paper: 5)
@@ -112,7 +122,6 @@ class CFGConfig(GuidanceConfig):
     stop: float = 1.0  # ... up to this fraction; outside [start, stop) the conditional branch alone
     schedule: str = "constant"  # w over [start, stop): constant | linear_decay | cosine_decay | linear_rise
     enabled: bool = True  # false: the conditional branch alone (= scale 1)
-    join_hold: int = 0  # diffusion: hold a new chunk's first join_hold entries to the previous chunk's plan; 0 = off
 
     def __post_init__(self) -> None:
         if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale):
@@ -128,10 +137,6 @@ class CFGConfig(GuidanceConfig):
             raise ValueError(f"`guidance.stop` must be in (guidance.start={self.start}, 1], got {self.stop}.")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"`guidance.schedule` must be one of {SCHEDULES}, got {self.schedule!r}.")
-        hold = self.join_hold
-        if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
-            raise ValueError(f"`guidance.join_hold` must be a number of chunk entries >= 0 (0 = off; 1 = the join "
-                             f"itself), got {hold!r}.")
 
 
 @GuidanceConfig.register_subclass("apg")

@@ -32,10 +32,11 @@ from torch import Tensor
 
 from lerobot_prefpi.policy.condition import CONDITION_KEY, condition_from_tasks
 from lerobot_prefpi.policy.condition_prompt import TASK_AS_GIVEN_KEY
-from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig
+from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance, GuidanceConfig, make_guider
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeights
 from lerobot_prefpi.policy.noise_actor import NoiseActor
+from lerobot_prefpi.policy.sampler import SamplerConfig
 
 logger = logging.getLogger(__name__)
 
@@ -49,7 +50,7 @@ def make_backbone(config: PrefPIConfig, guidance: ClassifierFreeGuidance) -> Pre
         return GuidedDiffusionPolicy(
             config.backbone, guidance=guidance, condition_embed_dim=config.condition_embed_dim,
             condition_path=config.condition_path, condition_mlp_dim=config.condition_mlp_dim,
-            action_bounds=config.action_bounds,
+            action_bounds=config.action_bounds, sampler=config.sampler,
         )
     from lerobot_prefpi.policy.backbones.flow import make_guided_flow_policy
 
@@ -142,6 +143,18 @@ class PrefPIPolicy(PreTrainedPolicy):
         self.guidance = make_guider(guidance)
         self.backbone.set_guider(self.guidance)
 
+    def set_sampler(self, sampler: SamplerConfig) -> None:
+        """Sample chunks with ``sampler`` (held, not copied; ``policy/sampler.py``) from the next chunk on. Its
+        ``join_hold`` acts on the diffusion backbone only."""
+        if not isinstance(sampler, SamplerConfig):
+            raise ValueError(f"`policy.sampler` must be a SamplerConfig, got {type(sampler).__name__}.")
+        if self.config.is_flow and sampler.join_hold:
+            raise ValueError(f"`policy.sampler.join_hold` applies to the diffusion backbone; the backbone is "
+                             f"{self.config.backbone_type!r}: leave it 0.")
+        self.config.sampler = sampler
+        if not self.config.is_flow:
+            self.backbone.set_sampler(sampler)
+
     def set_guidance_weights(self, weights: GuidanceWeights | None) -> None:
         """Sample with these learned where-to-guide weights (None: none) from the next chunk on; they are saved with
         the policy (buffers in its state dict, their shape in ``config.guidance_weights``). Diffusion backbone."""
@@ -212,6 +225,15 @@ class PrefPIPolicy(PreTrainedPolicy):
         from lerobot_prefpi.policy.lora import paper_lora_targets
 
         return paper_lora_targets(self.config.backbone_type)
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: PrefPIConfig | None = None,
+                        **kwargs: Any) -> PrefPIPolicy:
+        """LeRobot's ``from_pretrained``; a local checkpoint's config is read with :func:`read_config`, so one an
+        older version saved (guidance fields that have moved or were removed since) loads as this version's."""
+        if config is None and Path(pretrained_name_or_path).is_dir():
+            config = read_config(pretrained_name_or_path, cli_overrides=kwargs.pop("cli_overrides", None))
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     # ---- starting from a plain LeRobot checkpoint -----------------------------------------
 

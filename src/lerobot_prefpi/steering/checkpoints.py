@@ -14,12 +14,14 @@ from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_prefpi.io import atomic_replace_dir
 from lerobot_prefpi.policy.guidance import GuidanceConfig
+from lerobot_prefpi.policy.sampler import SamplerConfig
 
 logger = logging.getLogger(__name__)
 
 
 def load_policy(path: str | Path, *, device: str | None = None, guidance: GuidanceConfig | None = None,
-                condition_path: str = "embedding", config: PreTrainedConfig | None = None):
+                sampler: SamplerConfig | None = None, condition_path: str = "embedding",
+                config: PreTrainedConfig | None = None):
     """A ``PrefPIPolicy`` and its processors from a checkpoint dir.
 
     ``path`` may hold a ``prefpi`` checkpoint or a plain LeRobot one of a backbone type
@@ -27,7 +29,7 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance: Guidan
     ``condition_path``). The processors (normalisation stats) are the checkpoint's own.
     ``config``: the checkpoint's config as the command line changed it (``--policy.*`` on top of
     ``--policy.path``, e.g. ``--policy.backbone.n_action_steps=5``); default: as saved.
-    ``guidance`` (a copy of it) replaces the checkpoint's guidance.
+    ``guidance`` and ``sampler`` (copies of them) replace the checkpoint's.
     """
     from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
     from lerobot_prefpi.policy.modeling_prefpi import PrefPIPolicy
@@ -47,6 +49,8 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance: Guidan
         policy = PrefPIPolicy.from_backbone_pretrained(path, condition_path=condition_path, **kw)
     if guidance is not None:
         set_guidance(policy, guidance)
+    if sampler is not None:
+        set_sampler(policy, sampler)
     pre, post = make_pre_post_processors(
         policy.config, pretrained_path=str(path),
         preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}},
@@ -57,6 +61,11 @@ def load_policy(path: str | Path, *, device: str | None = None, guidance: Guidan
 def set_guidance(policy, guidance: GuidanceConfig) -> None:
     """Sample with (a copy of) ``guidance`` from the next action chunk on."""
     policy.set_guidance(copy.deepcopy(guidance))
+
+
+def set_sampler(policy, sampler: SamplerConfig) -> None:
+    """Sample chunks with (a copy of) ``sampler``'s options from the next action chunk on."""
+    policy.set_sampler(copy.deepcopy(sampler))
 
 
 def save_checkpoint(policy, preprocessor, postprocessor, final_dir: Path) -> None:

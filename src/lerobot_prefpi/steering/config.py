@@ -22,6 +22,7 @@ from lerobot.robots.config import RobotConfig
 
 from lerobot_prefpi.policy.configuration_prefpi import PrefPIConfig, read_config
 from lerobot_prefpi.policy.guidance import CFGConfig, GuidanceConfig
+from lerobot_prefpi.policy.sampler import SamplerConfig
 from lerobot_prefpi.steering.preferences import HeightPreference, PreferenceConfig
 from lerobot_prefpi.steering.settings import (
     DPOSettings,
@@ -127,6 +128,9 @@ class SteerConfig:
     # the guidance each deployed PrefPI policy samples with: --guidance.type=cfg|apg|cfg_zero_star, .scale, .start,
     # .stop, .schedule
     guidance: GuidanceConfig = field(default_factory=lambda: CFGConfig(scale=5.0))
+    # how each deployed PrefPI policy samples its chunks apart from the guidance (policy/sampler.py; diffusion):
+    # --sampler.join_hold=N holds each new chunk's first N entries to the previous chunk's plan
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
     # where to guide, learned from each iteration's ranked rollouts: --weights.learned=true deploys
     # w(s, d) = 1 + (w - 1) m(s, d) with m fit on D+ against the unconditional branch's data and a null
     # (steering/weights.py)
@@ -215,6 +219,9 @@ class SteerConfig:
         if self.weights.learned and kind in ("pi0", "pi05", "smolvla"):
             raise ValueError(f"`weights.learned` (learned guidance weights) applies to diffusion policies; "
                              f"--policy.path holds a {kind} policy. Unset it.")
+        if self.sampler.join_hold and kind in ("pi0", "pi05", "smolvla"):
+            raise ValueError(f"`sampler.join_hold` holds a diffusion policy's chunks together; --policy.path holds a "
+                             f"{kind} policy: leave it 0.")
         if self.reward_model.fit and self.rollouts < 2:
             raise ValueError(f"`reward_model.fit` learns from pairs of one iteration's rollouts: `rollouts` must "
                              f"be >= 2, got {self.rollouts}.")

@@ -42,7 +42,13 @@ from typing import Any
 import numpy as np
 
 from lerobot_prefpi.io import atomic_write_json, read_json
-from lerobot_prefpi.policy.guidance import REMOVED_GUIDANCE_FIELDS, CFGConfig, GuidanceConfig
+from lerobot_prefpi.policy.guidance import (
+    REMOVED_GUIDANCE_FIELDS,
+    CFGConfig,
+    GuidanceConfig,
+    move_guidance_fields,
+)
+from lerobot_prefpi.policy.sampler import SamplerConfig
 from lerobot_prefpi.ranking import (
     PreferenceSource,
     Ranking,
@@ -53,7 +59,7 @@ from lerobot_prefpi.ranking import (
 )
 from lerobot_prefpi.steering import report
 from lerobot_prefpi.steering.buffers import Buffers, EpisodeRef
-from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, set_guidance
+from lerobot_prefpi.steering.checkpoints import load_policy, save_checkpoint, set_guidance, set_sampler
 from lerobot_prefpi.steering.config import REMOVED_RUN_SETTINGS, SteerConfig
 from lerobot_prefpi.steering.datasets import episode_rows, push_iteration, write_iteration_dataset
 from lerobot_prefpi.steering.methods import finetune_method
@@ -219,7 +225,8 @@ class SteeringRun:
         clock = _PhaseClock()
         with clock("load"):
             policy, pre, post = load_policy(self._policy_path(0), device=self.cfg.device, guidance=CFGConfig(scale=0.0),
-                                            condition_path=self.cfg.condition_path, config=self.cfg.policy)
+                                            sampler=SamplerConfig(), condition_path=self.cfg.condition_path,
+                                            config=self.cfg.policy)
         with clock("rollout"):
             records = self._rollouts(k, policy, pre, post, self.cfg.eval_rollouts, subdir="base_rollouts")
         success = {r.episode: bool(r.success) for r in records}
@@ -245,6 +252,7 @@ class SteeringRun:
         first = k == 0  # the starting policy, with --policy.* applied; later ones as saved
         policy, pre, post = load_policy(self._policy_path(k), device=self.cfg.device,
                                         guidance=self._deployed_guidance() if first else None,
+                                        sampler=self._deployed_sampler() if first else None,
                                         condition_path=self.cfg.condition_path,
                                         config=self.cfg.policy if first else None)
         return policy, pre, post
@@ -427,6 +435,7 @@ class SteeringRun:
                                      desc=f"iter {k} {cfg.method}", reference=self._reference(k), held_weights=held)
         if result is not None:
             set_guidance(policy, self._deployed_guidance())  # pi_{k+1}'s (baselines: the uncond branch)
+            set_sampler(policy, self._deployed_sampler())
             if cfg.action_margin is not None and self.main:
                 self._widen_action_bounds(k, policy, pre, buffers)
         if weights is not None:
@@ -557,6 +566,10 @@ class SteeringRun:
         """PrefPI deploys --guidance; the baselines their unconditional branch (w = 0)."""
         return self.cfg.guidance if self.cfg.method == "prefpi" else CFGConfig(scale=0.0)
 
+    def _deployed_sampler(self) -> SamplerConfig:
+        """PrefPI deploys --sampler; the baselines sample as LeRobot does."""
+        return self.cfg.sampler if self.cfg.method == "prefpi" else SamplerConfig()
+
     def _record_config(self) -> None:
         """``output_dir/config.json``: the run's whole configuration, as draccus encodes it (the recipe file and the
         command line's changes together). A resumed run adds the configuration it resumed with as
@@ -597,7 +610,7 @@ class SteeringRun:
 # (--iterations may grow, --eval_rollouts, --eval_base, --dataset.*, --device, --progress and --n_envs may change)
 _RUN_SETTINGS = ("method", "rollouts", "top_fraction", "buffer_size", "uncond_ratio", "mix", "uncond_window", "seed",
                  "post_success_steps", "max_steps", "condition_path", "action_margin", "preference", "guidance",
-                 "env", "gym", "robot", "dpo", "weights", "reward_model", "dsrl", "fdpp")
+                 "sampler", "env", "gym", "robot", "dpo", "weights", "reward_model", "dsrl", "fdpp")
 _TRAIN_SETTINGS = ("steps", "batch_size", "lr", "betas", "eps", "weight_decay", "warmup_steps", "grad_clip_norm",
                    "seed", "ema_decay", "reference_weight", "reference", "init", "reference_cond_weight",
                    "reference_learned")
@@ -615,7 +628,8 @@ def changed_settings(before: dict[str, Any], now: dict[str, Any], cfg: SteerConf
     guidance option) that a later version of the package added counts as unchanged at its default, so a
     run started before an upgrade still resumes; set to anything else it is a change. One that a later
     version removed (``REMOVED_RUN_SETTINGS``, ``_REMOVED``) counts as unchanged where the state records it at its
-    old default."""
+    old default. One that moved (``MOVED_GUIDANCE_FIELDS``) is compared where it is now."""
+    before = move_guidance_fields(before)
     changed = {}
     for key in sorted(set(before) | set(now)):
         owner, name = (cfg.train, key[len("train."):]) if key.startswith("train.") else (cfg, key)

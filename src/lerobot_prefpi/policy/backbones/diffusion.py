@@ -18,10 +18,10 @@ action chunk in normalised units, applied at every scheduler step in place of th
 scalar ``clip_sample_range`` (the predicted noise is made consistent with the clipped sample, as
 diffusers' ``use_clipped_model_output`` does). None leaves LeRobot's scheduler untouched.
 
-Join hold (``guidance.join_hold``): with ``select_action``, each new chunk's first entries are held to
-what the previous chunk planned for the same time steps (its entries ``n_action_steps ..``), in the
-predicted clean chunk at every scheduler step, with weights falling from 1 at entry 0 (the action just
-executed). The plan is kept on the policy and cleared by ``reset()``.
+Join hold (``sampler.join_hold``, ``policy/sampler.py``): with ``select_action``, each new chunk's first
+entries are held to what the previous chunk planned for the same time steps (its entries
+``n_action_steps ..``), in the predicted clean chunk at every scheduler step, with weights falling from 1
+at entry 0 (the action just executed). The plan is kept on the policy and cleared by ``reset()``.
 
 Guided sampling: observation features are encoded once; at every scheduler step the UNet runs
 once on ``[uncond; cond]`` (2B) and the two noise predictions are combined by the guider for the guidance type
@@ -58,6 +58,7 @@ from lerobot_prefpi.policy.condition import CONDITION_KEY
 from lerobot_prefpi.policy.guidance import ClassifierFreeGuidance
 from lerobot_prefpi.policy.guidance_weights import GuidanceWeights
 from lerobot_prefpi.policy.noise_actor import NoiseActor
+from lerobot_prefpi.policy.sampler import SamplerConfig
 
 CONDITION_PATHS = ("embedding", "mlp")
 
@@ -204,7 +205,7 @@ class PrefPIDiffusionModel(DiffusionModel):
         if ref is None:
             return None
         if ref.shape[0] != sample.shape[0] or ref.shape[2] != sample.shape[2] or ref.shape[1] > sample.shape[1]:
-            raise ValueError(f"`guidance.join_hold`: the previous chunk's plan has shape {tuple(ref.shape)}, the chunk "
+            raise ValueError(f"`sampler.join_hold`: the previous chunk's plan has shape {tuple(ref.shape)}, the chunk "
                              f"being sampled {tuple(sample.shape)} (call policy.reset() when the batch changes).")
         return ref.to(sample.device, sample.dtype)
 
@@ -252,7 +253,7 @@ class GuidedDiffusionPolicy(DiffusionPolicy):
 
     def __init__(self, config: DiffusionConfig, *, guidance: ClassifierFreeGuidance, condition_embed_dim: int,
                  condition_path: str = "embedding", condition_mlp_dim: int = 256,
-                 action_bounds: Sequence[Sequence[float]] | None = None):
+                 action_bounds: Sequence[Sequence[float]] | None = None, sampler: SamplerConfig | None = None):
         # Not DiffusionPolicy.__init__: it would build a second, unguided DiffusionModel.
         require_package("diffusers", extra="diffusion")
         PreTrainedPolicy.__init__(self, config)
@@ -260,11 +261,16 @@ class GuidedDiffusionPolicy(DiffusionPolicy):
         self._queues = None
         self.diffusion = PrefPIDiffusionModel(config, guidance, condition_embed_dim, condition_path=condition_path,
                                               condition_mlp_dim=condition_mlp_dim, action_bounds=action_bounds)
+        self.sampler = sampler if sampler is not None else SamplerConfig()
         self.reset()
 
     def set_guider(self, guider: ClassifierFreeGuidance) -> None:
         """Sample with ``guider`` from the next action chunk on."""
         self.diffusion.guidance = guider
+
+    def set_sampler(self, sampler: SamplerConfig) -> None:
+        """Sample with ``sampler``'s options from the next action chunk on."""
+        self.sampler = sampler
 
     def reset(self) -> None:
         """LeRobot's queues, and no previous plan for the join hold."""
@@ -274,9 +280,9 @@ class GuidedDiffusionPolicy(DiffusionPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        """LeRobot's ``select_action``; with ``guidance.join_hold`` a new chunk's first entries are held to what
+        """LeRobot's ``select_action``; with ``sampler.join_hold`` a new chunk's first entries are held to what
         the previous chunk planned for the same time steps."""
-        hold = self.diffusion.guidance.config.join_hold
+        hold = self.sampler.join_hold
         if len(self._queues[ACTION]) > 0:
             return super().select_action(batch, noise=noise)
         k = self.config.n_action_steps  # the previous chunk's entry k is the new chunk's entry 0

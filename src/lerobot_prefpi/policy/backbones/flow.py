@@ -139,9 +139,6 @@ class GuidedFlowModel:
             return super().denoise_step(prefix_pad_masks=prefix_pad_masks, past_key_values=past_key_values,
                                         x_t=x_t, timestep=timestep, **extra)
         step, n = self._step(timestep)
-        if self.guidance.config.join_hold:
-            raise NotImplementedError("`guidance.join_hold` acts on a diffusion backbone's chunks; the flow backbones "
-                                      "do not have it yet: leave it 0.")
         need_uncond, need_cond = self.guidance.branches(step, n)
         if need_uncond and need_cond:  # one action-expert call on [uncond; cond]
             v = super().denoise_step(prefix_pad_masks=prefix_pad_masks, past_key_values=past_key_values,
