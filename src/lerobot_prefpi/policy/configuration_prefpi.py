@@ -229,11 +229,7 @@ class PrefPIConfig(PreTrainedConfig):
                 f"`policy.tokenizer_name` / `policy.vlm_size` apply to the flow backbones (pi0, pi05, smolvla); "
                 f"the backbone is {self.backbone_type!r}."
             )
-        if not isinstance(self.sampler, SamplerConfig):
-            raise ValueError(f"`policy.sampler` must be a SamplerConfig, got {type(self.sampler).__name__}.")
-        if self.sampler.join_hold != 0 and self.is_flow:
-            raise ValueError(f"`policy.sampler.join_hold` applies to the diffusion backbone; the backbone is "
-                             f"{self.backbone_type!r}: leave it 0.")
+        self.check_sampler(self.sampler)
         if self.guidance_weights is not None and self.is_flow:
             raise ValueError(f"`policy.guidance_weights` (learned where-to-guide weights) apply to the diffusion "
                              f"backbone; the backbone is {self.backbone_type!r}: leave it null.")
@@ -271,6 +267,14 @@ class PrefPIConfig(PreTrainedConfig):
         bb.device = self.device
         bb.use_amp = self.use_amp
         self.n_obs_steps = bb.n_obs_steps
+
+    def check_sampler(self, sampler: Any) -> None:
+        """``sampler`` is a ``SamplerConfig`` this backbone can use (the join hold: diffusion only)."""
+        if not isinstance(sampler, SamplerConfig):
+            raise ValueError(f"`policy.sampler` must be a SamplerConfig, got {type(sampler).__name__}.")
+        if sampler.join_hold != 0 and self.is_flow:
+            raise ValueError(f"`policy.sampler.join_hold` applies to the diffusion backbone; the backbone is "
+                             f"{self.backbone_type!r}: leave it 0.")
 
     @property
     def backbone_type(self) -> str:

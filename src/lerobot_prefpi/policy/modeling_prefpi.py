@@ -146,11 +146,7 @@ class PrefPIPolicy(PreTrainedPolicy):
     def set_sampler(self, sampler: SamplerConfig) -> None:
         """Sample chunks with ``sampler`` (held, not copied; ``policy/sampler.py``) from the next chunk on. Its
         ``join_hold`` acts on the diffusion backbone only."""
-        if not isinstance(sampler, SamplerConfig):
-            raise ValueError(f"`policy.sampler` must be a SamplerConfig, got {type(sampler).__name__}.")
-        if self.config.is_flow and sampler.join_hold:
-            raise ValueError(f"`policy.sampler.join_hold` applies to the diffusion backbone; the backbone is "
-                             f"{self.config.backbone_type!r}: leave it 0.")
+        self.config.check_sampler(sampler)
         self.config.sampler = sampler
         if not self.config.is_flow:
             self.backbone.set_sampler(sampler)
